@@ -1,0 +1,1 @@
+"""Agents: observation encoding, networks, the judge, action control, checkpoints."""

@@ -1,0 +1,1 @@
+"""Scenes, their offline data, the built-in world, and episodes."""

@@ -1,0 +1,90 @@
+"""Binary cache of parsed scenes.
+
+One ``.npz`` per scene (``np.load(allow_pickle=False)``: no code runs on load), named by
+the scene and the content hash of its source JSON files, so edited data is re-parsed and
+an unchanged scene loads in milliseconds. Written atomically. The cache folder is
+``--cache-dir``, else ``$DITAEVAL_CACHE``, else the user's cache directory.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from ditaeval.io import atomic_write_bytes
+from ditaeval.world.offline import attach_frame_features, parse_scene, source_hash
+from ditaeval.world.scene import Scene
+
+CACHE_FORMAT = 1
+_ARRAYS = [
+    f.name for f in fields(Scene)
+    if f.name not in {"name", "room", "folder", "source_hash", "frame_features", "_cache"}
+]
+_STRINGS = {"state_keys", "object_ids"}
+
+
+def resolve_cache_dir(cache_dir: str | os.PathLike | None = None) -> Path:
+    if cache_dir:
+        path = Path(cache_dir)
+    elif os.environ.get("DITAEVAL_CACHE"):
+        path = Path(os.environ["DITAEVAL_CACHE"])
+    else:
+        import platformdirs
+
+        path = Path(platformdirs.user_cache_dir("ditaeval"))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def cache_path(cache_dir: Path, folder: Path, digest: str) -> Path:
+    return cache_dir / "scenes" / f"{folder.name}-{digest[:20]}-v{CACHE_FORMAT}.npz"
+
+
+def save_cached(scene: Scene, path: Path) -> None:
+    arrays = {}
+    for name in _ARRAYS:
+        value = getattr(scene, name)
+        arrays[name] = np.array(value, dtype=str) if name in _STRINGS else value
+    arrays["meta"] = np.array([scene.name, scene.room, scene.source_hash])
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+    for stale in path.parent.glob(f"{scene.name}-*.npz"):  # older versions of this scene
+        if stale != path:
+            stale.unlink(missing_ok=True)
+
+
+def load_cached(path: Path, folder: Path) -> Scene | None:
+    """The cached scene, or None when the cache file is missing or unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            values = {name: data[name] for name in _ARRAYS}
+            name, room, digest = (str(v) for v in data["meta"])
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
+        return None
+    for name_ in _STRINGS:
+        values[name_] = tuple(values[name_].tolist())
+    scene = Scene(name=name, room=room, folder=folder, source_hash=digest, **values)
+    attach_frame_features(scene)
+    return scene
+
+
+def load_scene(folder: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> Scene:
+    """Load a scene folder through the cache (parse and store on a miss)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        from ditaeval.errors import DitaevalError
+
+        raise DitaevalError(f"{folder}: no such scene folder")
+    digest = source_hash(folder)
+    path = cache_path(resolve_cache_dir(cache_dir), folder, digest)
+    scene = load_cached(path, folder) if path.is_file() else None
+    if scene is None or scene.source_hash != digest:
+        scene = parse_scene(folder)
+        save_cached(scene, path)
+    return scene

@@ -1,0 +1,208 @@
+"""The in-memory form of one offline scene, laid out for batched code.
+
+States are integer ids ``0..S-1`` (sorted by x, z, rotation, horizon); every per-state
+quantity is an array indexed by state id, so a batch of episodes advances with one
+fancy-indexing operation (``next_state[states, actions]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+
+from ditaeval.world.classes import NUM_CLASSES
+
+# Actions, in the original order; index 5 is Done.
+ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown", "Done")
+MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT, LOOK_UP, LOOK_DOWN, DONE = range(6)
+NUM_ACTIONS = len(ACTIONS)
+FRAME_SIZE = 300  # objects_bb boxes are pixels of a 300x300 frame
+GRID_STEP = 0.25  # metres
+ROTATIONS = tuple(range(0, 360, 45))
+HORIZONS = (0, 30)
+
+
+def state_key(x: float, z: float, rotation: int, horizon: int) -> str:
+    """The offline data's state key, e.g. ``-1.50|4.50|180|0``."""
+    return f"{x:.2f}|{z:.2f}|{int(rotation)}|{int(horizon)}"
+
+
+def move_rules(x: float, z: float, rotation: int, horizon: int) -> list[tuple[float, float, int, int]]:
+    """Where each of the five movement actions would lead, before checking the graph.
+
+    MoveAhead on heading r moves 0.25 m along (sin r, cos r), rounded to the grid, so a
+    diagonal heading moves 0.25 m in both x and z. Rotations turn by 45 degrees; LookUp
+    30 -> 0 and LookDown 0 -> 30 (other looks lead outside the state set).
+    """
+    radians = np.deg2rad(rotation)
+    dx = GRID_STEP * float(np.round(np.sin(radians)))
+    dz = GRID_STEP * float(np.round(np.cos(radians)))
+    return [
+        (x + dx, z + dz, rotation, horizon),
+        (x, z, (rotation - 45) % 360, horizon),
+        (x, z, (rotation + 45) % 360, horizon),
+        (x, z, rotation, horizon - 30),
+        (x, z, rotation, horizon + 30),
+    ]
+
+
+class FrameFeatures:
+    """Per-state frame feature vectors, read lazily from an hdf5 file (key -> array).
+
+    ``get(state_ids)`` returns float32 ``[len(state_ids), dim]`` (maps are flattened).
+    Rows are cached once read, so repeated states cost one read.
+    """
+
+    def __init__(self, path: Path, state_keys: tuple[str, ...], dim: int):
+        self.path = Path(path)
+        self.state_keys = state_keys
+        self.dim = int(dim)
+        self._file = None
+        self._rows: dict[int, np.ndarray] = {}
+
+    def _open(self):
+        if self._file is None:
+            import h5py
+
+            self._file = h5py.File(self.path, "r")
+        return self._file
+
+    def get(self, state_ids) -> np.ndarray:
+        ids = np.asarray(state_ids, dtype=np.int64).reshape(-1)
+        out = np.empty((len(ids), self.dim), dtype=np.float32)
+        handle = None
+        for row, state in enumerate(ids.tolist()):
+            cached = self._rows.get(state)
+            if cached is None:
+                handle = handle or self._open()
+                cached = np.asarray(handle[self.state_keys[state]], dtype=np.float32).reshape(-1)
+                self._rows[state] = cached
+            out[row] = cached
+        return out
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __getstate__(self):  # picklable for worker processes: reopen lazily
+        state = self.__dict__.copy()
+        state["_file"] = None
+        return state
+
+
+@dataclass(eq=False)
+class Scene:
+    """One scene of offline data. Shapes: S states, G grid points, I instances, B boxes.
+
+    Attributes
+    ----------
+    state_keys:     S keys ``"x|z|rotation|horizon"``
+    state_xz:       float32 [S, 2], metres
+    state_rotation: int16 [S], degrees in {0, 45, ..., 315}
+    state_horizon:  int16 [S], degrees in {0, 30}
+    state_grid:     int32 [S], index into ``grid_xyz``
+    grid_xyz:       float32 [G, 3], reachable positions (metres)
+    next_state:     int32 [S, 6], state after each action; blocked moves and Done stay
+    object_ids:     I objectIds ``Type|+x.xx|+y.yy|+z.zz`` (sorted)
+    instance_class: int16 [I], class index (-1: type not among the 101 classes)
+    instance_xyz:   float32 [I, 3], position parsed from the id (metres)
+    visible:        bool [S, I], instance visible in the state (visible_object_map)
+    box_offsets:    int64 [S + 1], CSR offsets into the box arrays per state
+    box_class:      int16 [B], class index of each detected box (boxes of unknown types dropped)
+    box_xyxy:       int16 [B, 4], pixels on the 300x300 frame, x1 <= x2, y1 <= y2
+    frame_features: lazy per-state features, or None when the scene has none
+    """
+
+    name: str
+    room: str
+    state_keys: tuple[str, ...]
+    state_xz: np.ndarray
+    state_rotation: np.ndarray
+    state_horizon: np.ndarray
+    state_grid: np.ndarray
+    grid_xyz: np.ndarray
+    next_state: np.ndarray
+    object_ids: tuple[str, ...]
+    instance_class: np.ndarray
+    instance_xyz: np.ndarray
+    visible: np.ndarray
+    box_offsets: np.ndarray
+    box_class: np.ndarray
+    box_xyxy: np.ndarray
+    folder: Path | None = None
+    source_hash: str = ""
+    frame_features: FrameFeatures | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def num_states(self) -> int:
+        return len(self.state_keys)
+
+    @property
+    def num_instances(self) -> int:
+        return len(self.object_ids)
+
+    @cached_property
+    def key_to_id(self) -> dict[str, int]:
+        return {key: index for index, key in enumerate(self.state_keys)}
+
+    def state_id(self, key: str) -> int:
+        from ditaeval.errors import DitaevalError
+
+        try:
+            return self.key_to_id[key]
+        except KeyError:
+            raise DitaevalError(f"{self.name}: no state {key!r}") from None
+
+    @cached_property
+    def box_state(self) -> np.ndarray:
+        """int32 [B]: the state each box belongs to."""
+        counts = np.diff(self.box_offsets)
+        return np.repeat(np.arange(self.num_states, dtype=np.int32), counts)
+
+    @cached_property
+    def detected(self) -> np.ndarray:
+        """bool [S, N]: the class has at least one box (objects_bb) in the state."""
+        out = np.zeros((self.num_states, NUM_CLASSES), dtype=bool)
+        out[self.box_state, self.box_class] = True
+        return out
+
+    @cached_property
+    def visible_class(self) -> np.ndarray:
+        """bool [S, N]: some instance of the class is visible in the state."""
+        out = np.zeros((self.num_states, NUM_CLASSES), dtype=bool)
+        known = self.instance_class >= 0
+        states, instances = np.nonzero(self.visible[:, known])
+        out[states, self.instance_class[known][instances]] = True
+        return out
+
+    @cached_property
+    def present_classes(self) -> np.ndarray:
+        """int array of class indices with at least one instance in the scene."""
+        return np.unique(self.instance_class[self.instance_class >= 0])
+
+    def boxes_of(self, state: int) -> dict[int, np.ndarray]:
+        """Boxes of one state: class index -> int16 [k, 4]."""
+        low, high = self.box_offsets[state], self.box_offsets[state + 1]
+        classes = self.box_class[low:high]
+        boxes = self.box_xyxy[low:high]
+        return {int(c): boxes[classes == c] for c in np.unique(classes)}
+
+    def graph(self) -> nx.DiGraph:
+        """The navigation graph: an edge for every action that changes the state."""
+        graph = nx.DiGraph()
+        graph.add_nodes_from(range(self.num_states))
+        sources = np.repeat(np.arange(self.num_states), 5)
+        targets = self.next_state[:, :5].reshape(-1)
+        moved = sources != targets
+        graph.add_edges_from(zip(sources[moved].tolist(), targets[moved].tolist(), strict=True))
+        return graph
+
+    def keyed_graph(self) -> nx.DiGraph:
+        """The navigation graph with state keys as nodes (the form of graph.json)."""
+        return nx.relabel_nodes(self.graph(), dict(enumerate(self.state_keys)))

@@ -81,5 +81,5 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
                 break
             from ditaeval.errors import DitaevalError
 
-            raise DitaevalError(f"{path}: line {number} is not valid JSON; the file is corrupt")
+            raise DitaevalError(f"{path}: line {number} is not valid JSON; the file is corrupt") from None
     return records

@@ -196,12 +196,14 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
         for object_type, flat in by_type.items():
             if (not isinstance(flat, list) or len(flat) % 4 or not flat
                     or not all(isinstance(v, int | float) for v in flat)):
-                raise DitaevalError(f"{where}: {key} {object_type}: boxes must be a non-empty list of x1,y1,x2,y2 quadruples")
+                raise DitaevalError(
+                    f"{where}: {key} {object_type}: boxes must be a non-empty list of x1,y1,x2,y2 quadruples")
             klass = CLASS_INDEX.get(object_type)
             for q in range(0, len(flat), 4):
                 x1, y1, x2, y2 = (int(v) for v in flat[q:q + 4])
                 if x2 < x1 or y2 < y1:
-                    raise DitaevalError(f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} has x2 < x1 or y2 < y1")
+                    raise DitaevalError(
+                        f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} has x2 < x1 or y2 < y1")
                 if min(x1, y1) < 0 or max(x2, y2) > FRAME_SIZE:
                     raise DitaevalError(f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} leaves the 300x300 frame")
                 if klass is not None:
@@ -247,7 +249,8 @@ def attach_frame_features(scene: Scene) -> None:
                 with h5py.File(path, "r") as handle:
                     missing = [k for k in scene.state_keys if k not in handle]
                     if missing:
-                        raise DitaevalError(f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
+                        raise DitaevalError(
+                            f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
                     dim = int(np.prod(handle[scene.state_keys[0]].shape))
             except OSError as err:
                 raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None

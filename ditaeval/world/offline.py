@@ -205,7 +205,8 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
                     raise DitaevalError(
                         f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} has x2 < x1 or y2 < y1")
                 if min(x1, y1) < 0 or max(x2, y2) > FRAME_SIZE:
-                    raise DitaevalError(f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} leaves the 300x300 frame")
+                    raise DitaevalError(
+                        f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} leaves the 300x300 frame")
                 if klass is not None:
                     per_state[sid].append((klass, x1, y1, x2, y2))
     counts = np.array([len(b) for b in per_state], dtype=np.int64)

@@ -1,0 +1,187 @@
+"""Failure categories on constructed episode logs (one test per category and per tie rule)."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.failures import (
+    FAILURE_CATEGORIES,
+    GoalRegion,
+    categorize,
+    categorize_records,
+    category_counts,
+    examples,
+    goal_region,
+    write_failure_report,
+)
+
+MOVE, DONE = 0, 5
+WIDE, NARROW = 40, 3  # goal positions of a wide and of a narrow goal region
+
+
+def step(t, action=MOVE, detected=False, visible=False, decision="undetected", policy_action=None):
+    return {"t": t, "state": f"0.00|0.00|0|{t}", "action": action, "p_lambda": 0.1, "p_d": None,
+            "decision": decision, "policy_action": action if policy_action is None else policy_action,
+            "detected": detected, "visible": visible}
+
+
+def record(steps, ended_by, success=False, id=0, room="Kitchen", scene="FloorPlan21", agent="dita"):
+    return {"id": id, "key": f"{scene}/{id}", "scene": scene, "room": room, "target": "Mug",
+            "index": id, "start": steps[0]["state"], "optimal_length": 4, "max_steps": len(steps),
+            "seed": 1, "agent": agent, "steps": steps, "final_state": steps[-1]["state"],
+            "success": success, "length": len(steps), "spl": 0.0, "ended_by": ended_by}
+
+
+def test_judge_veto_policy_done_at_visible_state_overruled():
+    steps = [step(0), step(1, detected=True, visible=True, decision="judge_go", policy_action=DONE),
+             step(2)]
+    assert categorize(record(steps, "max_steps"), WIDE) == "judge_veto"
+
+
+def test_judge_veto_wins_over_a_later_wrong_done():
+    steps = [step(0, detected=True, visible=True, decision="judge_go", policy_action=DONE),
+             step(1, action=DONE, detected=True, decision="judge_stop")]
+    assert categorize(record(steps, "done"), WIDE) == "judge_veto"
+
+
+def test_judge_go_at_a_visible_state_without_policy_done_is_no_veto():
+    steps = [step(0, detected=True, visible=True, decision="judge_go", policy_action=MOVE), step(1)]
+    assert categorize(record(steps, "max_steps"), WIDE) == "missed_stop"
+
+
+def test_policy_done_vetoed_where_target_not_visible_is_no_veto():
+    steps = [step(0, detected=True, decision="judge_go", policy_action=DONE), step(1)]
+    assert categorize(record(steps, "max_steps"), WIDE) == "did_not_approach"
+
+
+def test_stopped_on_nothing():
+    steps = [step(0, detected=True), step(1, action=DONE, decision="policy")]
+    assert categorize(record(steps, "done"), WIDE) == "stopped_on_nothing"
+
+
+def test_stopped_too_early_detected_but_not_visible():
+    steps = [step(0), step(1, action=DONE, detected=True, decision="fused")]
+    assert categorize(record(steps, "done"), NARROW) == "stopped_too_early"
+
+
+def test_done_after_passing_a_visible_state_is_a_stopping_error():
+    steps = [step(0, detected=True, visible=True, decision="judge_stop"),
+             step(1, action=DONE, detected=True, decision="fused")]
+    assert categorize(record(steps, "done"), WIDE) == "stopped_too_early"
+
+
+def test_missed_stop_visible_then_ran_out():
+    steps = [step(0), step(1, detected=True, visible=True, decision="judge_stop"), step(2)]
+    assert categorize(record(steps, "max_steps"), NARROW) == "missed_stop"
+
+
+def test_needs_precise_path_narrow_goal_region():
+    steps = [step(0), step(1, detected=True), step(2, detected=True)]
+    assert categorize(record(steps, "max_steps"), NARROW) == "needs_precise_path"
+    assert categorize(record(steps, "max_steps"), NARROW, narrow_goal_positions=2) == "did_not_approach"
+
+
+def test_did_not_approach_wide_goal_region():
+    steps = [step(0), step(1, detected=True), step(2)]
+    assert categorize(record(steps, "max_steps"), WIDE) == "did_not_approach"
+
+
+def test_never_detected():
+    steps = [step(0), step(1), step(2)]
+    assert categorize(record(steps, "max_steps"), NARROW) == "never_detected"
+
+
+@pytest.mark.parametrize("bad", [
+    lambda r: r.update(success=True),
+    lambda r: r.update(steps=[]),
+    lambda r: r.pop("steps"),
+    lambda r: r["steps"][-1].pop("visible"),
+    lambda r: r.update(ended_by="timeout"),
+])
+def test_bad_records_are_refused_with_one_line(bad):
+    rec = record([step(0), step(1)], "max_steps")
+    bad(rec)
+    with pytest.raises(DitaevalError) as err:
+        categorize(rec, WIDE)
+    assert "\n" not in str(err.value)
+
+
+def test_inconsistent_done_logs_are_refused():
+    visible_done = record([step(0), step(1, action=DONE, detected=True, visible=True)], "done")
+    with pytest.raises(DitaevalError, match="inconsistent"):
+        categorize(visible_done, WIDE)
+    not_done = record([step(0), step(1)], "done")
+    with pytest.raises(DitaevalError, match="inconsistent"):
+        categorize(not_done, WIDE)
+
+
+def _mixed_records():
+    made = [
+        record([step(0, detected=True, visible=True, decision="judge_go", policy_action=DONE), step(1)],
+               "max_steps", id=0, room="Kitchen"),
+        record([step(0), step(1, action=DONE, decision="policy")], "done", id=1, room="Kitchen"),
+        record([step(0), step(1, action=DONE, detected=True)], "done", id=2, room="Bedroom",
+               scene="FloorPlan321"),
+        record([step(0, detected=True, visible=True), step(1)], "max_steps", id=3, room="Bedroom",
+               scene="FloorPlan321"),
+        record([step(0, detected=True), step(1)], "max_steps", id=4, room="Kitchen", scene="FloorPlan22"),
+        record([step(0, detected=True), step(1)], "max_steps", id=5, room="Kitchen"),
+        record([step(0), step(1)], "max_steps", id=6, room="Kitchen"),
+        record([step(0, detected=True, visible=True), step(1, action=DONE, detected=True, visible=True)],
+               "done", success=True, id=7, room="Kitchen"),
+    ]
+    regions = {("FloorPlan21", "Mug"): GoalRegion(states=90, positions=WIDE),
+               ("FloorPlan22", "Mug"): GoalRegion(states=6, positions=NARROW),
+               ("FloorPlan321", "Mug"): GoalRegion(states=90, positions=WIDE)}
+    return made, regions
+
+
+def test_every_failed_episode_gets_exactly_one_category_and_counts_sum():
+    records, regions = _mixed_records()
+    failures = categorize_records(records, regions)
+    assert failures["id"].tolist() == [0, 1, 2, 3, 4, 5, 6]  # the success is left out
+    assert failures["category"].tolist() == list(FAILURE_CATEGORIES)
+    counts = category_counts(failures)
+    overall = counts[counts["room"] == "all"]
+    assert overall["count"].sum() == 7
+    assert overall["share"].sum() == pytest.approx(1.0)
+    kitchen = counts[counts["room"] == "Kitchen"].set_index("category")
+    assert kitchen["count"].sum() == 5
+    assert kitchen.loc["stopped_too_early", "count"] == 0
+    assert examples(failures)["needs_precise_path"] == [4]
+
+
+def test_report_files_are_written(tmp_path):
+    records, regions = _mixed_records()
+    failures = categorize_records(records, regions)
+    paths = write_failure_report(tmp_path, failures, category_counts(failures), "tiny", 10)
+    for path in paths:
+        assert path.is_file() and path.stat().st_size > 0
+    markdown = (tmp_path / "failures.md").read_text()
+    for category in FAILURE_CATEGORIES:
+        assert f"`{category}`" in markdown
+    table = pd.read_csv(tmp_path / "failures.csv")
+    assert len(table) == 7 and set(table["category"]) == set(FAILURE_CATEGORIES)
+    first = (tmp_path / "failures.png").read_bytes()
+    write_failure_report(tmp_path, failures, category_counts(failures), "tiny", 10)
+    assert (tmp_path / "failures.png").read_bytes() == first  # byte-stable
+
+
+def test_goal_region_of_the_real_scene(reference_data, cache_dir):
+    from ditaeval.world.source import World
+
+    scene = World.open(reference_data, cache_dir).load("FloorPlan227")
+    region = goal_region(scene, "Television")
+    assert 0 < region.positions <= region.states
+    assert region.area_m2 == pytest.approx(region.positions * 0.0625)
+
+
+def test_a_run_without_failures_still_gets_its_report(tmp_path):
+    records, regions = _mixed_records()
+    failures = categorize_records([r for r in records if r["success"]], regions)
+    assert failures.empty
+    write_failure_report(tmp_path, failures, category_counts(failures), "perfect", 10)
+    assert "0 failed episodes" in (tmp_path / "failures.md").read_text()
+    assert (tmp_path / "failures.png").stat().st_size > 0

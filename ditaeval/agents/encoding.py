@@ -1,0 +1,163 @@
+"""Observation encoding: what the networks see of a state, batched over B rows of one scene.
+
+For a scene, states [B] (int state ids) and targets [B] (class indices):
+
+- ``detection``: float32 [B, N], 1 where the class has a box in objects_bb;
+- ``context``: float32 [B, N, 5], row c = [b, x_c / 300, y_c / 300, area / 300^2,
+  cos(emb_c, emb_target)], b = class c detected. The box of a class with several
+  instances is chosen by ``box_rule``:
+  ``largest`` (DITA): the single instance with the largest box area (first on ties);
+  ``mean`` (MJOLNIR-o): x_c, y_c = mean of the instances' box centres, area = area of the
+  union box (max x2 - min x1) * (max y2 - min y1). Undetected rows are 0 but the cosine;
+- ``judge_input``: float32 [B, 5 + E + F + 1] = [target row of the context matrix (the
+  first row whose cosine to the target is >= 0.9, as the original picks it) | target
+  embedding | frame feature | number of target instances detected / 10];
+- ``target_detected``: bool [B].
+
+Per-scene box arrays are computed once, vectorised over all boxes, and cached in
+``scene._cache``, so a step of a large batch is a few fancy-indexing operations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ditaeval.errors import DitaevalError
+from ditaeval.world.scene import FRAME_SIZE, Scene
+
+BOX_RULES = ("largest", "mean")
+TARGET_ROW_COSINE = 0.9  # the original's test for "this row is the target's"
+COUNT_SCALE = 10.0
+
+
+def cosine_matrix(embeddings: np.ndarray) -> np.ndarray:
+    """float32 [N, N]: cos(emb_i, emb_j) (rows of zero norm give 0)."""
+    vectors = np.asarray(embeddings, dtype=np.float64)
+    norms = np.linalg.norm(vectors, axis=1)
+    unit = vectors / np.where(norms > 0, norms, 1.0)[:, None]
+    return (unit @ unit.T).astype(np.float32)
+
+
+def scene_box_features(scene: Scene, box_rule: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per (state, class): float32 [S, N, 4] = [b, x_c/300, y_c/300, area/300^2] and
+    int16 [S, N] instance (box) counts. Cached in ``scene._cache``."""
+    if box_rule not in BOX_RULES:
+        raise DitaevalError(f"unknown box rule {box_rule!r}: use one of {', '.join(BOX_RULES)}")
+    key = ("box_features", box_rule)
+    if key in scene._cache:
+        return scene._cache[key]
+    num_classes = scene.detected.shape[1]
+    cells = scene.num_states * num_classes
+    group = scene.box_state.astype(np.int64) * num_classes + scene.box_class.astype(np.int64)
+    boxes = scene.box_xyxy.astype(np.float64)
+    x1, y1, x2, y2 = boxes.T
+    counts = np.bincount(group, minlength=cells)
+    features = np.zeros((cells, 4), dtype=np.float64)
+    present = counts > 0
+    features[present, 0] = 1.0
+    if box_rule == "largest":
+        area = (x2 - x1) * (y2 - y1)
+        order = np.lexsort((np.arange(len(group)), -area, group))  # per group: largest first
+        first = order[np.r_[True, group[order][1:] != group[order][:-1]]] if len(order) else order
+        cell = group[first]
+        features[cell, 1] = (x1[first] + x2[first]) / 2.0
+        features[cell, 2] = (y1[first] + y2[first]) / 2.0
+        features[cell, 3] = area[first]
+    else:
+        safe = np.maximum(counts, 1)
+        features[:, 1] = np.bincount(group, (x1 + x2) / 2.0, minlength=cells) / safe
+        features[:, 2] = np.bincount(group, (y1 + y2) / 2.0, minlength=cells) / safe
+        low_x = np.full(cells, np.inf)
+        low_y = np.full(cells, np.inf)
+        high_x = np.full(cells, -np.inf)
+        high_y = np.full(cells, -np.inf)
+        np.minimum.at(low_x, group, x1)
+        np.minimum.at(low_y, group, y1)
+        np.maximum.at(high_x, group, x2)
+        np.maximum.at(high_y, group, y2)
+        features[present, 3] = ((high_x - low_x) * (high_y - low_y))[present]
+    features[:, 1:3] /= FRAME_SIZE
+    features[:, 3] /= FRAME_SIZE * FRAME_SIZE
+    result = (features.astype(np.float32).reshape(scene.num_states, num_classes, 4),
+              counts.astype(np.int16).reshape(scene.num_states, num_classes))
+    for array in result:
+        array.setflags(write=False)
+    scene._cache[key] = result
+    return result
+
+
+class ObservationEncoder:
+    """Encodes (scene, state, target) rows for the policy and the judge.
+
+    embeddings: float32 [N, E] class vectors (row = class index); E is the model's
+    embedding width. box_rule: ``largest`` (DITA) or ``mean`` (MJOLNIR-o).
+    """
+
+    def __init__(self, embeddings: np.ndarray, box_rule: str = "largest"):
+        if box_rule not in BOX_RULES:
+            raise DitaevalError(f"unknown box rule {box_rule!r}: use one of {', '.join(BOX_RULES)}")
+        self.embeddings = np.ascontiguousarray(embeddings, dtype=np.float32)
+        if self.embeddings.ndim != 2:
+            raise DitaevalError(f"class embeddings must be [N, E], got shape {self.embeddings.shape}")
+        self.box_rule = box_rule
+        self.cosine = cosine_matrix(self.embeddings)  # [N targets, N classes]
+        # The original's target row: the first class whose cosine to the target is >= 0.9.
+        self.target_row = np.argmax(self.cosine >= TARGET_ROW_COSINE, axis=1).astype(np.int64)
+
+    @property
+    def num_classes(self) -> int:
+        return self.embeddings.shape[0]
+
+    @property
+    def embed_dim(self) -> int:
+        return self.embeddings.shape[1]
+
+    def _check(self, scene: Scene) -> None:
+        if scene.detected.shape[1] != self.num_classes:
+            raise DitaevalError(f"{scene.name} has {scene.detected.shape[1]} classes, the encoder "
+                                f"{self.num_classes}")
+
+    def detection(self, scene: Scene, states) -> np.ndarray:
+        """float32 [B, N]: 1 where the class is detected (objects_bb) in the state."""
+        self._check(scene)
+        key = "detection_f32"
+        if key not in scene._cache:
+            scene._cache[key] = scene.detected.astype(np.float32)
+        return scene._cache[key][np.asarray(states, dtype=np.int64)]
+
+    def context(self, scene: Scene, states, targets) -> np.ndarray:
+        """float32 [B, N, 5]: the context matrix of each (state, target) row."""
+        self._check(scene)
+        features, _ = scene_box_features(scene, self.box_rule)
+        states = np.asarray(states, dtype=np.int64)
+        out = np.empty((len(states), self.num_classes, 5), dtype=np.float32)
+        out[:, :, :4] = features[states]
+        out[:, :, 4] = self.cosine[np.asarray(targets, dtype=np.int64)]
+        return out
+
+    def target_detected(self, scene: Scene, states, targets) -> np.ndarray:
+        """bool [B]: the target class has a box in the state."""
+        return scene.detected[np.asarray(states, dtype=np.int64), np.asarray(targets, dtype=np.int64)]
+
+    def frame_dim(self, scene: Scene) -> int:
+        if scene.frame_features is None:
+            raise DitaevalError(f"{scene.name} has no frame features (resnet18_featuremap.hdf5 or "
+                                f"frame_features.hdf5): the judge needs them")
+        return scene.frame_features.dim
+
+    def judge_input(self, scene: Scene, states, targets) -> np.ndarray:
+        """float32 [B, 5 + E + F + 1]: the judge's view of each (state, target) row."""
+        self._check(scene)
+        frame_dim = self.frame_dim(scene)
+        states = np.asarray(states, dtype=np.int64)
+        targets = np.asarray(targets, dtype=np.int64)
+        features, counts = scene_box_features(scene, self.box_rule)
+        rows = self.target_row[targets]
+        e = self.embed_dim
+        out = np.empty((len(states), 5 + e + frame_dim + 1), dtype=np.float32)
+        out[:, :4] = features[states, rows]
+        out[:, 4] = self.cosine[targets, rows]
+        out[:, 5:5 + e] = self.embeddings[targets]
+        out[:, 5 + e:5 + e + frame_dim] = scene.frame_features.get(states)
+        out[:, -1] = counts[states, targets] / COUNT_SCALE
+        return out

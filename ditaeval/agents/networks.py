@@ -1,0 +1,264 @@
+"""The MJOLNIR-o policy network, the DITA judge and the focal loss.
+
+Layouts follow ORIGINAL_SYSTEM.md section 4, so the original ``.dat`` weights map onto
+these modules one to one (``checkpoints.py`` does the renaming).
+
+MJOLNIR-o, for N classes with E-wide class embeddings:
+
+- node features X [N, N+E]: row i = [detection vector d (same on every row) | emb_i];
+- GCN on a trainable normalised adjacency A [N, N]:
+  H1 = relu(W0 (A X)), H2 = relu(W1 (A H1)), H3 = relu(W2 (A H2)) [N, 5],
+  H4 = relu(W3 (A [H3 | context])) [N, 1], flattened and mapped by ``final_mapping``
+  (N -> 512);
+- LSTMCell on [relu(embed_action(prev action probs)) (10) | flattened context (5N) |
+  GCN output (512)], then actor (6 logits) and critic (1 value).
+
+Two ways to compute the same forward pass:
+
+- ``forward_reference``: the literal per-row computation (one state at a time, as the
+  original code), kept as the ground truth;
+- ``forward``: the batched fast path. ``A X`` splits into a rank-1 term plus a constant
+  (``A X = [(A 1) d^T | A Emb]``), so the first layer is ``relu((A 1) (W0_d d)^T + A Emb
+  W0_e^T)``; the first three layers depend on d only, so identical detection rows of a
+  batch are computed once (``torch.unique``); with gradients off in eval mode, the last
+  layer's detection-only part ``A (H3 W3_h^T)`` is cached per detection pattern and
+  reused across calls while the weights stay unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ditaeval.world.scene import NUM_ACTIONS
+
+CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]
+
+
+def normalize_adjacency(adjacency: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """D^-1/2 A^T D^-1/2 with D the row sums of A (zero rows stay zero), float32 [N, N]."""
+    matrix = torch.as_tensor(np.asarray(adjacency, dtype=np.float64))
+    row_sums = matrix.sum(dim=1)
+    inverse_sqrt = torch.where(row_sums > 0, row_sums.clamp_min(1e-300) ** -0.5,
+                               torch.zeros_like(row_sums))
+    scale = torch.diag(inverse_sqrt)
+    return (scale @ matrix.T @ scale).to(torch.float32)
+
+
+@dataclass(frozen=True)
+class MjolnirConfig:
+    """Sizes of MJOLNIR-o (defaults: the original's, N = 101 classes, E = 300)."""
+
+    num_classes: int = 101
+    embed_dim: int = 300
+    hidden_size: int = 512  # LSTM hidden and cell width
+    gcn_out: int = 512  # final_mapping output width
+    gcn_node_out: int = CONTEXT_WIDTH  # width of H3 (W2's output)
+    action_embed: int = 10  # embed_action output width
+    num_actions: int = NUM_ACTIONS
+
+    @property
+    def lstm_input(self) -> int:
+        return self.action_embed + CONTEXT_WIDTH * self.num_classes + self.gcn_out
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> MjolnirConfig:
+        return cls(**{key: int(values[key]) for key in cls.__dataclass_fields__ if key in values})
+
+
+class MjolnirO(nn.Module):
+    """MJOLNIR-o actor-critic.
+
+    ``embeddings``: float32 [N, E] class vectors (frozen buffer ``all_glove``);
+    ``adjacency``: [N, N] binary (or weighted) class relation matrix; stored normalised
+    as the trainable parameter ``A``.
+    """
+
+    def __init__(self, config: MjolnirConfig, embeddings: np.ndarray, adjacency: np.ndarray):
+        super().__init__()
+        n, e = config.num_classes, config.embed_dim
+        embeddings = np.asarray(embeddings, dtype=np.float32)
+        if embeddings.shape != (n, e):
+            raise ValueError(f"embeddings have shape {embeddings.shape}, config wants {(n, e)}")
+        if np.shape(adjacency) != (n, n):
+            raise ValueError(f"adjacency has shape {np.shape(adjacency)}, config wants {(n, n)}")
+        self.config = config
+        self.A = nn.Parameter(normalize_adjacency(adjacency))
+        self.register_buffer("all_glove", torch.from_numpy(embeddings.copy()))
+        self.W0 = nn.Linear(n + e, n + e, bias=False)
+        self.W1 = nn.Linear(n + e, n + e, bias=False)
+        self.W2 = nn.Linear(n + e, config.gcn_node_out, bias=False)
+        self.W3 = nn.Linear(config.gcn_node_out + CONTEXT_WIDTH, 1, bias=False)
+        self.final_mapping = nn.Linear(n, config.gcn_out)
+        self.embed_action = nn.Linear(config.num_actions, config.action_embed)
+        self.lstm = nn.LSTMCell(config.lstm_input, config.hidden_size)
+        self.actor_linear = nn.Linear(config.hidden_size, config.num_actions)
+        self.critic_linear = nn.Linear(config.hidden_size, 1)
+        self._pattern_cache: dict[bytes, torch.Tensor] = {}
+        self._pattern_cache_key: tuple | None = None
+
+    # -- shared pieces -----------------------------------------------------------------------
+    def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero (h, c), float32 [batch, hidden_size] each."""
+        zeros = torch.zeros(batch, self.config.hidden_size)
+        return zeros, zeros.clone()
+
+    def _head(self, detection_part, context, prev_action_probs, hidden):
+        """From the last GCN layer's detection-only term [B, N] to logits, value, (h, c)."""
+        w3_context = self.W3.weight[:, self.config.gcn_node_out:]  # [1, 5]
+        context_term = torch.matmul(self.A, context @ w3_context.T).squeeze(-1)  # [B, N]
+        gcn = self.final_mapping(F.relu(detection_part + context_term))
+        action = F.relu(self.embed_action(prev_action_probs))
+        features = torch.cat([action, context.flatten(1), gcn], dim=1)
+        h, c = self.lstm(features, hidden)
+        return self.actor_linear(h), self.critic_linear(h), (h, c)
+
+    def _detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
+        """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
+        n = self.config.num_classes
+        ones_term = self.A.sum(dim=1)  # A 1, [N]
+        w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
+        constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
+        h1 = F.relu(ones_term[None, :, None] * (patterns @ w0_detection.T)[:, None, :]
+                    + constant[None])
+        h2 = F.relu(self.W1(torch.matmul(self.A, h1)))
+        h3 = F.relu(self.W2(torch.matmul(self.A, h2)))  # [U, N, 5]
+        w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
+        return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)
+
+    def _weights_key(self) -> tuple:
+        return tuple((id(p), p._version) for p in self.parameters())
+
+    def _cached_detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
+        key = self._weights_key()
+        if key != self._pattern_cache_key:
+            self._pattern_cache = {}
+            self._pattern_cache_key = key
+        rows = patterns.numpy()
+        keys = [row.tobytes() for row in rows]
+        missing = [index for index, k in enumerate(keys) if k not in self._pattern_cache]
+        if missing:
+            computed = self._detection_part(patterns[missing])
+            for index, row in zip(missing, computed, strict=True):
+                self._pattern_cache[keys[index]] = row
+        return torch.stack([self._pattern_cache[k] for k in keys])
+
+    # -- forward passes ----------------------------------------------------------------------
+    def forward(self, detection: torch.Tensor, context: torch.Tensor,
+                prev_action_probs: torch.Tensor, hidden: tuple[torch.Tensor, torch.Tensor]):
+        """Fast batched forward.
+
+        detection [B, N], context [B, N, 5], prev_action_probs [B, 6], hidden (h, c)
+        [B, H] each -> logits [B, 6], value [B, 1], (h, c). Differentiable; in eval mode
+        with gradients off, GCN results are cached per detection pattern.
+        """
+        detection = detection.to(torch.float32)
+        patterns, inverse = torch.unique(detection.detach(), dim=0, return_inverse=True)
+        if not self.training and not torch.is_grad_enabled():
+            unique_part = self._cached_detection_part(patterns.contiguous())
+        else:
+            unique_part = self._detection_part(patterns)
+        return self._head(unique_part[inverse], context.to(torch.float32),
+                          prev_action_probs.to(torch.float32), hidden)
+
+    def forward_reference(self, detection: torch.Tensor, context: torch.Tensor,
+                          prev_action_probs: torch.Tensor,
+                          hidden: tuple[torch.Tensor, torch.Tensor]):
+        """The literal computation, one row at a time (same signature as ``forward``)."""
+        n = self.config.num_classes
+        h_all, c_all, logits_all, values_all = [], [], [], []
+        for row in range(detection.shape[0]):
+            d = detection[row].to(torch.float32)
+            x = torch.cat([d.repeat(n, 1), self.all_glove], dim=1)  # [N, N+E]
+            x = F.relu(self.W0(self.A @ x))
+            x = F.relu(self.W1(self.A @ x))
+            x = F.relu(self.W2(self.A @ x))
+            x = torch.cat([x, context[row].to(torch.float32)], dim=1)
+            x = F.relu(self.W3(self.A @ x)).view(1, n)
+            gcn = self.final_mapping(x)
+            action = F.relu(self.embed_action(prev_action_probs[row:row + 1].to(torch.float32)))
+            features = torch.cat([action, context[row].reshape(1, -1).to(torch.float32), gcn], 1)
+            h, c = self.lstm(features, (hidden[0][row:row + 1], hidden[1][row:row + 1]))
+            h_all.append(h)
+            c_all.append(c)
+            logits_all.append(self.actor_linear(h))
+            values_all.append(self.critic_linear(h))
+        return (torch.cat(logits_all), torch.cat(values_all),
+                (torch.cat(h_all), torch.cat(c_all)))
+
+
+@dataclass(frozen=True)
+class JudgeConfig:
+    """Sizes of the judge (JudgeModelCM). ``frame_dim`` comes from the data."""
+
+    embed_dim: int = 300
+    frame_dim: int = 25088
+    context_width: int = CONTEXT_WIDTH
+
+    @property
+    def input_dim(self) -> int:
+        return self.context_width + self.embed_dim + self.frame_dim + 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> JudgeConfig:
+        return cls(**{key: int(values[key]) for key in cls.__dataclass_fields__ if key in values})
+
+
+def _mlp(widths: list[int]) -> nn.Sequential:
+    """Linear layers of the given widths, each followed by LeakyReLU."""
+    layers: list[nn.Module] = []
+    for low, high in zip(widths[:-1], widths[1:], strict=True):
+        layers += [nn.Linear(low, high), nn.LeakyReLU()]
+    return nn.Sequential(*layers)
+
+
+class Judge(nn.Module):
+    """DITA's judge: P(stop), P(go on) from one state's judge input.
+
+    Input [B, 5 + E + F + 1] = [target row of the context matrix | target embedding |
+    frame feature | target instance count / 10]; output probabilities [B, 2], index 0 =
+    stop. Branches: context 5->32->64, embedding E->128->64, frame F->1024->1024->512->64,
+    count 1->10; concatenated (202) -> Linear(202->2) -> softmax.
+    """
+
+    def __init__(self, config: JudgeConfig):
+        super().__init__()
+        self.config = config
+        self.context_branch = _mlp([config.context_width, 32, 64])
+        self.embedding_branch = _mlp([config.embed_dim, 128, 64])
+        self.frame_branch = _mlp([config.frame_dim, 1024, 1024, 512, 64])
+        self.count_branch = _mlp([1, 10])
+        self.final = nn.Linear(64 + 64 + 64 + 10, 2)
+
+    def logits(self, judge_input: torch.Tensor) -> torch.Tensor:
+        cfg = self.config
+        x = judge_input.to(torch.float32)
+        split = [cfg.context_width, cfg.embed_dim, cfg.frame_dim, 1]
+        context, embedding, frame, count = torch.split(x, split, dim=1)
+        joined = torch.cat([self.context_branch(context), self.embedding_branch(embedding),
+                            self.frame_branch(frame), self.count_branch(count)], dim=1)
+        return self.final(joined)
+
+    def forward(self, judge_input: torch.Tensor) -> torch.Tensor:
+        """judge_input [B, 5 + E + F + 1] -> probabilities [B, 2] (index 0 = stop)."""
+        return F.softmax(self.logits(judge_input), dim=1)
+
+
+def focal_loss(probs: torch.Tensor, labels: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Mean focal loss on probabilities (paper eq. 1): -(1 - p_t)^gamma log p_t.
+
+    probs [B, C] (rows sum to 1); labels int [B], the index of the true class (for the
+    judge: 0 = should stop, 1 = should go on). gamma = 0 gives cross entropy.
+    """
+    picked = probs.gather(1, labels.long().view(-1, 1)).squeeze(1).clamp_min(1e-12)
+    return (-((1.0 - picked) ** gamma) * torch.log(picked)).mean()

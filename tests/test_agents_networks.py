@@ -1,0 +1,137 @@
+"""MJOLNIR-o, the judge and the focal loss: shapes, fast == reference, gradients."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ditaeval.agents.networks import (
+    Judge,
+    JudgeConfig,
+    MjolnirConfig,
+    MjolnirO,
+    focal_loss,
+    normalize_adjacency,
+)
+
+
+def make_policy(num_classes=101, embed_dim=300, seed=0):
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    config = MjolnirConfig(num_classes=num_classes, embed_dim=embed_dim)
+    embeddings = rng.standard_normal((num_classes, embed_dim)).astype(np.float32)
+    adjacency = (rng.random((num_classes, num_classes)) < 0.1).astype(np.float32)
+    return MjolnirO(config, embeddings, adjacency)
+
+
+def make_inputs(batch, num_classes=101, seed=1):
+    generator = torch.Generator().manual_seed(seed)
+    detection = (torch.rand(batch, num_classes, generator=generator) < 0.1).float()
+    detection[batch // 2] = detection[0]  # a repeated pattern exercises the dedupe
+    context = torch.rand(batch, num_classes, 5, generator=generator) * detection[..., None]
+    context[..., 4] = torch.rand(batch, num_classes, generator=generator)
+    probs = torch.softmax(torch.randn(batch, 6, generator=generator), dim=1)
+    hidden = (torch.randn(batch, 512, generator=generator), torch.randn(batch, 512, generator=generator))
+    return detection, context, probs, hidden
+
+
+def test_original_sizes():
+    policy = make_policy()
+    assert policy.config.lstm_input == 1027
+    shapes = {name: tuple(p.shape) for name, p in policy.named_parameters()}
+    assert shapes["A"] == (101, 101)
+    assert shapes["W0.weight"] == (401, 401)
+    assert shapes["W1.weight"] == (401, 401)
+    assert shapes["W2.weight"] == (5, 401)
+    assert shapes["W3.weight"] == (1, 10)
+    assert shapes["final_mapping.weight"] == (512, 101)
+    assert shapes["embed_action.weight"] == (10, 6)
+    assert shapes["lstm.weight_ih"] == (4 * 512, 1027)
+    assert shapes["actor_linear.weight"] == (6, 512)
+    assert shapes["critic_linear.weight"] == (1, 512)
+    assert "all_glove" in dict(policy.named_buffers())
+    assert not any(name.startswith("W") and name.endswith("bias") for name in shapes)
+
+
+def test_normalized_adjacency():
+    adjacency = np.array([[0, 1, 0], [1, 0, 1], [0, 0, 0]], dtype=np.float32)
+    degree = adjacency.sum(1)
+    expected = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            if degree[i] > 0 and degree[j] > 0:
+                expected[i, j] = adjacency[j, i] / math.sqrt(degree[i] * degree[j])
+    np.testing.assert_allclose(normalize_adjacency(adjacency).numpy(), expected, atol=1e-7)
+
+
+def test_forward_shapes_and_fast_equals_reference():
+    policy = make_policy()
+    inputs = make_inputs(7)
+    logits, value, (h, c) = policy(*inputs)
+    assert logits.shape == (7, 6) and value.shape == (7, 1) and h.shape == (7, 512) and c.shape == (7, 512)
+    ref_logits, ref_value, (ref_h, ref_c) = policy.forward_reference(*inputs)
+    for fast, ref in ((logits, ref_logits), (value, ref_value), (h, ref_h), (c, ref_c)):
+        torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_fast_gradients_equal_reference_gradients():
+    policy = make_policy(num_classes=23, embed_dim=17)
+    inputs = make_inputs(5, num_classes=23)
+
+    def grads(forward):
+        policy.zero_grad()
+        logits, value, (h, _) = forward(*inputs)
+        (torch.log_softmax(logits, 1)[:, 2].sum() + value.pow(2).sum() + h.sum()).backward()
+        return {name: p.grad.clone() for name, p in policy.named_parameters()}
+
+    fast, reference = grads(policy.forward), grads(policy.forward_reference)
+    assert set(fast) == set(reference)
+    for name in fast:
+        torch.testing.assert_close(fast[name], reference[name], atol=1e-5, rtol=1e-4, msg=name)
+    assert fast["A"].abs().sum() > 0  # the adjacency is trained
+
+
+def test_eval_cache_is_reused_and_dropped_when_weights_change():
+    policy = make_policy().eval()
+    inputs = make_inputs(9)
+    with torch.no_grad():
+        first = policy(*inputs)
+        cached = len(policy._pattern_cache)
+        again = policy(*inputs)
+        torch.testing.assert_close(first[0], again[0], atol=0, rtol=0)
+        assert len(policy._pattern_cache) == cached == len(torch.unique(inputs[0], dim=0))
+        policy.W1.weight.mul_(0.5)  # an in-place update (as an optimiser step) must invalidate
+        changed = policy(*inputs)
+        reference = policy.forward_reference(*inputs)
+    torch.testing.assert_close(changed[0], reference[0], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(changed[0], first[0])
+
+
+def test_judge_layout_and_output():
+    torch.manual_seed(0)
+    judge = Judge(JudgeConfig(embed_dim=300, frame_dim=64))
+    widths = {name: tuple(p.shape) for name, p in judge.named_parameters() if name.endswith("weight")}
+    assert sorted(widths.values()) == sorted([
+        (32, 5), (64, 32), (128, 300), (64, 128), (1024, 64), (1024, 1024), (512, 1024),
+        (64, 512), (10, 1), (2, 202)])
+    probs = judge(torch.randn(4, judge.config.input_dim))
+    assert probs.shape == (4, 2)
+    torch.testing.assert_close(probs.sum(1), torch.ones(4))
+    with pytest.raises(RuntimeError):
+        judge(torch.randn(4, judge.config.input_dim + 1))
+
+
+def test_focal_loss_hand_values_and_cross_entropy_at_gamma_zero():
+    probs = torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.6, 0.4]])
+    labels = torch.tensor([0, 0, 1])
+    gamma = 0.7
+    hand = [-(0.1 ** gamma) * math.log(0.9), -(0.8 ** gamma) * math.log(0.2),
+            -(0.6 ** gamma) * math.log(0.4)]
+    assert focal_loss(probs, labels, gamma).item() == pytest.approx(sum(hand) / 3, rel=1e-6)
+    cross_entropy = torch.nn.functional.nll_loss(torch.log(probs), labels)
+    assert focal_loss(probs, labels, 0.0).item() == pytest.approx(cross_entropy.item(), rel=1e-6)
+    # Focusing: a well-classified row loses more (relatively) than a hard one.
+    assert focal_loss(probs[:1], labels[:1], 2.0) < focal_loss(probs[:1], labels[:1], 0.0) / 50

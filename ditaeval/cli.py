@@ -17,6 +17,8 @@ def _register() -> None:
 
     app.add_typer(world_app, name="world")
     app.command("episodes")(episodes_command)
+    from ditaeval.evaluate.ablate_commands import failures_command
+    app.command("failures")(failures_command)
 
 
 _register()

@@ -185,3 +185,41 @@ def test_a_run_without_failures_still_gets_its_report(tmp_path):
     write_failure_report(tmp_path, failures, category_counts(failures), "perfect", 10)
     assert "0 failed episodes" in (tmp_path / "failures.md").read_text()
     assert (tmp_path / "failures.png").stat().st_size > 0
+
+
+def test_failures_command_on_a_real_run(tmp_path, reference_data, cache_dir):
+    """`ditaeval failures RUN` on a random-agent run: one category per failure, sums match."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from ditaeval.cli import app
+    from ditaeval.evaluate.runner import RunConfig, run
+
+    out = tmp_path / "run"
+    run(RunConfig(split=None, agent="random", scenes=["FloorPlan227"], per_scene=6, seed=3,
+                  data_dir=str(reference_data), bootstrap_resamples=50), out=out, batch_size=4,
+        cache_dir=cache_dir, progress=False)
+    result = CliRunner().invoke(app, ["failures", str(out), "--json", "--cache-dir", str(cache_dir)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    summary = json.loads((out / "summary.json").read_text())
+    failed = summary["all"]["n"] - summary["all"]["successes"]
+    assert report["failures"] == failed > 0
+    overall = [row for row in report["counts"] if row["room"] == "all"]
+    assert sum(row["count"] for row in overall) == failed
+    table = pd.read_csv(out / "failures.csv")
+    assert len(table) == failed and table["id"].is_unique
+    assert (out / "failures.md").is_file() and (out / "failures.png").is_file()
+    printed = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])
+    assert printed.exit_code == 0 and "never_detected" in printed.output
+
+
+def test_failures_command_refuses_a_missing_run(tmp_path):
+    from typer.testing import CliRunner
+
+    from ditaeval.cli import app
+
+    result = CliRunner().invoke(app, ["failures", str(tmp_path / "nope")])
+    assert result.exit_code == 2
+    assert "not a run folder" in result.output

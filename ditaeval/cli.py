@@ -17,6 +17,10 @@ def _register() -> None:
 
     app.add_typer(world_app, name="world")
     app.command("episodes")(episodes_command)
+    from ditaeval.evaluate.commands import compare_command, report_command, run_command
+    app.command("run")(run_command)
+    app.command("compare")(compare_command)
+    app.command("report")(report_command)
     from ditaeval.evaluate.ablate_commands import failures_command
     app.command("failures")(failures_command)
 

@@ -1,0 +1,101 @@
+"""``ditaeval run``, ``ditaeval compare`` and ``ditaeval report``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ditaeval.cliutil import CacheDir, DataDir, WorldSeed, user_errors
+from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.runner import AGENT_NAMES, RunConfig, run
+from ditaeval.world.episodes import DEFAULT_PER_SCENE
+
+
+@user_errors
+def run_command(
+    split: Annotated[str | None, typer.Option("--split", help="train, test or val.")] = "test",
+    agent: Annotated[str, typer.Option("--agent", help=f"One of {', '.join(AGENT_NAMES)}.")] = "dita",
+    policy: Annotated[Path | None, typer.Option(
+        "--policy", help="Policy checkpoint (default: the shipped one in checkpoints/).")] = None,
+    judge: Annotated[Path | None, typer.Option(
+        "--judge", help="Judge checkpoint of dita (default: checkpoints/dita/judge.safetensors).")] = None,
+    threshold: Annotated[float, typer.Option(
+        "--threshold", help="dita: Done when detected and p_d + p_lambda >= this.")] = 1.5,
+    data_dir: DataDir = None,
+    scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
+    per_scene: Annotated[int, typer.Option("--per-scene", help="Episodes per scene.")] = DEFAULT_PER_SCENE,
+    seed: Annotated[int, typer.Option("--seed", help="Episode seed.")] = 0,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Run folder (default runs/<agent>-<split>-s<seed>).")] = None,
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="Finish an interrupted run in --out (or check a finished one).")] = False,
+    batch_size: Annotated[int, typer.Option(
+        "--batch-size", help="Episodes stepped together (results do not depend on it).")] = 256,
+    cache_dir: CacheDir = None,
+    world_seed: WorldSeed = 0,
+) -> None:
+    """Evaluate an agent on a split: episodes.jsonl, summary.json, the paper's tables."""
+    config = RunConfig(split=split, agent=agent, threshold=threshold, scenes=scenes or None,
+                       per_scene=per_scene, seed=seed,
+                       data_dir=str(data_dir) if data_dir is not None else None,
+                       world_seed=world_seed, policy=str(policy) if policy else None,
+                       judge=str(judge) if judge else None)
+    result = run(config, out=out, resume=resume, batch_size=batch_size, cache_dir=cache_dir)
+    typer.echo((result.out / "tables.md").read_text(encoding="utf-8"))
+    rate = result.new_episodes / result.seconds if result.seconds > 0 else float("nan")
+    typer.echo(f"{result.episodes} episodes ({result.new_episodes} new) in {result.seconds:.1f} s "
+               f"({rate:.1f} new episodes/s) -> {result.out}/")
+
+
+@user_errors
+def compare_command(
+    run_a: Annotated[Path, typer.Argument(help="Run folder A (the baseline).")],
+    run_b: Annotated[Path, typer.Argument(help="Run folder B.")],
+    out: Annotated[Path | None, typer.Option("--out", help="Also write the markdown here.")] = None,
+) -> None:
+    """Paired comparison of two runs on their shared episodes (B minus A)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from ditaeval.evaluate.report import compare_markdown, compare_runs
+    from ditaeval.io import atomic_write_text
+
+    comparison = compare_runs(run_a, run_b)
+    table = Table("episodes", "n", "SR A", "SR B", "SR B-A [95% CI]", "McNemar p",
+                  "SPL A", "SPL B", "SPL B-A [95% CI]",
+                  title=f"{comparison['a']['label']} (A) vs {comparison['b']['label']} (B)")
+    for row in comparison["rows"]:
+        table.add_row(row["group"], str(row["n"]), f"{100 * row['sr_a']:.1f}",
+                      f"{100 * row['sr_b']:.1f}", _diff_cell(row["sr_diff"]),
+                      f"{row['mcnemar']['p_value']:.4g}", f"{100 * row['spl_a']:.1f}",
+                      f"{100 * row['spl_b']:.1f}", _diff_cell(row["spl_diff"]))
+    console = Console()
+    console.print(table)
+    for note in comparison["notes"]:
+        console.print(note, markup=False)
+    if out is not None:
+        atomic_write_text(out, compare_markdown(comparison))
+        console.print(f"written {out}", markup=False)
+
+
+def _diff_cell(diff: dict) -> str:
+    return (f"{100 * diff['difference']:+.1f} "
+            f"[{100 * diff['low']:+.1f}, {100 * diff['high']:+.1f}]")
+
+
+@user_errors
+def report_command(
+    run_dir: Annotated[Path, typer.Argument(help="A finished run folder.")],
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Report folder (default reports/<run folder name>).")] = None,
+) -> None:
+    """Markdown report of a run: the tables and figures (SR/SPL per room, L histogram)."""
+    from ditaeval.evaluate.report import write_report
+
+    if not run_dir.is_dir():
+        raise DitaevalError(f"{run_dir}: no such run folder")
+    folder = write_report(run_dir, out if out is not None else Path("reports") / run_dir.resolve().name)
+    typer.echo(f"written {folder / 'report.md'}")
+

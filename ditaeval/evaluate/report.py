@@ -1,0 +1,207 @@
+"""Reports of run folders: a markdown report with figures, and paired comparisons.
+
+``compare_runs`` pairs the episodes of two runs by key (``scene/index``) where their specs
+are identical, then tests success with McNemar's exact test and estimates SR and SPL
+differences (B - A) with a paired scene-then-episode bootstrap.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.metrics import (
+    LONG_EPISODE,
+    TABLE2_ROOMS,
+    outcome_frame,
+    summarize,
+    table1_markdown,
+    table2_markdown,
+)
+from ditaeval.evaluate.runner import load_run
+from ditaeval.evaluate.stats import mcnemar_exact, paired_bootstrap
+from ditaeval.io import atomic_write_bytes, atomic_write_text
+from ditaeval.world.classes import ROOM_LABELS
+
+SPEC_FIELDS = ("scene", "room", "target", "index", "start", "optimal_length", "max_steps", "seed")
+
+
+def _bootstrap_settings(manifest: dict) -> tuple[int, int]:
+    config = manifest.get("config", {})
+    return int(config.get("bootstrap_resamples", 2000)), int(config.get("bootstrap_seed", 0))
+
+
+def _label(manifest: dict, folder: Path) -> str:
+    return f"{manifest.get('config', {}).get('agent', '?')} ({Path(folder).name})"
+
+
+# -- compare -------------------------------------------------------------------------------------
+def compare_runs(run_a: Path, run_b: Path) -> dict:
+    """Paired comparison of two run folders (B minus A); see the module docstring."""
+    manifest_a, records_a = load_run(run_a)
+    manifest_b, records_b = load_run(run_b)
+    by_key_b = {record["key"]: record for record in records_b}
+    pairs, mismatched = [], 0
+    for record in records_a:
+        other = by_key_b.get(record["key"])
+        if other is None:
+            continue
+        if any(record[name] != other[name] for name in SPEC_FIELDS):
+            mismatched += 1
+            continue
+        pairs.append((record, other))
+    if not pairs:
+        raise DitaevalError(f"{run_a} and {run_b} share no episode (same scene, index and spec); "
+                            f"compare runs made with the same --seed and scenes")
+    resamples, seed = _bootstrap_settings(manifest_a)
+    frame_a = outcome_frame([a for a, _ in pairs])
+    frame_b = outcome_frame([b for _, b in pairs])
+
+    def row(group: str, mask: np.ndarray) -> dict:
+        sa, sb = frame_a["success"].to_numpy()[mask], frame_b["success"].to_numpy()[mask]
+        pa, pb = frame_a["spl"].to_numpy()[mask], frame_b["spl"].to_numpy()[mask]
+        scenes = frame_a["scene"].to_numpy()[mask]
+        test = mcnemar_exact(sa, sb)
+        sr_diff = paired_bootstrap(sa, sb, scenes, resamples, seed)
+        spl_diff = paired_bootstrap(pa, pb, scenes, resamples, seed)
+        return {"group": group, "n": int(mask.sum()),
+                "sr_a": float(sa.mean()), "sr_b": float(sb.mean()),
+                "spl_a": float(pa.mean()), "spl_b": float(pb.mean()),
+                "mcnemar": {"a_only": test.a_only, "b_only": test.b_only, "p_value": test.p_value},
+                "sr_diff": {"difference": sr_diff.difference, "low": sr_diff.low, "high": sr_diff.high},
+                "spl_diff": {"difference": spl_diff.difference, "low": spl_diff.low,
+                             "high": spl_diff.high}}
+
+    everything = np.ones(len(pairs), dtype=bool)
+    rows = [row("all", everything)]
+    long = frame_a["optimal_length"].to_numpy() >= LONG_EPISODE
+    if long.any():
+        rows.append(row(f"L>={LONG_EPISODE}", long))
+    rooms = frame_a["room"].to_numpy()
+    rows += [row(ROOM_LABELS[room], rooms == room) for room in TABLE2_ROOMS if (rooms == room).any()]
+    notes = [f"{len(pairs)} paired episodes; {len(records_a) - len(pairs) - mismatched} only in A, "
+             f"{len(records_b) - len(pairs)} in B but not paired, {mismatched} with the same key "
+             f"but another spec (left out)."]
+    return {"a": {"folder": str(run_a), "label": _label(manifest_a, run_a)},
+            "b": {"folder": str(run_b), "label": _label(manifest_b, run_b)},
+            "rows": rows, "notes": notes, "bootstrap": {"resamples": resamples, "seed": seed}}
+
+
+def compare_markdown(comparison: dict) -> str:
+    a, b = comparison["a"]["label"], comparison["b"]["label"]
+    lines = [f"# {b} vs {a}", "",
+             f"A = `{comparison['a']['folder']}`, B = `{comparison['b']['folder']}`. Differences "
+             f"are B - A in percentage points with 95% paired bootstrap intervals (scenes, then "
+             f"episodes; {comparison['bootstrap']['resamples']} resamples, seed "
+             f"{comparison['bootstrap']['seed']}); McNemar: exact two-sided test on the episodes "
+             f"where exactly one run succeeded.", "",
+             "| episodes | n | SR A | SR B | SR B-A [95% CI] | only A / only B | McNemar p "
+             "| SPL A | SPL B | SPL B-A [95% CI] |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in comparison["rows"]:
+        sr, spl, test = row["sr_diff"], row["spl_diff"], row["mcnemar"]
+        lines.append(
+            f"| {row['group']} | {row['n']} | {100 * row['sr_a']:.1f} | {100 * row['sr_b']:.1f} "
+            f"| {100 * sr['difference']:+.1f} [{100 * sr['low']:+.1f}, {100 * sr['high']:+.1f}] "
+            f"| {test['a_only']} / {test['b_only']} | {test['p_value']:.4g} "
+            f"| {100 * row['spl_a']:.1f} | {100 * row['spl_b']:.1f} "
+            f"| {100 * spl['difference']:+.1f} [{100 * spl['low']:+.1f}, {100 * spl['high']:+.1f}] |")
+    lines += [""] + comparison["notes"]
+    return "\n".join(lines) + "\n"
+
+
+# -- report --------------------------------------------------------------------------------------
+def _png_bytes(figure) -> bytes:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=120, metadata={"Software": None})
+    return buffer.getvalue()
+
+
+def room_figure(summary: dict):
+    """Bars of SR and SPL (%) per room type with their 95% intervals and episode counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rooms = [room for room in TABLE2_ROOMS if room in summary["per_room"]]
+    groups = [("All", summary["all"])] + [(ROOM_LABELS[r], summary["per_room"][r]) for r in rooms]
+    x = np.arange(len(groups))
+    figure, axis = plt.subplots(figsize=(7, 3.6))
+    for shift, metric, color in ((-0.2, "sr", "#4C72B0"), (0.2, "spl", "#DD8452")):
+        values = np.array([100 * m[metric] for _, m in groups])
+        low = np.array([100 * m[f"{metric}_ci"][0] for _, m in groups])
+        high = np.array([100 * m[f"{metric}_ci"][1] for _, m in groups])
+        axis.bar(x + shift, values, width=0.4, color=color, label=metric.upper(),
+                 yerr=np.vstack([values - low, high - values]), capsize=3)
+    axis.set_xticks(x, [f"{name}\nn={m['n']}" for name, m in groups])
+    axis.set_ylabel("%")
+    axis.set_ylim(0, 105)
+    axis.set_title(f"{summary['agent']}: SR and SPL with 95% intervals")
+    axis.legend(frameon=False)
+    figure.tight_layout()
+    return figure
+
+
+def length_figure(records: list[dict]):
+    """Histogram of the optimal length L, successes and failures side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frame = outcome_frame(records)
+    lengths = frame["optimal_length"].to_numpy()
+    success = frame["success"].to_numpy()
+    edges = np.arange(lengths.min(), lengths.max() + 2) - 0.5
+    figure, axis = plt.subplots(figsize=(7, 3.4))
+    axis.hist([lengths[success], lengths[~success]], bins=edges, color=["#55A868", "#C44E52"],
+              label=[f"success (n={int(success.sum())})", f"failure (n={int((~success).sum())})"])
+    axis.set_xlabel("optimal length L (steps, Done included)")
+    axis.set_ylabel("episodes")
+    axis.legend(frameon=False)
+    figure.tight_layout()
+    return figure
+
+
+def write_report(run_dir: Path, out: Path) -> Path:
+    """Write ``out/report.md`` with ``out/sr_spl_by_room.png`` and ``out/length_by_outcome.png``."""
+    import matplotlib.pyplot as plt
+
+    manifest, records = load_run(run_dir)
+    resamples, seed = _bootstrap_settings(manifest)
+    summary = summarize(records, resamples, seed)
+    out = Path(out)
+    for name, figure in (("sr_spl_by_room.png", room_figure(summary)),
+                         ("length_by_outcome.png", length_figure(records))):
+        atomic_write_bytes(out / name, _png_bytes(figure))
+        plt.close(figure)
+    world = manifest.get("world", {})
+    checkpoints = manifest.get("checkpoints", {})
+    lines = [f"# Evaluation report: {summary['agent']} ({Path(run_dir).name})", "",
+             f"- command: `{manifest.get('command', '?')}`",
+             f"- episodes: {summary['episodes']} in {len(summary['per_scene'])} scenes; data: "
+             f"{world.get('kind', '?')} (hash {str(world.get('hash', '?'))[:12]})"]
+    for kind, info in sorted(checkpoints.items()):
+        lines.append(f"- {kind} checkpoint: `{info['path']}` (sha256 {info['sha256'][:12]})")
+    overall = summary["all"]
+    lines += [f"- mean episode length {overall['mean_length']:.2f} steps; "
+              f"{100 * overall['done_share']:.1f}% of episodes ended by Done", "",
+              "Percent. SR intervals: Wilson 95%; SPL intervals: 95% bootstrap over scenes, then "
+              "episodes within scenes; n = episodes.", "",
+              "## Table 1", "", table1_markdown([summary]),
+              "## Table 2", "", table2_markdown([summary]),
+              "## By room", "", "![SR and SPL by room](sr_spl_by_room.png)", "",
+              "## Optimal length by outcome", "", "![L by outcome](length_by_outcome.png)", "",
+              "## By target", "", "| target | n | SR [95% CI] | SPL [95% CI] | mean length |",
+              "|---|---:|---:|---:|---:|"]
+    for target, m in summary["per_target"].items():
+        lines.append(f"| {target} | {m['n']} | {100 * m['sr']:.1f} [{100 * m['sr_ci'][0]:.1f}, "
+                     f"{100 * m['sr_ci'][1]:.1f}] | {100 * m['spl']:.1f} "
+                     f"[{100 * m['spl_ci'][0]:.1f}, {100 * m['spl_ci'][1]:.1f}] "
+                     f"| {m['mean_length']:.1f} |")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    return out

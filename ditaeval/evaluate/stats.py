@@ -1,0 +1,124 @@
+"""Interval estimates and paired tests, as small pure functions over arrays (rliable style).
+
+- ``wilson_interval``: the Wilson score interval of a success rate (scipy's binomtest).
+- ``hierarchical_bootstrap``: a percentile interval of a mean that resamples groups
+  (scenes) with replacement, then episodes with replacement within each drawn group, so
+  the interval reflects that episodes of one scene are not independent.
+- ``mcnemar_exact``: McNemar's exact test on paired successes (binomial test on the
+  discordant pairs).
+- ``paired_bootstrap``: the same hierarchical bootstrap applied to per-episode differences
+  of two runs on the same episodes.
+
+Every random draw comes from ``np.random.default_rng(seed)``: same inputs, same interval.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import binomtest
+
+DEFAULT_RESAMPLES = 2000
+DEFAULT_BOOTSTRAP_SEED = 0
+CONFIDENCE = 0.95
+
+
+def wilson_interval(successes: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Wilson score interval of ``successes / n``; (nan, nan) when ``n == 0``."""
+    if n <= 0:
+        return (float("nan"), float("nan"))
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence,
+                                                           method="wilson")
+    return (float(ci.low), float(ci.high))
+
+
+def _group_layout(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stable order that puts each group's episodes together, group start offsets, sizes."""
+    _, codes = np.unique(np.asarray(groups), return_inverse=True)
+    order = np.argsort(codes, kind="stable")
+    sizes = np.bincount(codes)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return order, starts, sizes
+
+
+def bootstrap_means(values: np.ndarray, groups: np.ndarray, resamples: int = DEFAULT_RESAMPLES,
+                    seed: int = DEFAULT_BOOTSTRAP_SEED) -> np.ndarray:
+    """float64 [resamples]: means of hierarchical resamples (groups, then members).
+
+    values: float [n], one per episode; groups: [n] labels (e.g. scene names).
+    Resample r draws G groups with replacement (``rng.integers(G, size=(R, G))``), then for
+    each drawn group of size m, m members with replacement (``floor(u * m)`` with u from
+    one ``rng.random`` call, in resample, drawn-group, member order). The mean weights
+    every drawn episode equally.
+    """
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(values) == 0:
+        return np.full(resamples, np.nan)
+    order, starts, sizes = _group_layout(groups)
+    sorted_values = values[order]
+    rng = np.random.default_rng(seed)
+    picked = rng.integers(len(sizes), size=(resamples, len(sizes)))  # [R, G] group draws
+    counts = sizes[picked].reshape(-1)  # members to draw for each (resample, drawn group)
+    draws_start = np.repeat(starts[picked].reshape(-1), counts)
+    draws_size = np.repeat(counts, counts)
+    members = draws_start + np.floor(rng.random(counts.sum()) * draws_size).astype(np.int64)
+    resample_of_draw = np.repeat(np.arange(resamples), counts.reshape(resamples, -1).sum(axis=1))
+    totals = np.bincount(resample_of_draw, weights=sorted_values[members], minlength=resamples)
+    return totals / counts.reshape(resamples, -1).sum(axis=1)
+
+
+def percentile_interval(samples: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    if np.isnan(samples).any():
+        return (float("nan"), float("nan"))
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(samples, [tail, 1.0 - tail])
+    return (float(low), float(high))
+
+
+def hierarchical_bootstrap(values: np.ndarray, groups: np.ndarray,
+                           resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_BOOTSTRAP_SEED,
+                           confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Percentile interval of the mean of ``values`` (groups, then members, resampled)."""
+    return percentile_interval(bootstrap_means(values, groups, resamples, seed), confidence)
+
+
+@dataclass(frozen=True)
+class McNemarResult:
+    """a_only: pairs where only A succeeded; b_only: only B; p_value: exact, two-sided."""
+
+    n: int
+    a_only: int
+    b_only: int
+    p_value: float
+
+
+def mcnemar_exact(success_a: np.ndarray, success_b: np.ndarray) -> McNemarResult:
+    """McNemar's exact test: under H0 a discordant pair favours A or B with probability 1/2."""
+    a = np.asarray(success_a, dtype=bool)
+    b = np.asarray(success_b, dtype=bool)
+    a_only = int((a & ~b).sum())
+    b_only = int((~a & b).sum())
+    discordant = a_only + b_only
+    p_value = 1.0 if discordant == 0 else float(binomtest(a_only, discordant, 0.5).pvalue)
+    return McNemarResult(n=len(a), a_only=a_only, b_only=b_only, p_value=p_value)
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Mean of (B - A) over paired episodes and its hierarchical-bootstrap interval."""
+
+    n: int
+    difference: float
+    low: float
+    high: float
+
+
+def paired_bootstrap(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndarray,
+                     resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_BOOTSTRAP_SEED,
+                     confidence: float = CONFIDENCE) -> PairedDifference:
+    """B minus A on the same episodes; both runs are resampled with the same draws."""
+    diff = np.asarray(values_b, dtype=np.float64) - np.asarray(values_a, dtype=np.float64)
+    low, high = hierarchical_bootstrap(diff, groups, resamples, seed, confidence)
+    return PairedDifference(n=len(diff), difference=float(diff.mean()) if len(diff) else float("nan"),
+                            low=low, high=high)

@@ -96,3 +96,49 @@ def failures_command(
         console.print(table)
     console.print(f"open one with `ditaeval view episode ID --run {run}`; wrote "
                   + ", ".join(p.name for p in paths) + f" in {run}")
+
+
+# -- ablate ---------------------------------------------------------------------------------------
+PerScene = Annotated[int, typer.Option("--per-scene", help="Episodes per scene (same for every cell).")]
+Seed = Annotated[int, typer.Option("--seed", help="Episode seed.")]
+Out = Annotated[Path | None, typer.Option("--out", help="Ablation folder (cells, tables, figures).")]
+BatchSize = Annotated[int, typer.Option("--batch-size", help="Episodes stepped together.")]
+ValScenes = Annotated[list[str] | None, typer.Option(
+    "--val-scenes", help="Scenes to choose on (default: the val split).")]
+TestScenes = Annotated[list[str] | None, typer.Option(
+    "--test-scenes", help="Scenes to report on (default: the test split).")]
+
+
+def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, test_scenes,
+           batch_size: int):
+    from ditaeval.evaluate.ablations import SweepSetup
+
+    if batch_size < 1:
+        raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
+    return SweepSetup(per_scene=per_scene, seed=seed,
+                      data_dir=str(data_dir) if data_dir is not None else None, world_seed=world_seed,
+                      val_scenes=tuple(val_scenes) if val_scenes else None,
+                      test_scenes=tuple(test_scenes) if test_scenes else None, batch_size=batch_size)
+
+
+@ablate_app.command("threshold")
+@user_errors
+def threshold_command(
+    values: Annotated[str, typer.Option(
+        "--values", help="START:STOP:STEP (inclusive) or a comma list; 1.5 is always added.")] = "1.0:2.0:0.1",
+    policy: Annotated[Path | None, typer.Option("--policy", help="Policy checkpoint (default: shipped dita).")] = None,
+    judge: Annotated[Path | None, typer.Option("--judge", help="Judge checkpoint (default: shipped dita).")] = None,
+    per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
+    cache_dir: CacheDir = None,
+    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+) -> None:
+    """Sweep DITA's fusion threshold on the same episodes; choose on val, report on test."""
+    from ditaeval.evaluate.ablations import parse_values, threshold_ablation
+
+    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size)
+    out = out or Path("runs") / f"ablate-threshold-s{seed}"
+    report = threshold_ablation(parse_values(values), setup, out, policy, judge, cache_dir)
+    typer.echo((Path(out) / "threshold.md").read_text(encoding="utf-8"))
+    typer.echo(f"best on val: {report['best_on_val']:g} -> {out}/threshold.md, threshold.csv, "
+               "threshold.png")

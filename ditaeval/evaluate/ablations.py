@@ -175,8 +175,10 @@ class CellStore:
         return read_jsonl(self.path(cell))
 
     def save(self, cell: Cell, records: list[dict]) -> None:
-        text = "".join(json.dumps(r, sort_keys=True, ensure_ascii=False) + "\n" for r in records)
-        atomic_write_text(self.path(cell), text)
+        """The records as ``episodes.jsonl`` lines of ``ditaeval run`` (same bytes)."""
+        from ditaeval.evaluate.runner import record_line
+
+        atomic_write_text(self.path(cell), "".join(record_line(r) + "\n" for r in records))
 
 
 def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[Cell], int],
@@ -204,7 +206,9 @@ def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[
     total = sum(episodes_per_cell(cell) for cell in todo)
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[cell]}"), TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, transient=False) as progress:
+    from rich.console import Console
+
+    with Progress(*columns, console=Console(stderr=True), transient=False) as progress:
         task = progress.add_task(description, total=max(total, 1), cell="")
         if not todo:
             progress.update(task, completed=1, cell=f"{len(cells)} cells reused")
@@ -214,3 +218,278 @@ def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[
             store.save(cell, records)
             results[cell.name] = records
     return results
+
+
+# -- paired tables ----------------------------------------------------------------------------
+def _fraction(value) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def paired_table(results: dict[str, list[dict]], reference: str, resamples: int = 2000,
+                 bootstrap_seed: int = 0) -> pd.DataFrame:
+    """One row per setting: SR and SPL (all, L >= 5) with 95% intervals, and the paired
+    comparison with ``reference`` on the same episodes.
+
+    results: setting label -> records of the same episodes (same ids, in id order).
+    Columns: setting, n, sr, sr_low, sr_high, spl, spl_low, spl_high, n_long, sr_long, ...,
+    d_sr, d_sr_low, d_sr_high, d_spl, d_spl_low, d_spl_high (B minus reference, paired
+    scene-then-episode bootstrap), mcnemar_p (exact) and holm_p (Holm over the settings
+    other than the reference; NaN on the reference row).
+    """
+    from ditaeval.evaluate.metrics import LONG_EPISODE, group_metrics, outcome_frame
+    from ditaeval.evaluate.stats import mcnemar_exact, paired_bootstrap
+
+    frames = {label: outcome_frame(records) for label, records in results.items()}
+    base = frames[reference]
+    rows = []
+    for label, frame in frames.items():
+        if frame["key"].tolist() != base["key"].tolist():
+            raise DitaevalError(f"setting {label} ran other episodes than {reference}; "
+                                "a paired comparison needs the same episodes")
+        row: dict = {"setting": label}
+        long = frame["optimal_length"].to_numpy() >= LONG_EPISODE
+        for suffix, mask in (("", np.ones(len(frame), dtype=bool)), ("_long", long)):
+            part = frame[mask]
+            m = group_metrics(part["success"].to_numpy(), part["spl"].to_numpy(),
+                              part["length"].to_numpy(), (part["ended_by"] == "done").to_numpy(),
+                              part["scene"].to_numpy(), resamples, bootstrap_seed)
+            row[f"n{suffix}"] = m["n"]
+            for metric in ("sr", "spl"):
+                row[f"{metric}{suffix}"] = _fraction(m[metric])
+                row[f"{metric}{suffix}_low"] = _fraction(m[f"{metric}_ci"][0])
+                row[f"{metric}{suffix}_high"] = _fraction(m[f"{metric}_ci"][1])
+        scenes = frame["scene"].to_numpy()
+        for metric, column in (("sr", "success"), ("spl", "spl")):
+            diff = paired_bootstrap(base[column].to_numpy(np.float64), frame[column].to_numpy(np.float64),
+                                    scenes, resamples, bootstrap_seed)
+            row[f"d_{metric}"], row[f"d_{metric}_low"], row[f"d_{metric}_high"] = (
+                diff.difference, diff.low, diff.high)
+        test = mcnemar_exact(base["success"].to_numpy(), frame["success"].to_numpy())
+        row["ref_only"], row["setting_only"] = test.a_only, test.b_only
+        row["mcnemar_p"] = float("nan") if label == reference else test.p_value
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    others = table["setting"] != reference
+    table["holm_p"] = np.nan
+    table.loc[others, "holm_p"] = holm_adjust(table.loc[others, "mcnemar_p"].to_numpy())
+    return table
+
+
+def _pct(value: float) -> str:
+    return "-" if value is None or np.isnan(value) else f"{100 * value:.1f}"
+
+
+def _interval(low: float, high: float) -> str:
+    return "-" if np.isnan(low) else f"[{100 * low:.1f}, {100 * high:.1f}]"
+
+
+def _p(value: float) -> str:
+    return "-" if np.isnan(value) else f"{value:.3g}"
+
+
+def table_markdown(table: pd.DataFrame, setting_name: str, reference: str) -> str:
+    """A paired table as markdown: percentages with 95% intervals, n, tests vs reference."""
+    header = [setting_name, "n", "SR", "SPL", "n (L>=5)", "SR (L>=5)", "SPL (L>=5)",
+              f"ΔSR vs {reference}", f"ΔSPL vs {reference}", "McNemar p", "Holm p"]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for row in table.to_dict("records"):
+        mark = " (ref)" if row["setting"] == reference else ""
+        cells = [f"{row['setting']}{mark}", str(row["n"]),
+                 f"{_pct(row['sr'])} {_interval(row['sr_low'], row['sr_high'])}",
+                 f"{_pct(row['spl'])} {_interval(row['spl_low'], row['spl_high'])}",
+                 str(row["n_long"]),
+                 f"{_pct(row['sr_long'])} {_interval(row['sr_long_low'], row['sr_long_high'])}",
+                 f"{_pct(row['spl_long'])} {_interval(row['spl_long_low'], row['spl_long_high'])}",
+                 f"{_pct(row['d_sr'])} {_interval(row['d_sr_low'], row['d_sr_high'])}",
+                 f"{_pct(row['d_spl'])} {_interval(row['d_spl_low'], row['d_spl_high'])}",
+                 _p(row["mcnemar_p"]), _p(row["holm_p"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_table_csv(path: Path, table: pd.DataFrame) -> None:
+    atomic_write_text(path, table.to_csv(index=False, float_format="%.6f", lineterminator="\n"))
+
+
+# -- the shared setup of every ablation -------------------------------------------------------
+@dataclass(frozen=True)
+class SweepSetup:
+    """World, episodes and statistics shared by every ablation (paired by construction).
+
+    val_scenes / test_scenes: None = every scene of the val / test split of the world.
+    """
+
+    per_scene: int = 25
+    seed: int = 0
+    data_dir: str | None = None
+    world_seed: int = 0
+    val_scenes: tuple[str, ...] | None = None
+    test_scenes: tuple[str, ...] | None = None
+    batch_size: int = 256
+    bootstrap_resamples: int = 2000
+    bootstrap_seed: int = 0
+
+
+class Episodes:
+    """The world and the episode specs of each split of a sweep, loaded once."""
+
+    def __init__(self, setup: SweepSetup, splits: tuple[str, ...], cache_dir: Path | None,
+                 frame_features: bool):
+        from ditaeval.world.episodes import sample_episodes
+        from ditaeval.world.source import World
+
+        self.setup = setup
+        self.world = World.open(setup.data_dir, cache_dir, setup.world_seed)
+        chosen = {"val": setup.val_scenes, "test": setup.test_scenes}
+        self.names: dict[str, list[str]] = {}
+        self.specs = {}
+        for split in splits:
+            scenes = chosen.get(split)
+            names = self.world.scene_names(None if scenes else split, list(scenes) if scenes else None)
+            if frame_features:
+                from ditaeval.evaluate.runner import check_frame_features
+
+                check_frame_features("dita", self.world, names)
+            self.names[split] = names
+            self.specs[split] = sample_episodes(self.world, names, setup.per_scene, setup.seed)
+
+    def fingerprint(self) -> dict:
+        """What the episodes are made of (for ``sweep.json``)."""
+        from ditaeval.io import sha256_bytes
+
+        every = sorted({name for names in self.names.values() for name in names})
+        world = {k: v for k, v in self.world.describe(every).items() if k != "path"}
+        hashes = {split: sha256_bytes("\n".join(json.dumps(s.to_json(), sort_keys=True)
+                                                for s in specs).encode())
+                  for split, specs in self.specs.items()}
+        return {"world": world, "episode_specs_sha256": hashes,
+                "per_scene": self.setup.per_scene, "seed": self.setup.seed}
+
+    def evaluate(self, split: str, agent_factory: Callable[[int], object],
+                 on_record: Callable[[dict], None]) -> list[dict]:
+        from ditaeval.evaluate.runner import evaluate_episodes
+
+        specs = self.specs[split]
+        slots = max(1, min(self.setup.batch_size, len(specs)))
+        return evaluate_episodes(self.world, specs, agent_factory(slots), slots, on_record)
+
+
+def checkpoint_hashes(checkpoints: dict[str, Path]) -> dict[str, str]:
+    from ditaeval.io import sha256_file
+
+    return {kind: sha256_file(path) for kind, path in sorted(checkpoints.items())}
+
+
+# -- threshold ----------------------------------------------------------------------------------
+def threshold_ablation(values: list[float], setup: SweepSetup, out: Path, policy: Path | None = None,
+                       judge: Path | None = None, cache_dir: Path | None = None) -> dict:
+    """Sweep DITA's fusion threshold (paper eq. 2) on the same val and test episodes.
+
+    Each value is one cell per split; 1.5 is always evaluated (the reference of the paired
+    tests). The best value is chosen on val (highest SR, then SPL, then nearest 1.5) and
+    reported on test. Writes threshold.md, threshold.csv, threshold.json, threshold.png.
+    Returns the content of threshold.json.
+    """
+    from ditaeval.evaluate.runner import make_agent, resolve_checkpoints
+
+    checkpoints = resolve_checkpoints("dita", policy, judge)
+    values = sorted({round(float(v), VALUE_DIGITS) for v in values} | {REFERENCE_THRESHOLD})
+    episodes = Episodes(setup, ("val", "test"), cache_dir, frame_features=True)
+    store = CellStore(out, {"ablation": "threshold", "agent": "dita",
+                            "checkpoint_sha256": checkpoint_hashes(checkpoints),
+                            **episodes.fingerprint()})
+    cells = [Cell(f"{split}-threshold={value_label(v)}", split, {"threshold": v})
+             for split in ("val", "test") for v in values]
+
+    def evaluate(cell: Cell, on_record):
+        threshold = cell.settings["threshold"]
+        return episodes.evaluate(cell.split, lambda slots: make_agent("dita", slots, checkpoints,
+                                                                       threshold), on_record)
+
+    results = run_cells(store, cells, lambda cell: len(episodes.specs[cell.split]), evaluate,
+                        "threshold sweep")
+    reference = value_label(REFERENCE_THRESHOLD)
+    tables = {}
+    for split in ("val", "test"):
+        by_value = {value_label(v): results[f"{split}-threshold={value_label(v)}"] for v in values}
+        table = paired_table(by_value, reference, setup.bootstrap_resamples, setup.bootstrap_seed)
+        table.insert(0, "split", split)
+        table.insert(1, "threshold", values)
+        tables[split] = table
+    best = choose_best(tables["val"].rename(columns={"threshold": "value"}))
+    test_best = tables["test"][tables["test"]["threshold"] == best].iloc[0]
+    test_ref = tables["test"][tables["test"]["threshold"] == REFERENCE_THRESHOLD].iloc[0]
+    combined = pd.concat([tables["val"], tables["test"]], ignore_index=True)
+    report = {
+        "ablation": "threshold", "values": values, "reference": REFERENCE_THRESHOLD,
+        "best_on_val": best,
+        "test_at_best": {k: _json_number(test_best[k]) for k in ("n", "sr", "sr_low", "sr_high",
+                                                                "spl", "spl_low", "spl_high",
+                                                                "d_sr", "mcnemar_p", "holm_p")},
+        "test_at_reference": {k: _json_number(test_ref[k]) for k in ("n", "sr", "sr_low", "sr_high",
+                                                                    "spl", "spl_low", "spl_high")},
+        "episodes": {split: len(specs) for split, specs in episodes.specs.items()},
+        "checkpoints": {kind: str(path) for kind, path in checkpoints.items()},
+    }
+    out = Path(out)
+    write_table_csv(out / "threshold.csv", combined)
+    atomic_write_json(out / "threshold.json", report)
+    from ditaeval.evaluate.failures import save_figure
+
+    save_figure(threshold_figure(tables, best), out / "threshold.png")
+    atomic_write_text(out / "threshold.md", threshold_markdown(tables, report))
+    return report
+
+
+def _json_number(value):
+    value = float(value)
+    return None if np.isnan(value) else (int(value) if value.is_integer() and abs(value) > 1 else
+                                         round(value, VALUE_DIGITS))
+
+
+def threshold_markdown(tables: dict[str, pd.DataFrame], report: dict) -> str:
+    best = report["best_on_val"]
+    at_best, at_ref = report["test_at_best"], report["test_at_reference"]
+    lines = ["# Ablation: DITA's fusion threshold (paper eq. 2)", "",
+             "Done is forced when the target is detected and p_d + p_lambda >= threshold. "
+             "Every threshold runs the same episodes with the same random streams, so the "
+             "comparisons with 1.5 are paired: McNemar's exact test on success (Holm-corrected "
+             "over the thresholds), paired scene-then-episode bootstrap for the differences. "
+             "Percent, 95% intervals (SR: Wilson; SPL: bootstrap over scenes, then episodes).", "",
+             f"**Chosen on val: threshold {best:g}.** On test it gives SR {_pct(at_best['sr'])} "
+             f"{_interval(_nan(at_best['sr_low']), _nan(at_best['sr_high']))}, "
+             f"SPL {_pct(at_best['spl'])} {_interval(_nan(at_best['spl_low']), _nan(at_best['spl_high']))}"
+             f" (n={at_best['n']}); at 1.5: SR {_pct(at_ref['sr'])}, SPL {_pct(at_ref['spl'])}.", ""]
+    for split, table in tables.items():
+        lines += [f"## {split}", "", table_markdown(table.assign(setting=table["threshold"].map(
+            value_label)), "threshold", value_label(REFERENCE_THRESHOLD)), ""]
+    lines += ["![SR and SPL against the threshold](threshold.png)", ""]
+    return "\n".join(lines)
+
+
+def _nan(value) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def threshold_figure(tables: dict[str, pd.DataFrame], best: float):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for axis, metric, title in ((axes[0], "sr", "success rate"), (axes[1], "spl", "SPL")):
+        for split, table in tables.items():
+            x = table["threshold"].to_numpy()
+            y = table[metric].to_numpy() * 100
+            low = y - table[f"{metric}_low"].to_numpy() * 100
+            high = table[f"{metric}_high"].to_numpy() * 100 - y
+            axis.errorbar(x, y, yerr=[low, high], marker="o", capsize=3, label=split)
+        axis.axvline(REFERENCE_THRESHOLD, color="grey", linestyle=":", label="1.5 (paper)")
+        axis.axvline(best, color="black", linestyle="--", label=f"best on val ({best:g})")
+        axis.set_xlabel("fusion threshold")
+        axis.set_ylabel(f"{title} (%)")
+        axis.set_title(f"{title} vs threshold (95% intervals)")
+        axis.legend(fontsize=8)
+    figure.tight_layout()
+    return figure

@@ -1,0 +1,121 @@
+"""`ditaeval ablate threshold|box|gamma` end to end on a tiny world of real scenes.
+
+The world: the real FloorPlan227 (test split) and a copy of it named FloorPlan231 (val
+split), each with seeded random frame features. The checkpoints: randomly initialised
+small networks saved through the agents' checkpoint API; the judge's output bias leans to
+"stop", so the fusion threshold changes behaviour (p_d + p_lambda is about 1.1-1.2).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from ditaeval.cli import app
+
+EMBED, FRAME, HIDDEN = 16, 8, 32
+FILES = ("graph.json", "grid.json", "objects_bb.json", "visible_object_map.json")
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, reference_data):
+    import h5py
+
+    from ditaeval.world.offline import parse_scene
+
+    root = tmp_path_factory.mktemp("data")
+    keys = parse_scene(reference_data / "FloorPlan227").state_keys
+    for number, name in enumerate(("FloorPlan227", "FloorPlan231")):
+        folder = root / name
+        folder.mkdir()
+        for file in FILES:
+            (folder / file).symlink_to(reference_data / "FloorPlan227" / file)
+        rng = np.random.default_rng(number)
+        with h5py.File(folder / "frame_features.hdf5", "w") as handle:
+            for key in keys:
+                handle[key] = rng.random(FRAME, dtype=np.float32)
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    from ditaeval.agents.checkpoints import save_judge, save_policy
+    from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+    from ditaeval.agents.relations import RelationPrior
+    from ditaeval.world.classes import NUM_CLASSES
+
+    folder = tmp_path_factory.mktemp("checkpoints")
+    torch.manual_seed(0)
+    embeddings = np.random.default_rng(0).standard_normal((NUM_CLASSES, EMBED)).astype(np.float32)
+    prior = RelationPrior(adjacency=np.eye(NUM_CLASSES, dtype=np.float32), c2p={}, source={"rule": "test"})
+    config = MjolnirConfig(embed_dim=EMBED, hidden_size=HIDDEN, gcn_out=HIDDEN)
+    paths = {}
+    for rule in ("largest", "mean"):
+        paths[f"policy-{rule}"] = folder / f"policy-{rule}.safetensors"
+        save_policy(paths[f"policy-{rule}"], MjolnirO(config, embeddings, prior.adjacency), rule, prior)
+    judge = Judge(JudgeConfig(embed_dim=EMBED, frame_dim=FRAME))
+    with torch.no_grad():
+        judge.final.bias.copy_(torch.tensor([1.0, -1.0]))
+    paths["judge"] = folder / "judge.safetensors"
+    save_judge(paths["judge"], judge, embeddings, "largest")
+    return paths
+
+
+def invoke(*args):
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    return result
+
+
+def test_threshold_sweep_paired_and_equal_to_run_at_1_5(tmp_path, tiny_data, checkpoints, cache_dir):
+    out = tmp_path / "sweep"
+    common = ["--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 2, "--seed", 1]
+    invoke("ablate", "threshold", "--values", "1.0,1.5,2.0", "--policy", checkpoints["policy-largest"],
+           "--judge", checkpoints["judge"], "--out", out, *common)
+    table = pd.read_csv(out / "threshold.csv")
+    for split in ("val", "test"):
+        rows = table[table["split"] == split]
+        assert rows["threshold"].tolist() == [1.0, 1.5, 2.0]
+        assert rows["n"].tolist() == [2, 2, 2]
+    report = json.loads((out / "threshold.json").read_text())
+    assert report["best_on_val"] in (1.0, 1.5, 2.0)
+    markdown = (out / "threshold.md").read_text()
+    assert "Holm p" in markdown and (out / "threshold.png").stat().st_size > 0
+    cells = {v: [json.loads(line) for line in (out / "cells" / f"test-threshold={v}.jsonl").open()]
+             for v in ("1.0", "1.5", "2.0")}
+    keys = {v: [(r["key"], r["seed"], r["start"]) for r in records] for v, records in cells.items()}
+    assert keys["1.0"] == keys["1.5"] == keys["2.0"]  # identical episodes
+    # A low threshold forces Done at the first detection: the episodes end sooner.
+    assert (sum(r["length"] for r in cells["1.0"]) < sum(r["length"] for r in cells["2.0"]))
+
+    run_dir = tmp_path / "run"
+    invoke("run", "--split", "test", "--agent", "dita", "--policy", checkpoints["policy-largest"],
+           "--judge", checkpoints["judge"], "--threshold", 1.5, "--out", run_dir, *common)
+    assert (run_dir / "episodes.jsonl").read_bytes() == (out / "cells" / "test-threshold=1.5.jsonl").read_bytes()
+
+    # Resumable: a lost cell is recomputed, the finished ones are reused, same results.
+    (out / "cells" / "val-threshold=2.0.jsonl").unlink()
+    before = (out / "cells" / "test-threshold=1.0.jsonl").stat().st_mtime_ns
+    first_csv = (out / "threshold.csv").read_bytes()
+    invoke("ablate", "threshold", "--values", "1.0,1.5,2.0", "--policy", checkpoints["policy-largest"],
+           "--judge", checkpoints["judge"], "--out", out, *common)
+    assert (out / "cells" / "test-threshold=1.0.jsonl").stat().st_mtime_ns == before
+    assert (out / "threshold.csv").read_bytes() == first_csv
+
+
+def test_threshold_sweep_refuses_other_checkpoints_in_the_same_folder(tmp_path, tiny_data, checkpoints,
+                                                                      cache_dir):
+    out = tmp_path / "sweep"
+    common = ["--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 1, "--out", out,
+              "--judge", checkpoints["judge"]]
+    invoke("ablate", "threshold", "--values", "1.5", "--policy", checkpoints["policy-largest"], *common)
+    result = CliRunner().invoke(app, ["ablate", "threshold", "--values", "1.5", "--policy",
+                                      str(checkpoints["policy-mean"]), *map(str, common)])
+    assert result.exit_code == 2 and "other settings" in result.output
+    bad = CliRunner().invoke(app, ["ablate", "threshold", "--values", "x", *map(str, common)])
+    assert bad.exit_code == 2 and "--values" in bad.output

@@ -21,8 +21,9 @@ def _register() -> None:
     app.command("run")(run_command)
     app.command("compare")(compare_command)
     app.command("report")(report_command)
-    from ditaeval.evaluate.ablate_commands import failures_command
+    from ditaeval.evaluate.ablate_commands import ablate_app, failures_command
     app.command("failures")(failures_command)
+    app.add_typer(ablate_app, name="ablate")
 
 
 _register()

@@ -119,3 +119,28 @@ def test_threshold_sweep_refuses_other_checkpoints_in_the_same_folder(tmp_path, 
     assert result.exit_code == 2 and "other settings" in result.output
     bad = CliRunner().invoke(app, ["ablate", "threshold", "--values", "x", *map(str, common)])
     assert bad.exit_code == 2 and "--values" in bad.output
+
+
+@pytest.mark.parametrize("agent", ["mjolnir-o", "dita"])
+def test_box_ablation_four_cells_on_the_same_episodes(tmp_path, tiny_data, checkpoints, cache_dir, agent):
+    out = tmp_path / "box"
+    extra = ["--judge", checkpoints["judge"]] if agent == "dita" else []
+    invoke("ablate", "box", "--policy-largest", checkpoints["policy-largest"], "--policy-mean",
+           checkpoints["policy-mean"], "--agent", agent, *extra, "--data-dir", tiny_data,
+           "--cache-dir", cache_dir, "--per-scene", 2, "--out", out)
+    table = pd.read_csv(out / "box.csv")
+    assert table["setting"].tolist() == ["largest / largest", "largest / mean", "mean / largest",
+                                         "mean / mean"]
+    assert table["use"].tolist() == ["as trained", "swapped", "swapped", "as trained"]
+    assert (table["n"] == 2).all()
+    keys = [[json.loads(line)["key"] for line in path.open()] for path in sorted((out / "cells").iterdir())]
+    assert all(k == keys[0] for k in keys)
+    assert "swapped" in (out / "box.md").read_text() and (out / "box.png").is_file()
+
+
+def test_box_ablation_refuses_a_policy_given_for_the_wrong_rule(tmp_path, tiny_data, checkpoints, cache_dir):
+    result = CliRunner().invoke(app, [str(a) for a in (
+        "ablate", "box", "--policy-largest", checkpoints["policy-mean"], "--policy-mean",
+        checkpoints["policy-mean"], "--data-dir", tiny_data, "--cache-dir", cache_dir,
+        "--per-scene", 1, "--out", tmp_path / "box")])
+    assert result.exit_code == 2 and "--policy-mean" in result.output

@@ -142,3 +142,28 @@ def threshold_command(
     typer.echo((Path(out) / "threshold.md").read_text(encoding="utf-8"))
     typer.echo(f"best on val: {report['best_on_val']:g} -> {out}/threshold.md, threshold.csv, "
                "threshold.png")
+
+
+@ablate_app.command("box")
+@user_errors
+def box_command(
+    policy_largest: Annotated[Path | None, typer.Option(
+        "--policy-largest", help="Policy trained with the largest box (default: checkpoints/dita).")] = None,
+    policy_mean: Annotated[Path | None, typer.Option(
+        "--policy-mean", help="Policy trained with the mean box (default: checkpoints/mjolnir-o).")] = None,
+    agent: Annotated[str, typer.Option(
+        "--agent", help="mjolnir-o (policy alone) or dita (with --judge, which keeps its own rule).")] = "mjolnir-o",
+    judge: Annotated[Path | None, typer.Option("--judge", help="Judge for --agent dita.")] = None,
+    per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
+    cache_dir: CacheDir = None,
+    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+) -> None:
+    """Largest vs mean box: each policy as trained and with the other rule, same episodes."""
+    from ditaeval.evaluate.ablations import box_ablation
+
+    setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size)
+    out = out or Path("runs") / f"ablate-box-{agent}-s{seed}"
+    box_ablation(setup, out, policy_largest, policy_mean, agent, judge, cache_dir)
+    typer.echo((Path(out) / "box.md").read_text(encoding="utf-8"))
+    typer.echo(f"-> {out}/box.md, box.csv, box.png")

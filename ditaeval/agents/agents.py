@@ -1,0 +1,230 @@
+"""The evaluated agents behind the batched ``Agent`` protocol (``agents/base.py``).
+
+- ``random``: uniform over the six actions (base.py);
+- ``oracle``: shortest path, then Done (base.py);
+- ``mjolnir-o``: the policy alone, sampling P_con (decision ``policy``);
+- ``dita``: policy + judge + action control (paper eq. 2, ``control.py``);
+- ``mjolnir-o+oracle-stop``: the policy's moves sampled from P_sub, and Done exactly when
+  the target is visible (decision ``oracle`` on that Done): the upper bound of any judge.
+
+Policy agents keep, per slot, the LSTM state (h, c) and the previous action
+distribution (zeros at episode start, as the original), and each ``act`` runs ONE
+batched forward pass (``torch.no_grad``, eval mode, GCN cache per detection pattern).
+Rows are grouped by scene for the encoder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ditaeval.agents.base import (
+    DECISION_INDEX,
+    OracleAgent,
+    RandomAgent,
+    StepResult,
+    sample_categorical,
+    without_done,
+)
+from ditaeval.agents.control import DEFAULT_THRESHOLD, fused_control
+from ditaeval.agents.encoding import ObservationEncoder
+from ditaeval.agents.networks import Judge, MjolnirO
+from ditaeval.errors import DitaevalError
+from ditaeval.world.classes import CLASS_INDEX
+from ditaeval.world.scene import DONE, Scene
+
+AGENT_NAMES = ("random", "oracle", "mjolnir-o", "dita", "mjolnir-o+oracle-stop")
+
+
+def _group_by_scene(scenes: list[Scene]) -> list[tuple[Scene, np.ndarray]]:
+    """(scene, row indices) for each distinct scene object among the rows, in first-seen order."""
+    groups: dict[int, tuple[Scene, list[int]]] = {}
+    for row, scene in enumerate(scenes):
+        groups.setdefault(id(scene), (scene, []))[1].append(row)
+    return [(scene, np.asarray(rows, dtype=np.int64)) for scene, rows in groups.values()]
+
+
+class PolicyAgent:
+    """Shared machinery of the agents driven by MJOLNIR-o; subclasses decide the action."""
+
+    name = "mjolnir-o"
+
+    def __init__(self, num_slots: int, policy: MjolnirO, encoder: ObservationEncoder):
+        if encoder.num_classes != policy.config.num_classes:
+            raise DitaevalError(f"encoder has {encoder.num_classes} classes, the policy "
+                                f"{policy.config.num_classes}")
+        self.num_slots = num_slots
+        self.policy = policy.eval()
+        self.encoder = encoder
+        hidden = policy.config.hidden_size
+        self.h = torch.zeros(num_slots, hidden)
+        self.c = torch.zeros(num_slots, hidden)
+        self.prev_probs = torch.zeros(num_slots, policy.config.num_actions)
+        self.scenes: list[Scene | None] = [None] * num_slots
+        self.targets = np.full(num_slots, -1, dtype=np.int64)
+
+    def reset(self, slots, episodes, scenes) -> None:
+        slots = np.asarray(slots, dtype=np.int64)
+        for slot, spec, scene in zip(slots.tolist(), episodes, scenes, strict=True):
+            self.scenes[slot] = scene
+            self.targets[slot] = CLASS_INDEX[spec.target]
+        index = torch.from_numpy(slots)
+        self.h[index] = 0.0
+        self.c[index] = 0.0
+        self.prev_probs[index] = 0.0
+
+    def _policy_step(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """One batched forward for the rows; updates the slots' memory; P_con float64 [B, 6]."""
+        batch = len(slots)
+        n = self.encoder.num_classes
+        detection = np.empty((batch, n), dtype=np.float32)
+        context = np.empty((batch, n, 5), dtype=np.float32)
+        for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
+            detection[rows] = self.encoder.detection(scene, states[rows])
+            context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
+        index = torch.from_numpy(slots)
+        with torch.no_grad():
+            logits, _, (h, c) = self.policy(torch.from_numpy(detection), torch.from_numpy(context),
+                                            self.prev_probs[index], (self.h[index], self.c[index]))
+            probs = torch.softmax(logits, dim=1)
+        self.h[index] = h
+        self.c[index] = c
+        self.prev_probs[index] = probs
+        return probs.double().numpy()
+
+    def _detected(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
+        detected = np.empty(len(slots), dtype=bool)
+        for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
+            detected[rows] = self.encoder.target_detected(scene, states[rows], self.targets[slots[rows]])
+        return detected
+
+    def act(self, slots, states, uniforms) -> StepResult:
+        slots = np.asarray(slots, dtype=np.int64)
+        states = np.asarray(states, dtype=np.int64)
+        probs = self._policy_step(slots, states)
+        action = sample_categorical(probs, uniforms[:, 1])
+        return StepResult(action=action, p_lambda=probs[:, DONE].copy(), p_d=np.full(len(slots), np.nan),
+                          decision=np.full(len(slots), DECISION_INDEX["policy"], dtype=np.int8),
+                          policy_action=action.copy())
+
+
+class OracleStopAgent(PolicyAgent):
+    """The policy moves (P_sub, draw u2); Done exactly when the target is visible."""
+
+    name = "mjolnir-o+oracle-stop"
+
+    def act(self, slots, states, uniforms) -> StepResult:
+        slots = np.asarray(slots, dtype=np.int64)
+        states = np.asarray(states, dtype=np.int64)
+        probs = self._policy_step(slots, states)
+        visible = np.empty(len(slots), dtype=bool)
+        for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
+            visible[rows] = scene.visible_class[states[rows], self.targets[slots[rows]]]
+        moves = sample_categorical(without_done(probs), uniforms[:, 2])
+        action = np.where(visible, DONE, moves).astype(np.int64)
+        decision = np.where(visible, DECISION_INDEX["oracle"], DECISION_INDEX["policy"]).astype(np.int8)
+        return StepResult(action=action, p_lambda=probs[:, DONE].copy(), p_d=np.full(len(slots), np.nan),
+                          decision=decision, policy_action=sample_categorical(probs, uniforms[:, 1]))
+
+
+class DitaAgent(PolicyAgent):
+    """Policy + judge fused by paper eq. 2; the judge runs only where the target is detected.
+
+    ``judge_encoder`` may use another box rule than the policy's encoder (each network
+    sees its inputs the way it was trained).
+    """
+
+    name = "dita"
+
+    def __init__(self, num_slots: int, policy: MjolnirO, encoder: ObservationEncoder, judge: Judge,
+                 judge_encoder: ObservationEncoder | None = None, threshold: float = DEFAULT_THRESHOLD):
+        super().__init__(num_slots, policy, encoder)
+        self.judge = judge.eval()
+        self.judge_encoder = judge_encoder or encoder
+        if self.judge_encoder.embed_dim != judge.config.embed_dim:
+            raise DitaevalError(f"the judge expects {judge.config.embed_dim}-wide class embeddings, "
+                                f"the encoder gives {self.judge_encoder.embed_dim}")
+        self.threshold = float(threshold)
+
+    def reset(self, slots, episodes, scenes) -> None:
+        for scene in {id(s): s for s in scenes}.values():
+            width = self.judge_encoder.frame_dim(scene)
+            if width != self.judge.config.frame_dim:
+                raise DitaevalError(f"{scene.name} has {width}-wide frame features, the judge was "
+                                    f"trained on {self.judge.config.frame_dim}; use a matching judge")
+        super().reset(slots, episodes, scenes)
+
+    def act(self, slots, states, uniforms) -> StepResult:
+        slots = np.asarray(slots, dtype=np.int64)
+        states = np.asarray(states, dtype=np.int64)
+        probs = self._policy_step(slots, states)
+        detected = self._detected(slots, states)
+        p_d = np.full(len(slots), np.nan)
+        rows_detected = np.flatnonzero(detected)
+        if len(rows_detected):
+            inputs = np.empty((len(rows_detected), self.judge.config.input_dim), dtype=np.float32)
+            chosen_scenes = [self.scenes[s] for s in slots[rows_detected].tolist()]
+            for scene, rows in _group_by_scene(chosen_scenes):
+                picked = rows_detected[rows]
+                inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
+                                                              self.targets[slots[picked]])
+            with torch.no_grad():
+                p_d[rows_detected] = self.judge(torch.from_numpy(inputs))[:, 0].double().numpy()
+        control = fused_control(probs, p_d, detected, uniforms, self.threshold)
+        return StepResult(action=control.action, p_lambda=probs[:, DONE].copy(), p_d=p_d,
+                          decision=control.decision, policy_action=control.policy_action)
+
+
+def _as_policy(policy, box_rule: str | None):
+    """(model, encoder) from a loaded network, a PolicyCheckpoint or a checkpoint path."""
+    from ditaeval.agents.checkpoints import PolicyCheckpoint, load_policy
+
+    if isinstance(policy, str | Path):
+        policy = load_policy(policy)
+    if isinstance(policy, PolicyCheckpoint):
+        model, rule = policy.model, box_rule or policy.box_rule
+    elif isinstance(policy, MjolnirO):
+        model, rule = policy, box_rule or "largest"
+    else:
+        raise DitaevalError("this agent needs a policy checkpoint (--policy PATH)")
+    return model, ObservationEncoder(model.all_glove.numpy(), rule)
+
+
+def _as_judge(judge, policy_model: MjolnirO, box_rule: str | None):
+    from ditaeval.agents.checkpoints import JudgeCheckpoint, load_judge
+    from ditaeval.agents.embeddings import embedding_hash
+
+    if isinstance(judge, str | Path):
+        judge = load_judge(judge, embedding_sha256=embedding_hash(policy_model.all_glove.numpy()))
+    if isinstance(judge, JudgeCheckpoint):
+        model, rule = judge.model, box_rule or judge.metadata["box_rule"]
+    elif isinstance(judge, Judge):
+        model, rule = judge, box_rule or "largest"
+    else:
+        raise DitaevalError("agent dita needs a judge checkpoint (--judge PATH)")
+    return model, ObservationEncoder(policy_model.all_glove.numpy(), rule)
+
+
+def build_agent(name: str, num_slots: int, policy=None, judge=None,
+                threshold: float = DEFAULT_THRESHOLD, box_rule: str | None = None):
+    """An ``Agent`` for ``num_slots`` slots.
+
+    policy / judge: a checkpoint path, a loaded ``PolicyCheckpoint`` / ``JudgeCheckpoint``,
+    or a network (``MjolnirO`` / ``Judge``; box rule then defaults to ``largest``).
+    box_rule: overrides the checkpoints' box rule (ablation). threshold: eq. 2's.
+    """
+    if name == "random":
+        return RandomAgent(num_slots)
+    if name == "oracle":
+        return OracleAgent(num_slots)
+    if name not in AGENT_NAMES:
+        raise DitaevalError(f"unknown agent {name!r}: use one of {', '.join(AGENT_NAMES)}")
+    model, encoder = _as_policy(policy, box_rule)
+    if name == "mjolnir-o":
+        return PolicyAgent(num_slots, model, encoder)
+    if name == "mjolnir-o+oracle-stop":
+        return OracleStopAgent(num_slots, model, encoder)
+    judge_model, judge_encoder = _as_judge(judge, model, box_rule)
+    return DitaAgent(num_slots, model, encoder, judge_model, judge_encoder, threshold)

@@ -1,0 +1,79 @@
+"""``ditaeval checkpoints inspect|import``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ditaeval.cliutil import Json, user_errors
+
+checkpoints_app = typer.Typer(no_args_is_help=True,
+                              help="Inspect checkpoints; import the original .dat weights.")
+
+
+@checkpoints_app.command("inspect")
+@user_errors
+def inspect_command(path: Annotated[Path, typer.Argument(help="A .safetensors checkpoint.")],
+                    as_json: Json = False) -> None:
+    """Check a checkpoint (format, checksums) and print its metadata."""
+    from ditaeval.agents.checkpoints import inspect_checkpoint
+
+    info = inspect_checkpoint(path)
+    if as_json:
+        typer.echo(json.dumps(info, sort_keys=True))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{path} ({info['kind']}, {info['network']})", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value", overflow="fold")
+    for key in sorted(info):
+        if key in ("tensors", "path"):
+            continue
+        value = info[key]
+        if key == "relation_prior":
+            value = {k: v for k, v in value.items() if k != "c2p"} | {
+                "c2p_children": sum(len(children) for children in value.get("c2p", {}).values())}
+        table.add_row(key, value if isinstance(value, str) else json.dumps(value, sort_keys=True))
+    table.add_row("tensors", f"{len(info['tensors'])} "
+                  f"({sum(_numel(shape) for _, shape in info['tensors'].values()):,} values)")
+    Console().print(table)
+
+
+def _numel(shape: list[int]) -> int:
+    count = 1
+    for size in shape:
+        count *= size
+    return count
+
+
+@checkpoints_app.command("import")
+@user_errors
+def import_command(
+    source: Annotated[Path, typer.Argument(help="The original torch-saved .dat state dict.")],
+    kind: Annotated[str, typer.Option("--from", help="What the file holds: mjolnir-o or judge.")],
+    out: Annotated[Path, typer.Option("--out", help="The .safetensors checkpoint to write.")],
+    box_rule: Annotated[str | None, typer.Option(
+        "--box-rule", help="largest or mean; default: mean for mjolnir-o, largest for judge.")] = None,
+    glove: Annotated[Path | None, typer.Option(
+        "--glove", help="glove_thorv1_300.hdf5: the class embeddings a judge's inputs use.")] = None,
+    c2p: Annotated[Path | None, typer.Option(
+        "--c2p", help="c2p_prob.json to record with an imported policy.")] = None,
+    as_json: Json = False,
+) -> None:
+    """Convert original weights (loaded with weights_only=True; nothing else accepted)."""
+    from ditaeval.agents.checkpoints import import_original
+    from ditaeval.agents.embeddings import glove_embeddings
+    from ditaeval.agents.relations import RelationPrior
+
+    embeddings = glove_embeddings(glove) if glove is not None else None
+    table = RelationPrior.from_files_c2p(c2p) if c2p is not None else None
+    header = import_original(kind, source, out, box_rule=box_rule, embeddings=embeddings, c2p=table)
+    summary = {"out": str(out), "kind": header["kind"], "config": header["config"],
+               "box_rule": header["box_rule"], "tensors_sha256": header["tensors_sha256"]}
+    typer.echo(json.dumps(summary, sort_keys=True) if as_json
+               else f"wrote {out} ({header['kind']}, box rule {header['box_rule']})")

@@ -1,0 +1,185 @@
+"""The agents through the batched Agent interface, on the real FloorPlan227 scene."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from ditaeval.agents.agents import build_agent
+from ditaeval.agents.base import DECISION_INDEX, DECISIONS
+from ditaeval.agents.checkpoints import load_policy, save_judge, save_policy
+from ditaeval.agents.embeddings import builtin_embeddings
+from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.relations import RelationPrior
+from ditaeval.errors import DitaevalError
+from ditaeval.world.episodes import scene_episodes
+from ditaeval.world.scene import DONE, FrameFeatures
+
+FRAME_DIM = 16
+
+
+@pytest.fixture(scope="module")
+def scene(reference_data, cache_dir, tmp_path_factory):
+    """FloorPlan227 plus small synthetic frame features (the sample has none)."""
+    from ditaeval.world.cache import load_scene
+
+    real = load_scene(reference_data / "FloorPlan227", cache_dir)
+    path = tmp_path_factory.mktemp("frames") / "frame_features.hdf5"
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as handle:
+        for key in real.state_keys:
+            handle[key] = rng.standard_normal(FRAME_DIM).astype(np.float32)
+    copy = dataclasses.replace(real, _cache={})
+    copy.frame_features = FrameFeatures(path, real.state_keys, FRAME_DIM)
+    return copy
+
+
+@pytest.fixture(scope="module")
+def episodes(scene):
+    return scene_episodes(scene, 6, seed=5)
+
+
+@pytest.fixture(scope="module")
+def networks():
+    torch.manual_seed(0)
+    embeddings = builtin_embeddings()
+    adjacency = np.eye(len(embeddings), dtype=np.float32)
+    policy = MjolnirO(MjolnirConfig(embed_dim=embeddings.shape[1]), embeddings, adjacency)
+    with torch.no_grad():  # make Done likely enough that every branch is taken
+        policy.actor_linear.bias[DONE] += 1.5
+    judge = Judge(JudgeConfig(embed_dim=embeddings.shape[1], frame_dim=FRAME_DIM))
+    return policy, judge
+
+
+def run(agent, scene, episodes, steps, slots=None, seed=0):
+    """Step the episodes together for a few steps; returns per-step StepResults and states."""
+    slots = np.arange(len(episodes)) if slots is None else np.asarray(slots)
+    agent.reset(slots, episodes, [scene] * len(episodes))
+    states = np.array([scene.state_id(spec.start) for spec in episodes])
+    draws = [np.random.default_rng([seed, spec.seed & 0xFFFF]).random((steps, 3)) for spec in episodes]
+    history = []
+    for t in range(steps):
+        uniforms = np.stack([d[t] for d in draws])
+        result = agent.act(slots, states, uniforms)
+        history.append((states.copy(), result))
+        states = scene.next_state[states, result.action].astype(np.int64)
+    return history
+
+
+def test_oracle_reaches_every_goal_in_optimal_length(scene, episodes):
+    agent = build_agent("oracle", 8)
+    slots = np.array([7, 2, 0, 5, 1, 3])
+    agent.reset(slots, episodes, [scene] * len(episodes))
+    states = np.array([scene.state_id(spec.start) for spec in episodes])
+    lengths = np.zeros(len(episodes), dtype=int)
+    active = np.ones(len(episodes), dtype=bool)
+    for _ in range(max(spec.optimal_length for spec in episodes)):
+        rows = np.flatnonzero(active)
+        result = agent.act(slots[rows], states[rows], np.zeros((len(rows), 3)))
+        assert set(result.decision.tolist()) == {DECISION_INDEX["oracle"]}
+        lengths[rows] += 1
+        done = result.action == DONE
+        for row, spec in zip(rows[done], np.array(episodes, dtype=object)[rows[done]], strict=True):
+            assert scene.visible_class[states[row], agent.table.targets[slots[row]]], spec
+        active[rows[done]] = False
+        states[rows[~done]] = scene.next_state[states[rows[~done]], result.action[~done]]
+    assert not active.any()
+    assert lengths.tolist() == [spec.optimal_length for spec in episodes]
+
+
+def test_random_agent_fills_step_results(scene, episodes):
+    history = run(build_agent("random", 6), scene, episodes, steps=5)
+    for _, result in history:
+        assert result.action.shape == (6,) and ((0 <= result.action) & (result.action < 6)).all()
+        np.testing.assert_allclose(result.p_lambda, 1 / 6)
+        assert np.isnan(result.p_d).all() and (result.decision == DECISION_INDEX["random"]).all()
+
+
+@pytest.mark.parametrize("name", ["mjolnir-o", "dita", "mjolnir-o+oracle-stop"])
+def test_batched_equals_one_slot_at_a_time(scene, episodes, networks, name):
+    policy, judge = networks
+    together = run(build_agent(name, 8, policy=policy, judge=judge), scene, episodes, 6,
+                   slots=[3, 0, 7, 1, 6, 2])
+    for row, spec in enumerate(episodes):
+        alone = run(build_agent(name, 1, policy=policy, judge=judge), scene, [spec], 6)
+        for (states, batch_result), (single_states, single) in zip(together, alone, strict=True):
+            assert states[row] == single_states[0]
+            assert batch_result.action[row] == single.action[0]
+            assert batch_result.policy_action[row] == single.policy_action[0]
+            assert batch_result.decision[row] == single.decision[0]
+            np.testing.assert_allclose(batch_result.p_lambda[row], single.p_lambda[0], atol=1e-6)
+            np.testing.assert_allclose(batch_result.p_d[row], single.p_d[0], atol=1e-6)
+
+
+def test_reset_clears_the_slot_memory(scene, episodes, networks):
+    policy, _ = networks
+    agent = build_agent("mjolnir-o", 2, policy=policy)
+    run(agent, scene, episodes[:2], 4)  # leaves memory behind in both slots
+    again = run(agent, scene, episodes[:1], 3, slots=[1])
+    fresh = run(build_agent("mjolnir-o", 1, policy=policy), scene, episodes[:1], 3)
+    for (_, a), (_, b) in zip(again, fresh, strict=True):
+        np.testing.assert_allclose(a.p_lambda, b.p_lambda, atol=1e-6)
+        assert a.action.tolist() == b.action.tolist()
+
+
+def test_dita_consults_the_judge_only_when_the_target_is_detected(scene, episodes, networks):
+    policy, judge = networks
+    agent = build_agent("dita", 6, policy=policy, judge=judge, threshold=1.2)
+    seen = set()
+    for states, result in run(agent, scene, episodes, 12):
+        targets = agent.targets[np.arange(6)]
+        detected = scene.detected[states, targets]
+        assert np.isfinite(result.p_d[detected]).all() and np.isnan(result.p_d[~detected]).all()
+        assert np.isfinite(result.p_lambda).all()
+        names = [DECISIONS[d] for d in result.decision]
+        for row, decision in enumerate(names):
+            seen.add(decision)
+            assert decision in ("fused", "judge_stop", "judge_go", "undetected")
+            assert (decision == "undetected") == (not detected[row])
+            if decision in ("judge_go", "undetected"):
+                assert result.action[row] != DONE
+            if decision == "fused":
+                assert result.action[row] == DONE
+                assert result.p_d[row] + result.p_lambda[row] >= 1.2
+    assert {"undetected"} < seen  # the judge was consulted at some step
+
+
+def test_oracle_stop_takes_done_exactly_when_visible(scene, episodes, networks):
+    policy, _ = networks
+    agent = build_agent("mjolnir-o+oracle-stop", 6, policy=policy)
+    for states, result in run(agent, scene, episodes, 10):
+        visible = scene.visible_class[states, agent.targets[np.arange(6)]]
+        assert ((result.action == DONE) == visible).all()
+        assert ((result.decision == DECISION_INDEX["oracle"]) == visible).all()
+        assert (result.policy_action >= 0).all() and np.isnan(result.p_d).all()
+
+
+def test_build_agent_from_checkpoint_files(scene, episodes, networks, tmp_path):
+    policy, judge = networks
+    prior = RelationPrior(np.eye(101, dtype=np.float32), {})
+    save_policy(tmp_path / "policy.safetensors", policy, "mean", prior)
+    save_judge(tmp_path / "judge.safetensors", judge, policy.all_glove.numpy(), "largest")
+    agent = build_agent("dita", 6, policy=tmp_path / "policy.safetensors",
+                        judge=tmp_path / "judge.safetensors")
+    assert agent.encoder.box_rule == "mean" and agent.judge_encoder.box_rule == "largest"
+    direct = build_agent("dita", 6, policy=load_policy(tmp_path / "policy.safetensors"), judge=judge,
+                         box_rule=None)
+    for (_, a), (_, b) in zip(run(agent, scene, episodes, 4), run(direct, scene, episodes, 4),
+                              strict=True):
+        assert a.action.tolist() == b.action.tolist()
+    with pytest.raises(DitaevalError, match="judge checkpoint"):
+        build_agent("dita", 2, policy=policy)
+    with pytest.raises(DitaevalError, match="unknown agent"):
+        build_agent("savn", 2)
+
+
+def test_judge_for_another_frame_width_is_refused_at_reset(scene, episodes, networks):
+    policy, _ = networks
+    wide = Judge(JudgeConfig(embed_dim=policy.config.embed_dim, frame_dim=FRAME_DIM + 1))
+    agent = build_agent("dita", 2, policy=policy, judge=wide)
+    with pytest.raises(DitaevalError, match="frame features"):
+        agent.reset(np.array([0]), episodes[:1], [scene])

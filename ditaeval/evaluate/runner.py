@@ -27,9 +27,8 @@ from pathlib import Path
 import numpy as np
 
 import ditaeval
-from ditaeval.agents.base import DECISIONS, UNIFORMS_PER_STEP, Agent, OracleAgent, RandomAgent
+from ditaeval.agents.base import DECISIONS, UNIFORMS_PER_STEP, Agent
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.metrics import summarize, tables_csv, tables_markdown
 from ditaeval.io import (
     append_line,
     atomic_write_json,
@@ -300,15 +299,9 @@ def resolve_checkpoints(agent: str, policy: Path | None = None,
 
 
 def make_agent(name: str, num_slots: int, checkpoints: dict[str, Path], threshold: float) -> Agent:
-    """The agent ``name`` for ``num_slots`` slots (``agents.agents.build_agent``)."""
-    try:
-        from ditaeval.agents.agents import build_agent
-    except ImportError:  # the scripted agents need no networks
-        if name == "random":
-            return RandomAgent(num_slots)
-        if name == "oracle":
-            return OracleAgent(num_slots)
-        raise DitaevalError(f"agent {name} is not available in this installation") from None
+    """The agent ``name`` for ``num_slots`` slots (``agents.agents.build_agent``; torch)."""
+    from ditaeval.agents.agents import build_agent
+
     return build_agent(name, num_slots, policy=checkpoints.get("policy"),
                        judge=checkpoints.get("judge"), threshold=threshold)
 
@@ -405,7 +398,7 @@ def _fingerprint(config: RunConfig, checkpoints: dict[str, Path], world_info: di
 
 
 def _first_difference(old: dict, new: dict, prefix: str = "") -> str | None:
-    for key in sorted(set(old) | set(new)):
+    for key in list(new) + [k for k in old if k not in new]:  # settings before derived hashes
         a, b = old.get(key), new.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             found = _first_difference(a, b, f"{prefix}{key}.")
@@ -508,6 +501,8 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     with display:
         if remaining:
             new_records = evaluate_episodes(world, remaining, agent, batch_size, on_record=write)
+    from ditaeval.evaluate.metrics import summarize, tables_csv, tables_markdown  # pandas, scipy
+
     records = finished + new_records
     summary = summarize(records, config.bootstrap_resamples, config.bootstrap_seed)
     summary["run"] = {"agent": config.agent, "split": config.split, "seed": config.seed,

@@ -1,0 +1,220 @@
+"""`ditaeval run / compare / report` through the command line, on the FloorPlan227 sample."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ditaeval.cli import app
+from ditaeval.evaluate import runner as runner_module
+from ditaeval.evaluate.runner import RunConfig, run
+
+RESULT_FILES = ("episodes.jsonl", "summary.json", "tables.md", "tables.csv")
+PER_SCENE = 40
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def run_args(data, out, agent="random", *extra):
+    return ["run", "--split", "test", "--agent", agent, "--data-dir", data,
+            "--per-scene", PER_SCENE, "--out", out, *extra]
+
+
+@pytest.fixture(scope="module")
+def runs(reference_data, tmp_path_factory):
+    """Two finished runs made through the CLI: random and oracle."""
+    root = tmp_path_factory.mktemp("runs")
+    for agent in ("random", "oracle"):
+        result = invoke(*run_args(reference_data, root / agent, agent))
+        assert result.exit_code == 0, result.output
+    return root
+
+
+def assert_one_line_error(result, *fragments):
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.output
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def test_run_writes_the_run_folder(runs):
+    folder = runs / "random"
+    for name in (*RESULT_FILES, "manifest.json"):
+        assert (folder / name).is_file()
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["command"].startswith("ditaeval run --split test --agent random")
+    assert manifest["config"]["episodes"] == PER_SCENE and manifest["world"]["kind"] == "offline"
+    assert set(manifest["versions"]) == {"python", "torch", "numpy", "ditaeval"}
+    assert "Table 1" in (folder / "tables.md").read_text()
+    assert (folder / "tables.csv").read_text().startswith("table,agent,group,metric,value")
+
+
+def test_oracle_run_has_sr_and_spl_one(runs):
+    summary = json.loads((runs / "oracle" / "summary.json").read_text())
+    assert summary["all"]["sr"] == 1.0 and summary["all"]["spl"] == 1.0
+    assert summary["L>=5"]["sr"] == 1.0 and summary["L>=5"]["spl"] == 1.0
+
+
+def wilson(k, n, z=1.959963984540054):
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return [round(centre - half, 6), round(centre + half, 6)]
+
+
+@pytest.mark.parametrize("agent", ["random", "oracle"])
+def test_summary_recomputed_from_the_episode_log(runs, agent):
+    """An independent recomputation from episodes.jsonl (steps only) matches summary.json."""
+    folder = runs / agent
+    records = [json.loads(line) for line in (folder / "episodes.jsonl").read_text().splitlines()]
+    summary = json.loads((folder / "summary.json").read_text())
+
+    def figures(rows):
+        wins = [r["steps"][-1]["action"] == 5 and r["steps"][-1]["visible"] for r in rows]
+        lengths = [len(r["steps"]) for r in rows]
+        spl = [w * r["optimal_length"] / max(n, r["optimal_length"])
+               for w, n, r in zip(wins, lengths, rows, strict=True)]
+        return {"n": len(rows), "successes": sum(wins), "sr": round(sum(wins) / len(rows), 6),
+                "spl": round(sum(spl) / len(rows), 6),
+                "mean_length": round(sum(lengths) / len(rows), 6),
+                "done_share": round(sum(r["steps"][-1]["action"] == 5 for r in rows) / len(rows), 6),
+                "sr_ci": wilson(sum(wins), len(rows))}
+
+    def check(expected, got):
+        for name, value in expected.items():
+            assert got[name] == pytest.approx(value, abs=2e-6), name
+
+    check(figures(records), summary["all"])
+    check(figures([r for r in records if r["optimal_length"] >= 5]), summary["L>=5"])
+    for group, column in (("per_room", "room"), ("per_target", "target"), ("per_scene", "scene")):
+        values = sorted({r[column] for r in records})
+        assert sorted(summary[group]) == values
+        for value in values:
+            check(figures([r for r in records if r[column] == value]), summary[group][value])
+    assert summary["episodes"] == len(records) == PER_SCENE
+
+
+def test_same_seed_gives_identical_files_for_any_batch_size(runs, reference_data, tmp_path):
+    result = invoke(*run_args(reference_data, tmp_path / "again", "random", "--batch-size", 3))
+    assert result.exit_code == 0, result.output
+    for name in RESULT_FILES:
+        assert (tmp_path / "again" / name).read_bytes() == (runs / "random" / name).read_bytes(), name
+    other = invoke(*run_args(reference_data, tmp_path / "seed1", "random", "--seed", 1))
+    assert other.exit_code == 0
+    assert (tmp_path / "seed1" / "episodes.jsonl").read_bytes() != (
+        runs / "random" / "episodes.jsonl").read_bytes()
+
+
+class Interrupt:
+    def __init__(self, after: int):
+        self.after, self.count = after, 0
+
+    def __call__(self, record):
+        self.count += 1
+        if self.count == self.after:
+            raise KeyboardInterrupt
+
+
+def test_interrupted_run_resumes_to_identical_files(runs, reference_data, tmp_path):
+    out = tmp_path / "cut"
+    config = RunConfig(split="test", agent="random", per_scene=PER_SCENE, data_dir=str(reference_data))
+    with pytest.raises(KeyboardInterrupt):
+        run(config, out=out, batch_size=4, progress=False, on_record=Interrupt(13))
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 13
+    assert not (out / "summary.json").exists()
+    with open(out / "episodes.jsonl", "a") as handle:  # a write cut short by a kill
+        handle.write('{"id": 13, "key": "FloorPl')
+    result = invoke(*run_args(reference_data, out, "random", "--resume", "--batch-size", 64))
+    assert result.exit_code == 0, result.output
+    assert f"{PER_SCENE} episodes ({PER_SCENE - 13} new)" in result.stdout
+    for name in RESULT_FILES:
+        assert (out / name).read_bytes() == (runs / "random" / name).read_bytes(), name
+    again = invoke(*run_args(reference_data, out, "random", "--resume"))  # finished: nothing new
+    assert again.exit_code == 0 and "(0 new)" in again.stdout
+    assert (out / "summary.json").read_bytes() == (runs / "random" / "summary.json").read_bytes()
+
+
+def test_ctrl_c_during_a_command_is_one_line(reference_data, tmp_path, monkeypatch):
+    original = runner_module.append_line
+
+    def append_then_interrupt(path, line):
+        original(path, line)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner_module, "append_line", append_then_interrupt)
+    result = invoke(*run_args(reference_data, tmp_path / "x"))
+    assert result.exit_code == 130 and "--resume" in result.stderr and "Traceback" not in result.output
+
+
+def test_compare_writes_markdown(runs, tmp_path):
+    out = tmp_path / "cmp.md"
+    result = invoke("compare", runs / "random", runs / "oracle", "--out", out)
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    assert "McNemar" in text and "| all | 40 |" in text and "| L>=5 |" in text
+    assert "Living room" in text
+    random_sr = json.loads((runs / "random" / "summary.json").read_text())["all"]["sr"]
+    assert f"+{100 * (1 - random_sr):.1f} [" in text  # oracle minus random
+
+
+def test_report_writes_markdown_and_figures(runs, tmp_path):
+    out = tmp_path / "report"
+    result = invoke("report", runs / "random", "--out", out)
+    assert result.exit_code == 0, result.output
+    text = (out / "report.md").read_text()
+    assert "## Table 1" in text and "## Table 2" in text and "(sr_spl_by_room.png)" in text
+    for name in ("sr_spl_by_room.png", "length_by_outcome.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    first = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert invoke("report", runs / "random", "--out", out).exit_code == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == first
+
+
+def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
+    data = reference_data
+    assert_one_line_error(invoke(*run_args(data, tmp_path / "a", "walker")), "unknown agent")
+    assert_one_line_error(invoke("run", "--split", "holdout", "--agent", "random", "--data-dir", data),
+                          "unknown split")
+    assert_one_line_error(invoke("run", "--agent", "random", "--data-dir", data, "--scenes",
+                                 "FloorPlan230"), "unknown scene FloorPlan230")
+    assert_one_line_error(invoke(*run_args(data, tmp_path / "b", "dita")),
+                          "dita cannot run", "frame features", "mjolnir-o", "random", "oracle")
+    assert_one_line_error(invoke(*run_args(data, tmp_path / "c", "mjolnir-o", "--policy",
+                                           tmp_path / "none.safetensors")), "no such policy checkpoint")
+    assert_one_line_error(invoke(*run_args(data, tmp_path / "d", "random", "--policy", "x")),
+                          "does not apply")
+    assert_one_line_error(invoke(*run_args(data, runs / "random")), "already holds a run", "--resume")
+    assert_one_line_error(invoke(*run_args(data, runs / "random", "random", "--resume", "--seed", 3)),
+                          "other settings", "seed")
+    assert_one_line_error(invoke(*run_args(data, tmp_path / "e", "random", "--per-scene", 0)),
+                          "per-scene")
+    assert_one_line_error(invoke("compare", runs / "random", tmp_path), "not a run folder")
+    assert_one_line_error(invoke("report", tmp_path / "nothing"), "no such run folder")
+    monkeypatch.setattr(runner_module, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
+    assert_one_line_error(invoke(*run_args(data, tmp_path / "f", "mjolnir-o")),
+                          "checkpoints/mjolnir-o/policy.safetensors",
+                          "ditaeval train --agent mjolnir-o")
+    for folder in "abcdef":  # no error left files behind
+        assert not (tmp_path / folder).exists()
+
+
+def test_unfinished_run_is_refused_by_compare(reference_data, tmp_path, runs):
+    config = RunConfig(split="test", agent="random", per_scene=PER_SCENE, data_dir=str(reference_data))
+    with pytest.raises(KeyboardInterrupt):
+        run(config, out=tmp_path / "half", progress=False, on_record=Interrupt(5))
+    assert_one_line_error(invoke("compare", tmp_path / "half", runs / "random"), "--resume")
+
+
+def test_default_out_folder_name(reference_data, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = invoke("run", "--agent", "oracle", "--data-dir", reference_data, "--per-scene", 3)
+    assert result.exit_code == 0, result.output
+    assert (Path("runs") / "oracle-test-s0" / "summary.json").is_file()

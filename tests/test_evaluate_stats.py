@@ -1,0 +1,142 @@
+"""Intervals and paired tests against known values and literal reference computations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ditaeval.evaluate.metrics import group_metrics, spl_values, summarize
+from ditaeval.evaluate.stats import (
+    bootstrap_means,
+    hierarchical_bootstrap,
+    mcnemar_exact,
+    paired_bootstrap,
+    wilson_interval,
+)
+
+
+def wilson_formula(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The textbook Wilson score interval."""
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return centre - half, centre + half
+
+
+@pytest.mark.parametrize("k,n", [(8, 10), (0, 25), (25, 25), (714, 1000), (1, 3)])
+def test_wilson_matches_the_formula(k, n):
+    low, high = wilson_interval(k, n)
+    ref_low, ref_high = wilson_formula(k, n)
+    assert low == pytest.approx(ref_low, abs=1e-9) and high == pytest.approx(ref_high, abs=1e-9)
+
+
+def test_wilson_known_value_and_empty():
+    assert wilson_interval(8, 10) == pytest.approx((0.490162, 0.943318), abs=1e-6)
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+
+
+def test_mcnemar_exact_known_values():
+    a = np.array([1] * 1 + [0] * 9 + [1] * 5 + [0] * 5, dtype=bool)
+    b = np.array([0] * 1 + [1] * 9 + [1] * 5 + [0] * 5, dtype=bool)
+    result = mcnemar_exact(a, b)
+    assert (result.n, result.a_only, result.b_only) == (20, 1, 9)
+    assert result.p_value == pytest.approx(2 * (1 + 10) / 1024)  # 2 * P(X <= 1), X ~ Bin(10, 1/2)
+    assert mcnemar_exact(a, a).p_value == 1.0
+    assert mcnemar_exact(np.ones(6, bool), np.zeros(6, bool)).p_value == pytest.approx(2 / 64)
+
+
+def literal_bootstrap_means(values, groups, resamples, seed):
+    """Resample by resample, group by group, member by member, with the documented draws."""
+    labels = sorted(set(groups))
+    members = [[v for v, g in zip(values, groups, strict=True) if g == label] for label in labels]
+    rng = np.random.default_rng(seed)
+    picked = rng.integers(len(labels), size=(resamples, len(labels)))
+    total_draws = sum(len(members[g]) for g in picked.reshape(-1))
+    uniforms = iter(rng.random(total_draws).tolist())
+    means = []
+    for r in range(resamples):
+        drawn = []
+        for g in picked[r]:
+            group = members[g]
+            for _ in range(len(group)):
+                drawn.append(group[int(next(uniforms) * len(group))])
+        means.append(sum(drawn) / len(drawn))
+    return np.array(means)
+
+
+def test_hierarchical_bootstrap_equals_the_literal_loop():
+    rng = np.random.default_rng(3)
+    groups = np.array(["s2"] * 7 + ["s0"] * 3 + ["s1"] * 12 + ["s0"] * 2)
+    values = rng.random(len(groups))
+    fast = bootstrap_means(values, groups, resamples=300, seed=11)
+    slow = literal_bootstrap_means(values.tolist(), groups.tolist(), 300, 11)
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+
+
+def test_bootstrap_is_seeded_and_degenerate_on_constants():
+    values = np.random.default_rng(0).random(50)
+    groups = np.repeat(np.arange(5), 10)
+    assert hierarchical_bootstrap(values, groups, seed=4) == hierarchical_bootstrap(values, groups, seed=4)
+    assert hierarchical_bootstrap(values, groups, seed=4) != hierarchical_bootstrap(values, groups, seed=5)
+    assert hierarchical_bootstrap(np.full(20, 0.25), np.arange(20) % 4) == (0.25, 0.25)
+
+
+def test_one_group_bootstrap_approaches_the_normal_interval():
+    values = np.random.default_rng(1).random(2000)
+    low, high = hierarchical_bootstrap(values, np.zeros(2000), resamples=2000, seed=0)
+    half = 1.96 * values.std(ddof=1) / math.sqrt(len(values))
+    assert low == pytest.approx(values.mean() - half, abs=0.15 * half)
+    assert high == pytest.approx(values.mean() + half, abs=0.15 * half)
+
+
+def test_scene_resampling_widens_the_interval_when_scenes_differ():
+    # Two kinds of scenes: all-success and all-failure. Resampling scenes sees that.
+    values = np.repeat([1.0, 0.0, 1.0, 0.0, 1.0, 0.0], 30)
+    scenes = np.repeat(np.arange(6), 30)
+    scene_low, scene_high = hierarchical_bootstrap(values, scenes, seed=0)
+    flat_low, flat_high = hierarchical_bootstrap(values, np.arange(len(values)), seed=0)
+    assert scene_high - scene_low > 2 * (flat_high - flat_low)
+
+
+def test_paired_bootstrap_difference():
+    a = np.array([1, 0, 1, 0, 1, 0, 1, 0], dtype=float)
+    same = paired_bootstrap(a, a, np.arange(8) % 2)
+    assert (same.difference, same.low, same.high) == (0.0, 0.0, 0.0)
+    better = paired_bootstrap(a, np.ones(8), np.arange(8) % 4)
+    assert better.difference == 0.5 and 0.0 <= better.low <= 0.5 <= better.high <= 1.0
+
+
+def test_group_metrics_and_spl():
+    success = np.array([True, False, True, True])
+    length = np.array([4, 200, 10, 3])
+    optimal = np.array([4, 6, 5, 3])
+    spl = spl_values(success, length, optimal)
+    np.testing.assert_allclose(spl, [1.0, 0.0, 0.5, 1.0])
+    m = group_metrics(success, spl, length, np.array([True, False, True, True]), np.zeros(4))
+    assert m["n"] == 4 and m["successes"] == 3 and m["sr"] == 0.75 and m["spl"] == 0.625
+    assert m["mean_length"] == 54.25 and m["done_share"] == 0.75
+    assert m["sr_ci"] == [round(v, 6) for v in wilson_interval(3, 4)]
+
+
+def test_summarize_groups_and_room_average():
+    def record(i, room, scene, target, success, optimal):
+        return {"id": i, "key": f"{scene}/{i}", "scene": scene, "room": room, "target": target,
+                "optimal_length": optimal, "success": success, "length": optimal + 1,
+                "spl": round(success * optimal / (optimal + 1), 6),
+                "ended_by": "done" if success else "max_steps", "agent": "x"}
+
+    records = [record(0, "Kitchen", "FloorPlan21", "Mug", True, 3),
+               record(1, "Kitchen", "FloorPlan21", "Apple", False, 6),
+               record(2, "Bedroom", "FloorPlan321", "CD", True, 8),
+               record(3, "Bedroom", "FloorPlan322", "CD", True, 2)]
+    summary = summarize(records, resamples=200)
+    assert summary["all"]["n"] == 4 and summary["all"]["sr"] == 0.75
+    assert summary["L>=5"]["n"] == 2 and summary["L>=5"]["sr"] == 0.5
+    assert summary["per_room"]["Kitchen"]["sr"] == 0.5 and summary["per_room"]["Bedroom"]["sr"] == 1.0
+    assert summary["per_target"]["CD"]["n"] == 2 and set(summary["per_scene"]) == {
+        "FloorPlan21", "FloorPlan321", "FloorPlan322"}
+    assert summary["room_average"] == {"rooms": 2, "sr": 0.75, "spl": round(
+        (summary["per_room"]["Kitchen"]["spl"] + summary["per_room"]["Bedroom"]["spl"]) / 2, 6)}
+    assert summary["all"]["done_share"] == 0.75

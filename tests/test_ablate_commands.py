@@ -144,3 +144,37 @@ def test_box_ablation_refuses_a_policy_given_for_the_wrong_rule(tmp_path, tiny_d
         checkpoints["policy-mean"], "--data-dir", tiny_data, "--cache-dir", cache_dir,
         "--per-scene", 1, "--out", tmp_path / "box")])
     assert result.exit_code == 2 and "--policy-mean" in result.output
+
+
+def test_gamma_ablation_retrains_the_judge_per_gamma(tmp_path, tiny_data, checkpoints, cache_dir):
+    out = tmp_path / "gamma"
+    args = ["ablate", "gamma", "--values", "0,2", "--policy", checkpoints["policy-largest"],
+            "--epochs", 2, "--judge-batch", 2, "--learning-rate", 1e-3, "--collect-per-scene", 40,
+            "--train-scenes", "FloorPlan227", "--data-dir", tiny_data, "--cache-dir", cache_dir,
+            "--per-scene", 2, "--out", out]
+    invoke(*args)
+    table = pd.read_csv(out / "gamma.csv")
+    assert table["gamma"].tolist() == [0.0, 2.0]
+    assert (table["n"] == 2).all() and (table["judge_updates"] > 0).all()
+    for column in ("judge_precision", "judge_recall", "judge_auc", "judge_ece"):
+        assert column in table.columns
+    report = json.loads((out / "gamma.json").read_text())
+    assert report["train_samples"] > 0 and report["heldout_samples"] > 0
+    judges = sorted(p.name for p in (out / "judges").iterdir())
+    assert judges == ["gamma=0.0.safetensors", "gamma=2.0.safetensors"]
+    assert (out / "judges" / judges[0]).read_bytes() != (out / "judges" / judges[1]).read_bytes()
+    assert (out / "gamma.png").is_file() and "ECE" in (out / "gamma.md").read_text()
+    # Everything cached: a rerun reuses states, judges and cells and gives the same table.
+    states = (out / "effective_states" / "train.npz").stat().st_mtime_ns
+    first = (out / "gamma.csv").read_bytes()
+    invoke(*args)
+    assert (out / "effective_states" / "train.npz").stat().st_mtime_ns == states
+    assert (out / "gamma.csv").read_bytes() == first
+
+
+def test_gamma_ablation_refuses_too_few_effective_states(tmp_path, tiny_data, checkpoints, cache_dir):
+    result = CliRunner().invoke(app, [str(a) for a in (
+        "ablate", "gamma", "--values", "0", "--policy", checkpoints["policy-largest"],
+        "--judge-batch", 10000, "--collect-per-scene", 2, "--train-scenes", "FloorPlan227",
+        "--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 1, "--out", tmp_path / "g")])
+    assert result.exit_code == 2 and "--judge-batch" in result.output

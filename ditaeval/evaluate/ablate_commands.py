@@ -110,7 +110,7 @@ TestScenes = Annotated[list[str] | None, typer.Option(
 
 
 def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, test_scenes,
-           batch_size: int):
+           batch_size: int, train_scenes=None):
     from ditaeval.evaluate.ablations import SweepSetup
 
     if batch_size < 1:
@@ -118,7 +118,8 @@ def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, tes
     return SweepSetup(per_scene=per_scene, seed=seed,
                       data_dir=str(data_dir) if data_dir is not None else None, world_seed=world_seed,
                       val_scenes=tuple(val_scenes) if val_scenes else None,
-                      test_scenes=tuple(test_scenes) if test_scenes else None, batch_size=batch_size)
+                      test_scenes=tuple(test_scenes) if test_scenes else None,
+                      train_scenes=tuple(train_scenes) if train_scenes else None, batch_size=batch_size)
 
 
 @ablate_app.command("threshold")
@@ -167,3 +168,39 @@ def box_command(
     box_ablation(setup, out, policy_largest, policy_mean, agent, judge, cache_dir)
     typer.echo((Path(out) / "box.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/box.md, box.csv, box.png")
+
+
+@ablate_app.command("gamma")
+@user_errors
+def gamma_command(
+    values: Annotated[str, typer.Option(
+        "--values", help="Focal gammas: a comma list or START:STOP:STEP; 0 (cross entropy) is always added.")
+    ] = "0,0.5,0.7,1,2",
+    policy: Annotated[Path | None, typer.Option(
+        "--policy", help="The frozen policy (default: the shipped dita policy).")] = None,
+    epochs: Annotated[int, typer.Option("--epochs", help="Passes over the effective states per judge.")] = 20,
+    judge_batch: Annotated[int, typer.Option("--judge-batch", help="Samples per update (paper: 64).")] = 64,
+    learning_rate: Annotated[float, typer.Option("--learning-rate", help="Adam learning rate.")] = 1e-4,
+    collect_per_scene: Annotated[int, typer.Option(
+        "--collect-per-scene", help="Training episodes per scene run with the frozen policy.")] = 50,
+    per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
+    cache_dir: CacheDir = None,
+    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    train_scenes: Annotated[list[str] | None, typer.Option(
+        "--train-scenes", help="Scenes to collect training states in (default: the train split).")] = None,
+    val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+) -> None:
+    """Retrain only the judge for each focal gamma on cached effective states; evaluate each."""
+    from ditaeval.evaluate.ablations import JudgeTraining, gamma_ablation, parse_values
+
+    for name, value in (("--epochs", epochs), ("--judge-batch", judge_batch),
+                        ("--collect-per-scene", collect_per_scene)):
+        if value < 1:
+            raise DitaevalError(f"{name} must be at least 1 (got {value})")
+    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes)
+    training = JudgeTraining(epochs=epochs, batch=judge_batch, learning_rate=learning_rate, seed=seed,
+                             collect_per_scene=collect_per_scene)
+    out = out or Path("runs") / f"ablate-gamma-s{seed}"
+    gamma_ablation(parse_values(values), setup, out, training, policy, cache_dir)
+    typer.echo((Path(out) / "gamma.md").read_text(encoding="utf-8"))
+    typer.echo(f"-> {out}/gamma.md, gamma.csv, gamma_reliability.csv, gamma.png")

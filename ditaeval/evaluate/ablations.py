@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -316,7 +316,7 @@ def write_table_csv(path: Path, table: pd.DataFrame) -> None:
 class SweepSetup:
     """World, episodes and statistics shared by every ablation (paired by construction).
 
-    val_scenes / test_scenes: None = every scene of the val / test split of the world.
+    train_scenes / val_scenes / test_scenes: None = every scene of that split of the world.
     """
 
     per_scene: int = 25
@@ -325,6 +325,7 @@ class SweepSetup:
     world_seed: int = 0
     val_scenes: tuple[str, ...] | None = None
     test_scenes: tuple[str, ...] | None = None
+    train_scenes: tuple[str, ...] | None = None
     batch_size: int = 256
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
@@ -340,18 +341,23 @@ class Episodes:
 
         self.setup = setup
         self.world = World.open(setup.data_dir, cache_dir, setup.world_seed)
-        chosen = {"val": setup.val_scenes, "test": setup.test_scenes}
         self.names: dict[str, list[str]] = {}
         self.specs = {}
         for split in splits:
-            scenes = chosen.get(split)
-            names = self.world.scene_names(None if scenes else split, list(scenes) if scenes else None)
-            if frame_features:
-                from ditaeval.evaluate.runner import check_frame_features
-
-                check_frame_features("dita", self.world, names)
+            names = self.scene_names(split, frame_features)
             self.names[split] = names
             self.specs[split] = sample_episodes(self.world, names, setup.per_scene, setup.seed)
+
+    def scene_names(self, split: str, frame_features: bool) -> list[str]:
+        """The scenes standing for ``split`` (the --SPLIT-scenes option, else the split)."""
+        from ditaeval.evaluate.runner import check_frame_features
+
+        scenes = {"train": self.setup.train_scenes, "val": self.setup.val_scenes,
+                  "test": self.setup.test_scenes}[split]
+        names = self.world.scene_names(None if scenes else split, list(scenes) if scenes else None)
+        if frame_features:
+            check_frame_features("dita", self.world, names)
+        return names
 
     def fingerprint(self) -> dict:
         """What the episodes are made of (for ``sweep.json``)."""
@@ -606,5 +612,283 @@ def bars_figure(table: pd.DataFrame, xlabel: str, title: str):
         axis.set_xlabel(xlabel)
         axis.set_ylabel(f"{name} (%)")
         axis.set_title(f"{title}: {name}", fontsize=10)
+    figure.tight_layout()
+    return figure
+
+
+# -- focal gamma of the judge -------------------------------------------------------------------
+@dataclass(frozen=True)
+class JudgeTraining:
+    """How each judge of the gamma ablation is trained on the cached effective states.
+
+    Every gamma starts from the same initial weights (``torch.manual_seed(seed)``) and sees
+    the samples in the same order (one permutation per epoch from ``default_rng(seed)``),
+    in full buffers of ``batch`` (the paper's 64; a last partial buffer waits, as in
+    training), one focal-loss Adam update per buffer: only gamma differs.
+    """
+
+    epochs: int = 20
+    batch: int = 64
+    learning_rate: float = 1e-4
+    seed: int = 0
+    collect_per_scene: int = 50  # episodes per scene collected with the frozen policy
+    collect_max_steps: int = 30  # the original training episode length
+
+
+def collect_effective_states(episodes_world, names: list[str], policy_path: Path, per_scene: int,
+                             seed: int, max_steps: int, batch_size: int,
+                             on_record: Callable[[dict], None]) -> dict[str, np.ndarray]:
+    """Effective states of the frozen policy in ``names``: where it chose Done with the target
+    detected (training episodes: valid starts, ``max_steps`` actions, the policy alone
+    sampling P_con, as in training). Label 0 ("stop") where the Done succeeded (target
+    visible: the reward >= 4.0 of training), else 1 ("go on").
+
+    Returns inputs float32 [n, 5 + E + F + 1], labels int64 [n], and the (scene, state,
+    target) of each sample as strings.
+    """
+    from dataclasses import replace
+
+    from ditaeval.agents.agents import build_agent
+    from ditaeval.agents.checkpoints import load_policy
+    from ditaeval.agents.encoding import ObservationEncoder
+    from ditaeval.evaluate.runner import evaluate_episodes
+    from ditaeval.train.judge_training import GO_ON, STOP
+    from ditaeval.world.classes import CLASS_INDEX
+    from ditaeval.world.episodes import sample_episodes
+
+    world = episodes_world
+    specs = [replace(spec, max_steps=max_steps)
+             for spec in sample_episodes(world, names, per_scene, seed)]
+    policy = load_policy(policy_path)
+    slots = max(1, min(batch_size, len(specs)))
+    records = evaluate_episodes(world, specs, build_agent("mjolnir-o", slots, policy=policy), slots,
+                                on_record)
+    encoder = ObservationEncoder(policy.embeddings, policy.box_rule)
+    width = 5 + encoder.embed_dim + encoder.frame_dim(world.load(names[0])) + 1
+    chosen = [r for r in records if r["ended_by"] == "done" and r["steps"][-1]["detected"]]
+    inputs, labels, where = [], [], []
+    for record in chosen:
+        scene = world.load(record["scene"])
+        state = scene.state_id(record["steps"][-1]["state"])
+        inputs.append(encoder.judge_input(scene, [state], [CLASS_INDEX[record["target"]]]))
+        labels.append(STOP if record["steps"][-1]["visible"] else GO_ON)
+        where.append(f"{record['scene']}|{record['steps'][-1]['state']}|{record['target']}")
+    return {"inputs": np.concatenate(inputs) if inputs else np.zeros((0, width), np.float32),
+            "labels": np.asarray(labels, dtype=np.int64), "where": np.asarray(where, dtype=str),
+            "episodes": np.asarray(len(records))}
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    import io
+
+    from ditaeval.io import atomic_write_bytes
+
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def train_judge(inputs: np.ndarray, labels: np.ndarray, embed_dim: int, frame_dim: int, gamma: float,
+                training: JudgeTraining):
+    """A judge trained from scratch on (inputs, labels) with focal gamma; (judge, losses)."""
+    import torch
+
+    from ditaeval.agents.networks import Judge, JudgeConfig
+    from ditaeval.train.judge_training import JudgeBuffer, judge_update
+
+    torch.manual_seed(training.seed)
+    judge = Judge(JudgeConfig(embed_dim=embed_dim, frame_dim=frame_dim))
+    optimizer = torch.optim.Adam(judge.parameters(), lr=training.learning_rate)
+    rng = np.random.default_rng(training.seed)
+    losses = []
+    for _ in range(training.epochs):
+        order = rng.permutation(len(labels))
+        buffer = JudgeBuffer(training.batch, judge.config.input_dim)
+        for batch_inputs, batch_labels in buffer.add(inputs[order], labels[order]):
+            losses.append(judge_update(judge, optimizer, batch_inputs, batch_labels, gamma)["loss"])
+    return judge.eval(), losses
+
+
+def judge_quality(judge, inputs: np.ndarray, labels: np.ndarray, bins: int = 10) -> dict:
+    """Precision, recall (of "stop", predicted where P(stop) >= 0.5), AUC and ECE of
+    P(stop) on held-out samples; plus the reliability bins."""
+    import torch
+
+    from ditaeval.train.judge_training import STOP
+
+    with torch.no_grad():
+        p_stop = judge(torch.from_numpy(np.ascontiguousarray(inputs)))[:, 0].double().numpy()
+    should_stop = np.asarray(labels) == STOP
+    precision, recall = precision_recall(p_stop >= 0.5, should_stop)
+    return {"samples": int(len(labels)), "positives": int(should_stop.sum()),
+            "precision": precision, "recall": recall, "auc": auc_score(p_stop, should_stop),
+            "ece": expected_calibration_error(p_stop, should_stop, bins),
+            "reliability": reliability_bins(p_stop, should_stop, bins)}
+
+
+def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: JudgeTraining,
+                   policy: Path | None = None, cache_dir: Path | None = None) -> dict:
+    """Retrain only the judge for each focal gamma, then evaluate policy + judge (DITA).
+
+    Effective states are collected once with the frozen policy from the training scenes
+    (judge training) and the val scenes (held-out judge metrics), cached in
+    ``effective_states/``; each gamma's judge is saved in ``judges/``; each evaluation on
+    the test episodes is a cell. gamma = 0 (cross entropy) is the reference of the paired
+    tests and is always included. Writes gamma.md, gamma.csv, gamma.json, gamma.png.
+    """
+    from ditaeval.agents.agents import build_agent
+    from ditaeval.agents.checkpoints import load_policy, save_judge
+    from ditaeval.evaluate.runner import resolve_checkpoints
+
+    policy_path = Path(policy) if policy else resolve_checkpoints("dita")["policy"]
+    if not policy_path.is_file():
+        raise DitaevalError(f"{policy_path}: no such policy checkpoint")
+    values = sorted({round(float(v), VALUE_DIGITS) for v in values} | {0.0})
+    if min(values) < 0:
+        raise DitaevalError(f"--values: focal gamma must be >= 0 (got {min(values)})")
+    episodes = Episodes(setup, ("test",), cache_dir, frame_features=True)
+    world = episodes.world
+    collect = {split: episodes.scene_names(split, frame_features=True) for split in ("train", "val")}
+    policy_checkpoint = load_policy(policy_path)
+    out = Path(out)
+    store = CellStore(out, {"ablation": "gamma", "agent": "dita",
+                            "checkpoint_sha256": checkpoint_hashes({"policy": policy_path}),
+                            "training": asdict(training),
+                            "collect_scenes": collect, **episodes.fingerprint()})
+
+    # 1. effective states, once (cached)
+    samples = {}
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True)) as progress:
+        for split, names in collect.items():
+            path = out / "effective_states" / f"{split}.npz"
+            if not path.is_file():
+                total = len(names) * training.collect_per_scene
+                task = progress.add_task(f"effective states ({split})", total=total)
+                arrays = collect_effective_states(
+                    world, names, policy_path, training.collect_per_scene,
+                    setup.seed + (0 if split == "train" else 1), training.collect_max_steps,
+                    setup.batch_size, lambda _r, task=task: progress.advance(task))
+                _save_npz(path, arrays)
+            with np.load(path) as data:
+                samples[split] = {name: data[name] for name in data.files}
+        found = len(samples["train"]["labels"])
+        if found < training.batch:
+            raise DitaevalError(f"the frozen policy chose Done with the target detected only {found} "
+                                f"times in the training scenes, fewer than one judge batch "
+                                f"({training.batch}); raise --collect-per-scene or lower --judge-batch")
+        # 2. one judge per gamma (cached)
+        frame_dim = world.load(collect["train"][0]).frame_features.dim
+        quality = {}
+        task = progress.add_task("judges", total=len(values))
+        for gamma in values:
+            path = out / "judges" / f"gamma={value_label(gamma)}.safetensors"
+            if not path.is_file():
+                judge, losses = train_judge(samples["train"]["inputs"], samples["train"]["labels"],
+                                            policy_checkpoint.embeddings.shape[1], frame_dim, gamma,
+                                            training)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                save_judge(path, judge, policy_checkpoint.embeddings, policy_checkpoint.box_rule,
+                           metadata={"ablation": {"focal_gamma": gamma, "updates": len(losses),
+                                                  "final_loss": losses[-1] if losses else None,
+                                                  "training": asdict(training)}})
+            from ditaeval.agents.checkpoints import load_judge
+
+            loaded = load_judge(path)
+            quality[gamma] = judge_quality(loaded.model, samples["val"]["inputs"], samples["val"]["labels"])
+            quality[gamma]["updates"] = loaded.metadata["ablation"]["updates"]
+            progress.advance(task)
+
+    # 3. evaluation cells
+    cells = [Cell(f"test-gamma={value_label(g)}", "test", {"gamma": g}) for g in values]
+
+    def evaluate(cell: Cell, on_record):
+        judge_path = out / "judges" / f"gamma={value_label(cell.settings['gamma'])}.safetensors"
+        return episodes.evaluate("test", lambda slots: build_agent(
+            "dita", slots, policy=policy_path, judge=judge_path), on_record)
+
+    results = run_cells(store, cells, lambda cell: len(episodes.specs["test"]), evaluate, "gamma sweep")
+    table = paired_table({value_label(g): results[f"test-gamma={value_label(g)}"] for g in values},
+                         value_label(0.0), setup.bootstrap_resamples, setup.bootstrap_seed)
+    table.insert(0, "gamma", values)
+    for name in ("samples", "positives", "updates", "precision", "recall", "auc", "ece"):
+        table.insert(len(table.columns), f"judge_{name}", [quality[g][name] for g in values])
+    write_table_csv(out / "gamma.csv", table)
+    reliability = pd.concat([quality[g]["reliability"].assign(gamma=g) for g in values], ignore_index=True)
+    write_table_csv(out / "gamma_reliability.csv", reliability)
+    report = {"ablation": "gamma", "values": values, "reference": 0.0,
+              "train_samples": int(len(samples["train"]["labels"])),
+              "train_positives": int((samples["train"]["labels"] == 0).sum()),
+              "heldout_samples": int(len(samples["val"]["labels"])),
+              "episodes": len(episodes.specs["test"]), "policy": str(policy_path),
+              "rows": [{k: _json_number(row[k]) for k in (
+                  "gamma", "judge_precision", "judge_recall", "judge_auc", "judge_ece", "n", "sr",
+                  "sr_low", "sr_high", "spl", "spl_low", "spl_high", "d_sr", "mcnemar_p", "holm_p")}
+                  for row in table.to_dict("records")]}
+    atomic_write_json(out / "gamma.json", report)
+    from ditaeval.evaluate.failures import save_figure
+
+    save_figure(gamma_figure(table, quality), out / "gamma.png")
+    atomic_write_text(out / "gamma.md", gamma_markdown(table, report))
+    return report
+
+
+def gamma_markdown(table: pd.DataFrame, report: dict) -> str:
+    lines = ["# Ablation: focal gamma of the judge (paper eq. 1)", "",
+             f"Effective states of the frozen policy ({report['policy']}): "
+             f"{report['train_samples']} from the training scenes ({report['train_positives']} "
+             f"'stop'), used to retrain only the judge for each gamma; {report['heldout_samples']} "
+             "from the val scenes for the judge metrics (precision and recall of 'stop' at "
+             "P(stop) >= 0.5, ROC AUC, expected calibration error over 10 bins). gamma = 0 is "
+             "cross entropy and the reference of the paired tests on the test episodes.", "",
+             "| gamma | updates | precision | recall | AUC | ECE |", "|---:|---:|---:|---:|---:|---:|"]
+    for row in table.to_dict("records"):
+        lines.append(f"| {row['gamma']:g} | {row['judge_updates']} | {_fmt(row['judge_precision'])} | "
+                     f"{_fmt(row['judge_recall'])} | {_fmt(row['judge_auc'])} | {_fmt(row['judge_ece'])} |")
+    lines += ["", "## DITA with each judge, test episodes", "",
+              table_markdown(table, "gamma", value_label(0.0)), "![gamma ablation](gamma.png)", ""]
+    return "\n".join(lines)
+
+
+def _fmt(value) -> str:
+    return "-" if value is None or (isinstance(value, float) and np.isnan(value)) else f"{value:.3f}"
+
+
+def gamma_figure(table: pd.DataFrame, quality: dict):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 3, figsize=(14, 4))
+    x = table["gamma"].to_numpy()
+    for metric, name in (("sr", "SR"), ("spl", "SPL")):
+        y = table[metric].to_numpy() * 100
+        axes[0].errorbar(x, y, yerr=[y - table[f"{metric}_low"].to_numpy() * 100,
+                                     table[f"{metric}_high"].to_numpy() * 100 - y],
+                         marker="o", capsize=3, label=name)
+    axes[0].set_xlabel("focal gamma")
+    axes[0].set_ylabel("%")
+    axes[0].set_title("DITA on test (95% intervals)")
+    axes[0].legend()
+    for column, name in (("judge_precision", "precision"), ("judge_recall", "recall"),
+                         ("judge_auc", "AUC"), ("judge_ece", "ECE")):
+        axes[1].plot(x, table[column].to_numpy(dtype=float), marker="o", label=name)
+    axes[1].set_xlabel("focal gamma")
+    axes[1].set_title("judge on held-out effective states")
+    axes[1].legend(fontsize=8)
+    axes[2].plot([0, 1], [0, 1], color="grey", linestyle=":")
+    for gamma, q in quality.items():
+        bins = q["reliability"]
+        used = bins[bins["count"] > 0]
+        axes[2].plot(used["mean_prob"], used["observed"], marker="o", label=f"gamma {gamma:g}")
+    axes[2].set_xlabel("predicted P(stop)")
+    axes[2].set_ylabel("observed share that should stop")
+    axes[2].set_title("reliability (held-out)")
+    axes[2].legend(fontsize=8)
     figure.tight_layout()
     return figure

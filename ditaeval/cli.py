@@ -17,6 +17,8 @@ def _register() -> None:
 
     app.add_typer(world_app, name="world")
     app.command("episodes")(episodes_command)
+    from ditaeval.train.commands import train_command
+    app.command("train")(train_command)
     from ditaeval.evaluate.commands import compare_command, report_command, run_command
     app.command("run")(run_command)
     app.command("compare")(compare_command)
@@ -24,6 +26,10 @@ def _register() -> None:
     from ditaeval.evaluate.ablate_commands import ablate_app, failures_command
     app.command("failures")(failures_command)
     app.add_typer(ablate_app, name="ablate")
+    from ditaeval.viewer.commands import view_app
+    app.add_typer(view_app, name="view")
+    from ditaeval.agents.commands import checkpoints_app
+    app.add_typer(checkpoints_app, name="checkpoints")
 
 
 _register()

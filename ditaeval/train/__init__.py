@@ -1,0 +1,1 @@
+"""``ditaeval train``: batched synchronous A3C (A2C) for MJOLNIR-o, and DITA's judge."""

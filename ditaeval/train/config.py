@@ -1,0 +1,116 @@
+"""Hyper-parameters of ``ditaeval train``, one visible dataclass per preset.
+
+``paper`` is the original setting (ORIGINAL_SYSTEM.md section 5 and the paper's
+Appendix C). ``reduced`` is what fits about 20 minutes on one CPU core and still learns;
+it makes the shipped checkpoints. ``smoke`` runs in seconds, for tests.
+
+Units: episodes count finished training episodes (every worker together); steps are
+environment steps of one episode; ``rollout_steps`` is the n of the n-step return.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+from ditaeval.errors import DitaevalError
+
+# The paper trains policy and judge jointly for 1.6M episodes, then freezes the judge
+# while the policy continues to 3.0M: the judge learns during the first 1.6/3.0 of training.
+PAPER_JOINT_FRACTION = 1.6 / 3.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything the trainer reads. Change a preset with ``dataclasses.replace``."""
+
+    preset: str
+    # -- episodes ------------------------------------------------------------------------
+    total_episodes: int  # finished training episodes over all workers
+    num_envs: int  # episodes stepped together (the workers of A3C)
+    max_episode_steps: int = 30  # training episodes end after this many actions
+    scenes_per_room: int | None = None  # None: every scene of the split; k: its first k per room
+    # -- actor-critic --------------------------------------------------------------------
+    rollout_steps: int = 50  # n of the n-step return (A3C's num_steps)
+    gamma: float = 0.99
+    gae_lambda: float = 1.0  # GAE tau; 1.0 = plain n-step returns as the original
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5  # loss = policy + value_coef * 0.5 * (R - V)^2, as the original
+    max_grad_norm: float = 100.0
+    learning_rate: float = 1e-4
+    amsgrad: bool = True  # the original's shared Adam uses amsgrad
+    train_gcn: bool = True  # False: the GCN (A, W0-W3) stays at its seeded init (trainer doc)
+    # -- rewards (ORIGINAL_SYSTEM.md section 3) -----------------------------------------
+    step_penalty: float = -0.01
+    success_reward: float = 5.0
+    parent_shaping: bool = True  # MJOLNIR: first sight of a parent of the target
+    dita_shaping: bool = False  # DITA's episode class: -0.03 standing still, +1e-4 x box growth
+    # -- judge (DITA only) ---------------------------------------------------------------
+    judge_buffer: int = 64  # one focal-loss update per full buffer
+    judge_learning_rate: float = 1e-4
+    judge_positive_reward: float = 4.0  # a Done step with reward >= this is "stop"
+    judge_joint_fraction: float = PAPER_JOINT_FRACTION  # then the judge is frozen
+    focal_gamma: float = 0.7
+    # -- validation and checkpoints --------------------------------------------------------
+    val_interval_episodes: int = 100_000  # validate and checkpoint this often
+    val_per_scene: int = 4  # fixed val episodes per val scene
+    val_seed: int = 12345
+    val_batch_size: int = 128
+    threshold: float = 1.5  # DITA's fusion threshold at validation (paper eq. 2)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    def with_overrides(self, **overrides) -> TrainConfig:
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise DitaevalError(f"unknown training setting {unknown[0]!r}")
+        return replace(self, **overrides)
+
+
+PAPER = TrainConfig(
+    preset="paper",
+    total_episodes=3_000_000,
+    num_envs=8,
+    rollout_steps=50,
+    learning_rate=1e-4,
+    val_interval_episodes=100_000,
+    val_per_scene=4,
+)
+
+REDUCED = TrainConfig(
+    preset="reduced",
+    total_episodes=24_000,
+    num_envs=128,
+    rollout_steps=10,
+    gae_lambda=0.95,
+    learning_rate=7e-4,
+    amsgrad=False,
+    max_grad_norm=10.0,
+    train_gcn=False,
+    val_interval_episodes=4_000,
+    val_per_scene=2,
+)
+
+SMOKE = TrainConfig(
+    preset="smoke",
+    total_episodes=48,
+    num_envs=8,
+    scenes_per_room=1,
+    rollout_steps=8,
+    learning_rate=7e-4,
+    train_gcn=False,
+    judge_buffer=8,
+    val_interval_episodes=24,
+    val_per_scene=1,
+    val_batch_size=32,
+)
+
+PRESETS: dict[str, TrainConfig] = {c.preset: c for c in (REDUCED, PAPER, SMOKE)}
+
+
+def preset(name: str) -> TrainConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise DitaevalError(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}") from None

@@ -1,0 +1,133 @@
+"""``ditaeval train`` end to end: smoke training, checkpoints that load, determinism, resume."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from ditaeval.cli import app
+from ditaeval.io import read_jsonl
+from ditaeval.train.config import SMOKE
+from ditaeval.train.trainer import TrainOptions, train
+
+runner = CliRunner()
+SCENE = "FloorPlan227"
+
+
+def _real_args(reference_data: Path, cache_dir: Path) -> list[str]:
+    """The one real scene serves as both training and validation scene."""
+    return ["--agent", "mjolnir-o", "--preset", "smoke", "--data-dir", str(reference_data),
+            "--cache-dir", str(cache_dir), "--train-scenes", SCENE, "--val-scenes", SCENE]
+
+
+def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False):
+    return TrainOptions(agent="mjolnir-o", config=SMOKE, out=out, seed=3, resume=resume,
+                        command="test", data_dir=reference_data, cache_dir=cache_dir,
+                        train_scenes=[SCENE], val_scenes=[SCENE])
+
+
+def _files(out: Path) -> dict[str, bytes]:
+    """The checkpoint and logs (bytes), and the resume state but its wall-clock time."""
+    names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl"]
+    files = {name: (out / name).read_bytes() for name in names}
+    state = torch.load(out / "resume.pt", weights_only=True)
+    counters = json.loads(state.pop("counters"))
+    counters.pop("wall_seconds")
+    files["counters"] = json.dumps(counters, sort_keys=True).encode()
+    buffer = io.BytesIO()
+    torch.save({key: state[key] for key in sorted(state)}, buffer)
+    files["resume-state"] = hashlib.sha256(buffer.getvalue()).hexdigest().encode()
+    return files
+
+
+def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
+        reference_data, cache_dir, tmp_path):
+    out = tmp_path / "mjolnir"
+    result = runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "best val SR" in result.output
+
+    from ditaeval.agents.agents import build_agent
+    from ditaeval.agents.checkpoints import load_policy
+
+    checkpoint = load_policy(out / "policy.safetensors")
+    assert checkpoint.box_rule == "mean"  # mjolnir-o's default
+    training = checkpoint.metadata["training"]
+    assert training["command"].startswith("ditaeval train --agent mjolnir-o --preset smoke")
+    assert training["seed"] == 0 and training["preset"] == "smoke"
+    # The kept checkpoint is the best validation's: its step counts are that moment's.
+    assert checkpoint.metadata["steps"]["episodes"] == checkpoint.metadata["validation"]["episodes"]
+    assert 0.0 <= checkpoint.metadata["validation"]["sr"] <= 1.0
+    assert checkpoint.metadata["relation_prior"]["source"]["scenes"] == [SCENE]
+    assert build_agent("mjolnir-o", 4, policy=checkpoint).name == "mjolnir-o"
+
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["wall_seconds"] > 0
+    train_log = read_jsonl(out / "logs" / "train.jsonl")
+    assert [r["update"] for r in train_log] == list(range(1, len(train_log) + 1))
+    assert (out / "logs" / "val_sr.png").is_file() and (out / "logs" / "train.csv").is_file()
+
+    run_out = tmp_path / "run"
+    evaluated = runner.invoke(app, ["run", "--agent", "mjolnir-o", "--policy",
+                                    str(out / "policy.safetensors"), "--data-dir",
+                                    str(reference_data), "--cache-dir", str(cache_dir),
+                                    "--scenes", SCENE, "--per-scene", "2", "--out", str(run_out)])
+    assert evaluated.exit_code == 0, evaluated.output
+    assert len(read_jsonl(run_out / "episodes.jsonl")) == 2
+
+
+def test_same_seed_gives_identical_checkpoint_bytes(reference_data, cache_dir, tmp_path):
+    out = tmp_path / "run"
+    train(_options(reference_data, cache_dir, out))
+    first = _files(out)
+    shutil.rmtree(out)
+    train(_options(reference_data, cache_dir, out))
+    assert _files(out) == first
+
+
+def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_dir, tmp_path):
+    straight = tmp_path / "straight"
+    train(_options(reference_data, cache_dir, straight))
+
+    interrupted = tmp_path / "interrupted"
+
+    def stop_after_first_validation(event: dict) -> None:
+        if "validation" in event:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(_options(reference_data, cache_dir, interrupted), stop_after_first_validation)
+    partial = read_jsonl(interrupted / "logs" / "val.jsonl")
+    assert len(partial) == 1
+    # Work done after the checkpoint is dropped on resume: append a line a kill would leave.
+    with open(interrupted / "logs" / "train.jsonl", "a") as handle:
+        handle.write('{"update": 999')
+    result = train(_options(reference_data, cache_dir, interrupted, resume=True))
+    assert result.episodes >= SMOKE.total_episodes
+    assert _files(interrupted) == _files(straight)
+
+
+def test_train_refuses_bad_input_with_one_line(reference_data, cache_dir, tmp_path):
+    base = _real_args(reference_data, cache_dir)
+    missing = runner.invoke(app, ["train", *base, "--out", str(tmp_path / "none"), "--resume"])
+    assert missing.exit_code == 2 and "no training state" in missing.output
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "other.txt").write_text("x")
+    refused = runner.invoke(app, ["train", *base, "--out", str(busy)])
+    assert refused.exit_code == 2 and "already holds files" in refused.output
+    for flag, value in (("--agent", "oracle"), ("--preset", "huge"), ("--box", "median"),
+                        ("--device", "tpu")):
+        args = [a if a != "mjolnir-o" or flag != "--agent" else value for a in base]
+        if flag != "--agent":
+            args = [*base, flag, value]
+        bad = runner.invoke(app, ["train", *args, "--out", str(tmp_path / flag.strip("-"))])
+        assert bad.exit_code == 2, (flag, bad.output)
+        assert "Traceback" not in bad.output

@@ -1,0 +1,61 @@
+"""``ditaeval view ...``: open a logged episode in the browser (viser)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ditaeval.cliutil import CacheDir, DataDir, user_errors
+
+view_app = typer.Typer(no_args_is_help=True, help="Look at logged episodes in a 3D viewer (viser, in the browser).")
+
+
+@view_app.command("episode")
+@user_errors
+def episode_command(
+    episode_id: Annotated[int, typer.Argument(metavar="ID", help="Episode id (the `id` of episodes.jsonl).")],
+    run: Annotated[Path | None, typer.Option("--run", help="Run folder; default: the latest under runs/.")] = None,
+    host: Annotated[str, typer.Option("--host", help="Address to listen on (loopback by default).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", help="Port; a busy one moves to the next free port.")] = 8080,
+    export_html: Annotated[Path | None, typer.Option(
+        "--export-html", help="Write a standalone HTML page of the episode to FILE and exit.")] = None,
+    data_dir: DataDir = None,
+    cache_dir: CacheDir = None,
+) -> None:
+    """Show one episode: scene, trajectory with S/E/R markers, shortest path, agent, step by step.
+
+    R marks a run of at least 4 consecutive rotations (RotateLeft/RotateRight) at one position.
+    """
+    from ditaeval.viewer.episode import load_run, open_run_world
+
+    loaded = load_run(run)
+    loaded.record(episode_id)
+    world = open_run_world(loaded, data_dir, cache_dir)
+    if export_html is not None:
+        from ditaeval.io import atomic_write_text
+        from ditaeval.viewer.app import export_html as export
+
+        atomic_write_text(export_html, export(loaded, world, episode_id))
+        typer.echo(f"wrote {export_html} (episode {episode_id} of {loaded.folder}); open it in a browser")
+        return
+
+    import threading
+
+    from ditaeval.viewer.app import failure_categories, serve, wait_forever
+
+    viewer, url, busy = serve(loaded, world, episode_id, host, port)
+    if busy:
+        typer.echo(f"port {port} is busy; using {viewer.server.get_port()}", err=True)
+    typer.echo(f"viewer: {url}  (episode {episode_id} of {loaded.folder}; Ctrl-C to stop)")
+
+    def categorize() -> None:  # loads every scene of the run: after the page is up
+        try:
+            viewer.set_categories(failure_categories(world, list(loaded.records.values())))
+        except Exception as err:  # the filter stays at outcome only; the viewer keeps running
+            typer.echo(f"warning: failure categories unavailable ({err}); filtering by outcome only", err=True)
+
+    threading.Thread(target=categorize, name="viewer-categories", daemon=True).start()
+    wait_forever(viewer)
+    typer.echo("viewer stopped")

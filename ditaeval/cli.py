@@ -26,6 +26,8 @@ def _register() -> None:
     from ditaeval.evaluate.ablate_commands import ablate_app, failures_command
     app.command("failures")(failures_command)
     app.add_typer(ablate_app, name="ablate")
+    from ditaeval.viewer.commands import view_app
+    app.add_typer(view_app, name="view")
     from ditaeval.agents.commands import checkpoints_app
     app.add_typer(checkpoints_app, name="checkpoints")
 

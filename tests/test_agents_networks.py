@@ -99,6 +99,9 @@ def test_eval_cache_is_reused_and_dropped_when_weights_change():
     inputs = make_inputs(9)
     with torch.no_grad():
         first = policy(*inputs)
+        reference = policy.forward_reference(*inputs)
+        for fast, ref in zip(first[:2] + first[2], reference[:2] + reference[2], strict=True):
+            torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)  # cached + folded path
         cached = len(policy._pattern_cache)
         again = policy(*inputs)
         torch.testing.assert_close(first[0], again[0], atol=0, rtol=0)

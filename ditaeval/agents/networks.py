@@ -22,7 +22,8 @@ Two ways to compute the same forward pass:
   W0_e^T)``; the first three layers depend on d only, so identical detection rows of a
   batch are computed once (``torch.unique``); with gradients off in eval mode, the last
   layer's detection-only part ``A (H3 W3_h^T)`` is cached per detection pattern and
-  reused across calls while the weights stay unchanged.
+  reused across calls while the weights stay unchanged, and ``final_mapping`` is folded
+  into the LSTM's input weights (one GEMM per step for all gates).
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ class MjolnirO(nn.Module):
         self.critic_linear = nn.Linear(config.hidden_size, 1)
         self._pattern_cache: dict[bytes, torch.Tensor] = {}
         self._pattern_cache_key: tuple | None = None
+        self._folded: tuple[torch.Tensor, torch.Tensor] | None = None
 
     # -- shared pieces -----------------------------------------------------------------------
     def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,15 +112,41 @@ class MjolnirO(nn.Module):
         zeros = torch.zeros(batch, self.config.hidden_size)
         return zeros, zeros.clone()
 
-    def _head(self, detection_part, context, prev_action_probs, hidden):
-        """From the last GCN layer's detection-only term [B, N] to logits, value, (h, c)."""
+    def _head(self, detection_part, context, prev_action_probs, hidden, folded=None):
+        """From the last GCN layer's detection-only term [B, N] to logits, value, (h, c).
+
+        ``folded``: the eval-time weights of ``_folded_weights`` (final_mapping folded into
+        the LSTM's input weights, one GEMM for all gates), else the modules as they are.
+        """
         w3_context = self.W3.weight[:, self.config.gcn_node_out:]  # [1, 5]
         context_term = torch.matmul(self.A, context @ w3_context.T).squeeze(-1)  # [B, N]
-        gcn = self.final_mapping(F.relu(detection_part + context_term))
+        gcn_nodes = F.relu(detection_part + context_term)  # [B, N]
         action = F.relu(self.embed_action(prev_action_probs))
-        features = torch.cat([action, context.flatten(1), gcn], dim=1)
-        h, c = self.lstm(features, hidden)
+        if folded is None:
+            features = torch.cat([action, context.flatten(1), self.final_mapping(gcn_nodes)], dim=1)
+            h, c = self.lstm(features, hidden)
+        else:
+            weight, bias = folded
+            inputs = torch.cat([action, context.flatten(1), gcn_nodes, hidden[0]], dim=1)
+            gates = torch.addmm(bias, inputs, weight.T)
+            in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
+            c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+            h = torch.sigmoid(out_gate) * torch.tanh(c)
         return self.actor_linear(h), self.critic_linear(h), (h, c)
+
+    def _folded_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """LSTM gate weights over [action | context | GCN nodes (N) | h] and their bias.
+
+        W_ih's GCN block times final_mapping replaces the 512-wide GCN output by the N node
+        values (exact algebra: W (M x + m) = (W M) x + W m), so a step costs one GEMM of
+        width 10 + 5N + N + H instead of 10 + 5N + 512 + H, plus no final_mapping.
+        """
+        split = self.config.action_embed + CONTEXT_WIDTH * self.config.num_classes
+        w_ih = self.lstm.weight_ih
+        w_gcn = w_ih[:, split:]  # [4H, 512]
+        weight = torch.cat([w_ih[:, :split], w_gcn @ self.final_mapping.weight, self.lstm.weight_hh], 1)
+        bias = self.lstm.bias_ih + self.lstm.bias_hh + w_gcn @ self.final_mapping.bias
+        return weight, bias
 
     def _detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
         """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
@@ -136,11 +164,15 @@ class MjolnirO(nn.Module):
     def _weights_key(self) -> tuple:
         return tuple((id(p), p._version) for p in self.parameters())
 
-    def _cached_detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
+    def _refresh_eval_cache(self) -> None:
+        """Drop what was computed from other weights (any in-place update bumps a version)."""
         key = self._weights_key()
         if key != self._pattern_cache_key:
             self._pattern_cache = {}
+            self._folded = self._folded_weights()
             self._pattern_cache_key = key
+
+    def _cached_detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
         rows = patterns.numpy()
         keys = [row.tobytes() for row in rows]
         missing = [index for index, k in enumerate(keys) if k not in self._pattern_cache]
@@ -161,12 +193,15 @@ class MjolnirO(nn.Module):
         """
         detection = detection.to(torch.float32)
         patterns, inverse = torch.unique(detection.detach(), dim=0, return_inverse=True)
+        folded = None
         if not self.training and not torch.is_grad_enabled():
+            self._refresh_eval_cache()
             unique_part = self._cached_detection_part(patterns.contiguous())
+            folded = self._folded
         else:
             unique_part = self._detection_part(patterns)
         return self._head(unique_part[inverse], context.to(torch.float32),
-                          prev_action_probs.to(torch.float32), hidden)
+                          prev_action_probs.to(torch.float32), hidden, folded)
 
     def forward_reference(self, detection: torch.Tensor, context: torch.Tensor,
                           prev_action_probs: torch.Tensor,

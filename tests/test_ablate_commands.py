@@ -111,12 +111,13 @@ def test_threshold_sweep_paired_and_equal_to_run_at_1_5(tmp_path, tiny_data, che
 def test_threshold_sweep_refuses_other_checkpoints_in_the_same_folder(tmp_path, tiny_data, checkpoints,
                                                                       cache_dir):
     out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "sweep.json").write_text('{"ablation": "threshold", "made": "with other checkpoints"}')
     common = ["--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 1, "--out", out,
-              "--judge", checkpoints["judge"]]
-    invoke("ablate", "threshold", "--values", "1.5", "--policy", checkpoints["policy-largest"], *common)
-    result = CliRunner().invoke(app, ["ablate", "threshold", "--values", "1.5", "--policy",
-                                      str(checkpoints["policy-mean"]), *map(str, common)])
+              "--judge", checkpoints["judge"], "--policy", checkpoints["policy-mean"]]
+    result = CliRunner().invoke(app, ["ablate", "threshold", "--values", "1.5", *map(str, common)])
     assert result.exit_code == 2 and "other settings" in result.output
+    assert not (out / "cells").exists()
     bad = CliRunner().invoke(app, ["ablate", "threshold", "--values", "x", *map(str, common)])
     assert bad.exit_code == 2 and "--values" in bad.output
 

@@ -106,3 +106,15 @@ def test_cells_are_reused_and_other_sweeps_refused(tmp_path):
     assert calls[3:] == ["v=1"] and again == first
     with pytest.raises(DitaevalError, match="other settings"):
         CellStore(tmp_path, {"kind": "test", "seed": 1})
+
+
+def test_a_damaged_cell_file_is_refused(tmp_path):
+    cell = Cell("only", "val", {})
+    store = CellStore(tmp_path, {"kind": "test"})
+    store.save(cell, [{"id": 0}])
+
+    def evaluate(cell, on_record):
+        raise AssertionError("a finished cell must not be recomputed")
+
+    with pytest.raises(DitaevalError, match="delete the file"):
+        run_cells(store, [cell], lambda c: 2, evaluate, "t")

@@ -203,6 +203,10 @@ def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[
     for cell in cells:
         if store.done(cell):
             results[cell.name] = store.load(cell)
+            if len(results[cell.name]) != episodes_per_cell(cell):
+                raise DitaevalError(f"{store.path(cell)} holds {len(results[cell.name])} episodes, "
+                                    f"the cell has {episodes_per_cell(cell)}; delete the file to "
+                                    "recompute it")
     total = sum(episodes_per_cell(cell) for cell in todo)
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[cell]}"), TimeElapsedColumn(), TimeRemainingColumn())

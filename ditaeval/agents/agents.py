@@ -58,10 +58,9 @@ class PolicyAgent:
         self.num_slots = num_slots
         self.policy = policy.eval()
         self.encoder = encoder
-        hidden = policy.config.hidden_size
-        self.h = torch.zeros(num_slots, hidden)
-        self.c = torch.zeros(num_slots, hidden)
-        self.prev_probs = torch.zeros(num_slots, policy.config.num_actions)
+        self.device = policy.A.device  # the memory lives where the network does
+        self.h, self.c = policy.initial_state(num_slots)
+        self.prev_probs = torch.zeros(num_slots, policy.config.num_actions, device=self.device)
         self.scenes: list[Scene | None] = [None] * num_slots
         self.targets = np.full(num_slots, -1, dtype=np.int64)
 
@@ -70,7 +69,7 @@ class PolicyAgent:
         for slot, spec, scene in zip(slots.tolist(), episodes, scenes, strict=True):
             self.scenes[slot] = scene
             self.targets[slot] = CLASS_INDEX[spec.target]
-        index = torch.from_numpy(slots)
+        index = torch.from_numpy(slots).to(self.device)
         self.h[index] = 0.0
         self.c[index] = 0.0
         self.prev_probs[index] = 0.0
@@ -84,15 +83,16 @@ class PolicyAgent:
         for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
             detection[rows] = self.encoder.detection(scene, states[rows])
             context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
-        index = torch.from_numpy(slots)
+        index = torch.from_numpy(slots).to(self.device)
         with torch.no_grad():
-            logits, _, (h, c) = self.policy(torch.from_numpy(detection), torch.from_numpy(context),
+            logits, _, (h, c) = self.policy(torch.from_numpy(detection).to(self.device),
+                                            torch.from_numpy(context).to(self.device),
                                             self.prev_probs[index], (self.h[index], self.c[index]))
             probs = torch.softmax(logits, dim=1)
         self.h[index] = h
         self.c[index] = c
         self.prev_probs[index] = probs
-        return probs.double().numpy()
+        return probs.double().cpu().numpy()
 
     def _detected(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         detected = np.empty(len(slots), dtype=bool)
@@ -171,7 +171,8 @@ class DitaAgent(PolicyAgent):
                 inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
                                                               self.targets[slots[picked]])
             with torch.no_grad():
-                p_d[rows_detected] = self.judge(torch.from_numpy(inputs))[:, 0].double().numpy()
+                stop = self.judge(torch.from_numpy(inputs).to(self.device))[:, 0]
+            p_d[rows_detected] = stop.double().cpu().numpy()
         control = fused_control(probs, p_d, detected, uniforms, self.threshold)
         return StepResult(action=control.action, p_lambda=probs[:, DONE].copy(), p_d=p_d,
                           decision=control.decision, policy_action=control.policy_action)
@@ -189,7 +190,7 @@ def _as_policy(policy, box_rule: str | None):
         model, rule = policy, box_rule or "largest"
     else:
         raise DitaevalError("this agent needs a policy checkpoint (--policy PATH)")
-    return model, ObservationEncoder(model.all_glove.numpy(), rule)
+    return model, ObservationEncoder(model.all_glove.cpu().numpy(), rule)
 
 
 def _as_judge(judge, policy_model: MjolnirO, box_rule: str | None):
@@ -197,14 +198,14 @@ def _as_judge(judge, policy_model: MjolnirO, box_rule: str | None):
     from ditaeval.agents.embeddings import embedding_hash
 
     if isinstance(judge, str | Path):
-        judge = load_judge(judge, embedding_sha256=embedding_hash(policy_model.all_glove.numpy()))
+        judge = load_judge(judge, embedding_sha256=embedding_hash(policy_model.all_glove.cpu().numpy()))
     if isinstance(judge, JudgeCheckpoint):
         model, rule = judge.model, box_rule or judge.metadata["box_rule"]
     elif isinstance(judge, Judge):
         model, rule = judge, box_rule or "largest"
     else:
         raise DitaevalError("agent dita needs a judge checkpoint (--judge PATH)")
-    return model, ObservationEncoder(policy_model.all_glove.numpy(), rule)
+    return model, ObservationEncoder(policy_model.all_glove.cpu().numpy(), rule)
 
 
 def build_agent(name: str, num_slots: int, policy=None, judge=None,

@@ -161,7 +161,7 @@ class PolicyCheckpoint:
 
     @property
     def embeddings(self) -> np.ndarray:
-        return self.model.all_glove.numpy().copy()
+        return self.model.all_glove.cpu().numpy().copy()
 
 
 def save_policy(path: str | Path, model: MjolnirO, box_rule: str, prior: RelationPrior,
@@ -170,7 +170,7 @@ def save_policy(path: str | Path, model: MjolnirO, box_rule: str, prior: Relatio
     metrics (any JSON-ready dict, keys other than the reserved ones). Returns the header."""
     if box_rule not in BOX_RULES:
         raise DitaevalError(f"unknown box rule {box_rule!r}: use one of {', '.join(BOX_RULES)}")
-    embeddings = model.all_glove.numpy()
+    embeddings = model.all_glove.detach().cpu().numpy()
     header = _caller_sections(metadata)
     header.update(kind="policy", network="mjolnir-o", config=model.config.to_dict(),
                   classes={"count": model.config.num_classes, "sha256": class_list_hash()},

@@ -109,7 +109,7 @@ class MjolnirO(nn.Module):
     # -- shared pieces -----------------------------------------------------------------------
     def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Zero (h, c), float32 [batch, hidden_size] each."""
-        zeros = torch.zeros(batch, self.config.hidden_size)
+        zeros = torch.zeros(batch, self.config.hidden_size, device=self.A.device)
         return zeros, zeros.clone()
 
     def _head(self, detection_part, context, prev_action_probs, hidden, folded=None):
@@ -173,7 +173,7 @@ class MjolnirO(nn.Module):
             self._pattern_cache_key = key
 
     def _cached_detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
-        rows = patterns.numpy()
+        rows = patterns.cpu().numpy()
         keys = [row.tobytes() for row in rows]
         missing = [index for index, k in enumerate(keys) if k not in self._pattern_cache]
         if missing:

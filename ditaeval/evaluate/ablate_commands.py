@@ -31,10 +31,10 @@ def world_of_run(manifest: dict, data_dir: Path | None, cache_dir: Path | None):
 @user_errors
 def failures_command(
     run: Annotated[Path, typer.Argument(help="A run folder made by `ditaeval run`.")],
-    narrow_goal_positions: Annotated[int, typer.Option(
+    narrow_goal_positions: Annotated[int | None, typer.Option(
         "--narrow-goal-positions",
         help="A goal region covering at most this many grid positions counts as narrow "
-             "(needs_precise_path).")] = 10,
+             "(needs_precise_path); default 20 (1.25 m^2).")] = None,
     examples_per_category: Annotated[int, typer.Option("--examples", help="Example ids per category.")] = 5,
     data_dir: DataDir = None, cache_dir: CacheDir = None, as_json: Json = False,
 ) -> None:
@@ -45,6 +45,7 @@ def failures_command(
     """
     from ditaeval.evaluate.failures import (
         CATEGORY_LABELS,
+        DEFAULT_NARROW_GOAL_POSITIONS,
         FAILURE_CATEGORIES,
         categorize_records,
         category_counts,
@@ -55,6 +56,8 @@ def failures_command(
     from ditaeval.evaluate.runner import load_run
     from ditaeval.world.classes import ROOM_LABELS
 
+    if narrow_goal_positions is None:
+        narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
     if narrow_goal_positions < 0:
         raise DitaevalError(f"--narrow-goal-positions must be >= 0 (got {narrow_goal_positions})")
     manifest, records = load_run(run)

@@ -358,7 +358,14 @@ class Episodes:
 
         scenes = {"train": self.setup.train_scenes, "val": self.setup.val_scenes,
                   "test": self.setup.test_scenes}[split]
-        names = self.world.scene_names(None if scenes else split, list(scenes) if scenes else None)
+        if scenes:
+            names = self.world.scene_names(None, list(scenes))
+        else:
+            try:
+                names = self.world.scene_names(split)
+            except DitaevalError:
+                raise DitaevalError(f"{self.world.describe_short()} holds no scene of the {split} "
+                                    f"split; name the scenes to use with --{split}-scenes") from None
         if frame_features:
             check_frame_features("dita", self.world, names)
         return names

@@ -18,8 +18,11 @@ of stopping (the paper's subject), then errors of navigation, refined by the sce
 5. ``needs_precise_path``: the episode ran out of steps, the target was detected at some
    step but never visible, and the goal region of (scene, target) is narrow: its goal
    states (where the target is visible) cover at most ``narrow_goal_positions`` of the
-   scene's 0.25 m grid positions (default 10, i.e. 0.625 m^2). The paper's failure case:
-   the agent sees the target but must reach a small patch of floor to be close enough.
+   scene's 0.25 m grid positions (default 20, i.e. 1.25 m^2: under a fifth of the ~7 m^2
+   disc of radius 1.5 m from which an unobstructed object is visible). The paper's
+   failure case: the agent sees the target but must reach a small patch of floor to be
+   close enough (built-in kitchens FloorPlan31-35: 3 of 27 (scene, target) pairs are
+   narrow by this rule; the real FloorPlan227: none, its goal regions cover 50-117).
 6. ``did_not_approach``: the episode ran out of steps, the target was detected at some
    step but never visible (and its goal region is not narrow).
 7. ``never_detected``: the episode ran out of steps and the target was never detected.
@@ -64,7 +67,7 @@ CATEGORY_LABELS = {
     "did_not_approach": "target detected, never visible (did not approach)",
     "never_detected": "target never detected",
 }
-DEFAULT_NARROW_GOAL_POSITIONS = 10
+DEFAULT_NARROW_GOAL_POSITIONS = 20
 _REQUIRED_FIELDS = ("id", "scene", "room", "target", "agent", "steps", "success", "ended_by")
 _REQUIRED_STEP_FIELDS = ("action", "decision", "policy_action", "detected", "visible")
 

@@ -128,3 +128,23 @@ def test_judge_input_without_frame_features_is_one_line_error(scene):
 def test_unknown_box_rule():
     with pytest.raises(DitaevalError, match="unknown box rule"):
         ObservationEncoder(builtin_embeddings(), "median")
+
+
+def test_glove_file_is_used_when_given(tmp_path):
+    from ditaeval.agents.embeddings import class_embeddings
+
+    rng = np.random.default_rng(0)
+    vectors = rng.standard_normal((len(CLASSES), 300)).astype(np.float32)
+    path = tmp_path / "glove_thorv1_300.hdf5"
+    with h5py.File(path, "w") as handle:
+        for name, vector in zip(CLASSES, vectors, strict=True):
+            handle[name] = vector
+    np.testing.assert_array_equal(class_embeddings(path), vectors)
+    assert ObservationEncoder(class_embeddings(path)).embed_dim == 300
+    with h5py.File(path, "a") as handle:
+        del handle["Television"]
+    with pytest.raises(DitaevalError, match="no vector for class Television"):
+        class_embeddings(path)
+    (tmp_path / "junk.hdf5").write_bytes(b"not hdf5")
+    with pytest.raises(DitaevalError, match="not a readable hdf5"):
+        class_embeddings(tmp_path / "junk.hdf5")

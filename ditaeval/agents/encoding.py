@@ -15,7 +15,8 @@ For a scene, states [B] (int state ids) and targets [B] (class indices):
 - ``target_detected``: bool [B].
 
 Per-scene box arrays are computed once, vectorised over all boxes, and cached in
-``scene._cache``, so a step of a large batch is a few fancy-indexing operations.
+``scene._cache`` (compactly: only cells with a box hold values), so a step of a large
+batch is a few fancy-indexing operations.
 """
 
 from __future__ import annotations
@@ -38,50 +39,69 @@ def cosine_matrix(embeddings: np.ndarray) -> np.ndarray:
     return (unit @ unit.T).astype(np.float32)
 
 
-def scene_box_features(scene: Scene, box_rule: str) -> tuple[np.ndarray, np.ndarray]:
-    """Per (state, class): float32 [S, N, 4] = [b, x_c/300, y_c/300, area/300^2] and
-    int16 [S, N] instance (box) counts. Cached in ``scene._cache``."""
+class SceneBoxes:
+    """Box features of one scene under one rule, stored compactly.
+
+    Only (state, class) cells with a box hold values: ``cell`` int32 [S, N] is 0 for an
+    empty cell, else 1 + the row in ``values`` float32 [K + 1, 4] = [b, x_c/300, y_c/300,
+    area/300^2] and ``counts`` int16 [K + 1] (boxes of the class in the state); row 0 is
+    the empty cell (zeros).
+    """
+
+    def __init__(self, cell: np.ndarray, values: np.ndarray, counts: np.ndarray):
+        self.cell, self.values, self.counts = cell, values, counts
+        for array in (cell, values, counts):
+            array.setflags(write=False)
+
+    def features(self, states: np.ndarray, classes: np.ndarray | None = None) -> np.ndarray:
+        """float32 [B, N, 4] for all classes, or [B, 4] for one class per row."""
+        cells = self.cell[states] if classes is None else self.cell[states, classes]
+        return np.take(self.values, cells, axis=0)
+
+    def instance_counts(self, states: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        return self.counts[self.cell[states, classes]]
+
+
+def scene_box_features(scene: Scene, box_rule: str) -> SceneBoxes:
+    """The scene's box features under ``box_rule``, computed over all boxes at once and
+    cached in ``scene._cache``."""
     if box_rule not in BOX_RULES:
         raise DitaevalError(f"unknown box rule {box_rule!r}: use one of {', '.join(BOX_RULES)}")
     key = ("box_features", box_rule)
     if key in scene._cache:
         return scene._cache[key]
     num_classes = scene.detected.shape[1]
-    cells = scene.num_states * num_classes
     group = scene.box_state.astype(np.int64) * num_classes + scene.box_class.astype(np.int64)
-    boxes = scene.box_xyxy.astype(np.float64)
-    x1, y1, x2, y2 = boxes.T
-    counts = np.bincount(group, minlength=cells)
-    features = np.zeros((cells, 4), dtype=np.float64)
-    present = counts > 0
-    features[present, 0] = 1.0
+    cells, box_cell, counts = np.unique(group, return_inverse=True, return_counts=True)
+    k = len(cells)
+    x1, y1, x2, y2 = scene.box_xyxy.astype(np.float64).T
+    values = np.zeros((k + 1, 4), dtype=np.float64)
+    values[1:, 0] = 1.0
     if box_rule == "largest":
         area = (x2 - x1) * (y2 - y1)
-        order = np.lexsort((np.arange(len(group)), -area, group))  # per group: largest first
-        first = order[np.r_[True, group[order][1:] != group[order][:-1]]] if len(order) else order
-        cell = group[first]
-        features[cell, 1] = (x1[first] + x2[first]) / 2.0
-        features[cell, 2] = (y1[first] + y2[first]) / 2.0
-        features[cell, 3] = area[first]
-    else:
-        safe = np.maximum(counts, 1)
-        features[:, 1] = np.bincount(group, (x1 + x2) / 2.0, minlength=cells) / safe
-        features[:, 2] = np.bincount(group, (y1 + y2) / 2.0, minlength=cells) / safe
-        low_x = np.full(cells, np.inf)
-        low_y = np.full(cells, np.inf)
-        high_x = np.full(cells, -np.inf)
-        high_y = np.full(cells, -np.inf)
-        np.minimum.at(low_x, group, x1)
-        np.minimum.at(low_y, group, y1)
-        np.maximum.at(high_x, group, x2)
-        np.maximum.at(high_y, group, y2)
-        features[present, 3] = ((high_x - low_x) * (high_y - low_y))[present]
-    features[:, 1:3] /= FRAME_SIZE
-    features[:, 3] /= FRAME_SIZE * FRAME_SIZE
-    result = (features.astype(np.float32).reshape(scene.num_states, num_classes, 4),
-              counts.astype(np.int16).reshape(scene.num_states, num_classes))
-    for array in result:
-        array.setflags(write=False)
+        order = np.lexsort((np.arange(len(group)), -area, box_cell))  # per cell: largest first
+        first = order[np.r_[True, box_cell[order][1:] != box_cell[order][:-1]]] if k else order
+        rows = box_cell[first] + 1
+        values[rows, 1] = (x1[first] + x2[first]) / 2.0
+        values[rows, 2] = (y1[first] + y2[first]) / 2.0
+        values[rows, 3] = area[first]
+    elif k:
+        values[1:, 1] = np.bincount(box_cell, (x1 + x2) / 2.0, minlength=k) / counts
+        values[1:, 2] = np.bincount(box_cell, (y1 + y2) / 2.0, minlength=k) / counts
+        extremes = {}
+        for name, data, reduce in (("low_x", x1, np.minimum), ("low_y", y1, np.minimum),
+                                   ("high_x", x2, np.maximum), ("high_y", y2, np.maximum)):
+            out = np.full(k, np.inf if reduce is np.minimum else -np.inf)
+            reduce.at(out, box_cell, data)
+            extremes[name] = out
+        values[1:, 3] = ((extremes["high_x"] - extremes["low_x"])
+                         * (extremes["high_y"] - extremes["low_y"]))
+    values[:, 1:3] /= FRAME_SIZE
+    values[:, 3] /= FRAME_SIZE * FRAME_SIZE
+    cell = np.zeros(scene.num_states * num_classes, dtype=np.int32)
+    cell[cells] = np.arange(1, k + 1, dtype=np.int32)
+    result = SceneBoxes(cell.reshape(scene.num_states, num_classes), values.astype(np.float32),
+                        np.r_[0, counts].astype(np.int16))
     scene._cache[key] = result
     return result
 
@@ -128,10 +148,10 @@ class ObservationEncoder:
     def context(self, scene: Scene, states, targets) -> np.ndarray:
         """float32 [B, N, 5]: the context matrix of each (state, target) row."""
         self._check(scene)
-        features, _ = scene_box_features(scene, self.box_rule)
+        boxes = scene_box_features(scene, self.box_rule)
         states = np.asarray(states, dtype=np.int64)
         out = np.empty((len(states), self.num_classes, 5), dtype=np.float32)
-        out[:, :, :4] = features[states]
+        out[:, :, :4] = boxes.features(states)
         out[:, :, 4] = self.cosine[np.asarray(targets, dtype=np.int64)]
         return out
 
@@ -151,13 +171,13 @@ class ObservationEncoder:
         frame_dim = self.frame_dim(scene)
         states = np.asarray(states, dtype=np.int64)
         targets = np.asarray(targets, dtype=np.int64)
-        features, counts = scene_box_features(scene, self.box_rule)
+        boxes = scene_box_features(scene, self.box_rule)
         rows = self.target_row[targets]
         e = self.embed_dim
         out = np.empty((len(states), 5 + e + frame_dim + 1), dtype=np.float32)
-        out[:, :4] = features[states, rows]
+        out[:, :4] = boxes.features(states, rows)
         out[:, 4] = self.cosine[targets, rows]
         out[:, 5:5 + e] = self.embeddings[targets]
         out[:, 5 + e:5 + e + frame_dim] = scene.frame_features.get(states)
-        out[:, -1] = counts[states, targets] / COUNT_SCALE
+        out[:, -1] = boxes.instance_counts(states, targets) / COUNT_SCALE
         return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Annotated
 
 import numpy as np
@@ -99,3 +100,171 @@ def episodes_command(
     Console().print(table)
     lengths = np.array([s.optimal_length for s in specs])
     typer.echo(f"{len(specs)} episodes, mean L {lengths.mean():.2f}, L>=5: {(lengths >= 5).mean():.1%}")
+
+
+# --- built-in world: build, export, compare (issue 3) --------------------------------------------
+
+def _build_one(args: tuple[str, int, str]) -> tuple[str, float, bool]:
+    """Worker: build one built-in scene (returns name, seconds, whether it was built)."""
+    import time
+
+    from ditaeval.world.builtin import ensure_scene
+    from ditaeval.world.builtin.generate import is_complete
+
+    name, world_seed, folder = args
+    start = time.perf_counter()
+    cached = is_complete(Path(folder))
+    ensure_scene(name, world_seed, Path(folder))
+    return name, time.perf_counter() - start, not cached
+
+
+def build_builtin(world: World, names: list[str], jobs: int = 1, progress: bool = True) -> dict[str, float]:
+    """Build the named built-in scenes (``jobs`` processes) and load them through the cache.
+
+    Returns the seconds each scene took to build (0 for a cache hit).
+    """
+    import os
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ditaeval.errors import DitaevalError
+
+    if world.kind != "builtin":
+        raise DitaevalError("`world build` builds the built-in world; drop --data-dir")
+    if jobs < 1:
+        raise DitaevalError(f"--jobs must be at least 1 (got {jobs})")
+    tasks = [(name, world.world_seed, str(world.scene_folder(name))) for name in names]
+    seconds: dict[str, float] = {}
+    columns = (TextColumn("[bold]building[/] {task.fields[scene]}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn())
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        task = bar.add_task("build", total=len(tasks), scene="")
+
+        def done(name: str, took: float, built: bool) -> None:
+            seconds[name] = took if built else 0.0
+            world.load(name)  # parse into the binary cache
+            bar.update(task, advance=1, scene=name)
+
+        if jobs == 1 or len(tasks) <= 1:
+            for item in tasks:
+                done(*_build_one(item))
+        else:
+            env_threads = os.environ.get("OMP_NUM_THREADS")
+            os.environ["OMP_NUM_THREADS"] = "1"
+            try:
+                with ProcessPoolExecutor(max_workers=jobs) as pool:
+                    futures = [pool.submit(_build_one, item) for item in tasks]
+                    for future in as_completed(futures):
+                        done(*future.result())
+            finally:
+                if env_threads is None:
+                    os.environ.pop("OMP_NUM_THREADS", None)
+                else:
+                    os.environ["OMP_NUM_THREADS"] = env_threads
+    return seconds
+
+
+@world_app.command("build")
+@user_errors
+def build_command(
+    split: Annotated[str | None, typer.Option("--split", help="train, test or val (default: all 140).")] = None,
+    scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Parallel build processes.")] = 1,
+    cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
+) -> None:
+    """Generate built-in scenes into the cache (a second run is a cache hit)."""
+    import time
+
+    world = World.open(None, cache_dir, world_seed)
+    names = world.scene_names(split, scenes)
+    start = time.perf_counter()
+    seconds = build_builtin(world, names, jobs)
+    built = [n for n, s in seconds.items() if s > 0]
+    typer.echo(f"{len(names)} scenes ready in {time.perf_counter() - start:.1f} s "
+               f"({len(built)} built, {len(names) - len(built)} cached) under {world.root}")
+
+
+@world_app.command("export")
+@user_errors
+def export_command(
+    scene: Annotated[str, typer.Option("--scene", help="Built-in scene, e.g. FloorPlan227.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder to write; the scene lands in OUT/NAME.")],
+    cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
+) -> None:
+    """Copy a built-in scene to OUT/NAME in the offline format (read it back with --data-dir OUT)."""
+    import shutil
+
+    from ditaeval.errors import DitaevalError
+    from ditaeval.world.builtin import ensure_scene
+    from ditaeval.world.builtin.generate import COMPLETE_MARKER
+
+    world = World.open(None, cache_dir, world_seed)
+    name = world.scene_names(scenes=[scene])[0]
+    source = ensure_scene(name, world_seed, world.scene_folder(name))
+    target = Path(out) / name
+    if target.exists():
+        raise DitaevalError(f"{target} exists; remove it or choose another --out")
+    temporary = Path(out) / f".{name}.export-tmp"
+    shutil.rmtree(temporary, ignore_errors=True)
+    try:
+        shutil.copytree(source, temporary, ignore=shutil.ignore_patterns(COMPLETE_MARKER))
+        temporary.rename(target)
+    except OSError as err:
+        shutil.rmtree(temporary, ignore_errors=True)
+        raise DitaevalError(f"{out}: cannot write the export ({err})") from None
+    typer.echo(f"wrote {target} (read it with --data-dir {out})")
+
+
+@world_app.command("compare")
+@user_errors
+def compare_command(
+    reference: Annotated[Path, typer.Option("--reference", help="A thor_v1_offline_data folder.")],
+    scene: Annotated[str | None, typer.Option("--scene", help="Reference scene (default: its first).")] = None,
+    split: Annotated[str, typer.Option("--split", help="Built-in scenes of this split.")] = "test",
+    builtin_scenes: Annotated[list[str] | None, typer.Option(
+        "--builtin-scenes", help="Only these built-in scenes (default: the split's scenes of the room).")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Parallel build processes.")] = 1,
+    cache_dir: CacheDir = None, world_seed: WorldSeed = 0, as_json: Json = False,
+) -> None:
+    """Realism statistics of built-in scenes beside a real scene of the same room type."""
+    from ditaeval.errors import DitaevalError
+    from ditaeval.world.builtin.stats import realism
+    from ditaeval.world.classes import room_of
+
+    real = World.open(reference, cache_dir)
+    real_name = real.scene_names(scenes=[scene] if scene else None)[0]
+    real_scene = real.load(real_name)
+    builtin = World.open(None, cache_dir, world_seed)
+    names = builtin.scene_names(split, builtin_scenes)
+    if not builtin_scenes:
+        names = [n for n in names if room_of(n) == real_scene.room]
+    if not names or any(room_of(n) != real_scene.room for n in names):
+        raise DitaevalError(f"compare built-in scenes of the {real_scene.room} room type with {real_name}")
+    build_builtin(builtin, names, jobs, progress=not as_json)
+    ours = realism([builtin.load(n) for n in names])
+    theirs = realism([real_scene])
+    if as_json:
+        typer.echo(json.dumps({"builtin": ours, "reference": theirs, "reference_scene": real_name,
+                               "builtin_scenes": names}, sort_keys=True))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    def show(value) -> str:
+        if isinstance(value, float):
+            return f"{value:.4g}"
+        return "-" if value is None else str(value)
+
+    table = Table("statistic", f"built-in ({len(names)} {real_scene.room} scenes)", f"{real_name}",
+                  title="Realism: built-in world vs real data")
+    for key in ("reachable_points", "states", "share_more_types_than_visible"):
+        table.add_row(key, show(ours[key]), show(theirs[key]))
+    for degree in sorted(set(ours["out_degree"]) | set(theirs["out_degree"])):
+        table.add_row(f"share out-degree {degree}", show(ours["out_degree"].get(degree)),
+                      show(theirs["out_degree"].get(degree)))
+    for target, row in ours["targets"].items():
+        other = theirs["targets"][target]
+        for key in ("visible_median_area", "not_visible_median_area", "area_ratio", "share_L_ge_5", "mean_L"):
+            table.add_row(f"{target} {key}", show(row[key]), show(other[key]))
+    Console().print(table)

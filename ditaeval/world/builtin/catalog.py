@@ -109,12 +109,12 @@ CATALOG: dict[str, tuple[float, float, float, tuple[int, int, int], str]] = {
     "Spatula": (0.30, 0.03, 0.07, (60, 60, 60), "box"),
     "Spoon": (0.16, 0.02, 0.03, (190, 190, 195), "box"),
     "SprayBottle": (0.10, 0.25, 0.10, (60, 170, 220), "box"),
-    "Statue": (0.12, 0.25, 0.12, (200, 190, 170), "box"),
+    "Statue": (0.10, 0.20, 0.10, (200, 190, 170), "box"),
     "StoveBurner": (0.25, 0.03, 0.25, (30, 30, 30), "box"),
     "StoveKnob": (0.04, 0.04, 0.02, (20, 20, 20), "box"),
     "TableTop": (1.20, 0.75, 0.80, (150, 105, 65), "box"),
     "TeddyBear": (0.30, 0.35, 0.20, (160, 110, 70), "box"),
-    "Television": (1.10, 0.65, 0.10, (20, 20, 25), "box"),
+    "Television": (1.35, 0.80, 0.10, (20, 20, 25), "box"),
     "TennisRacket": (0.30, 0.68, 0.03, (200, 60, 60), "box"),
     "TissueBox": (0.24, 0.10, 0.12, (150, 200, 230), "box"),
     "Toaster": (0.28, 0.20, 0.18, (200, 200, 205), "box"),
@@ -124,7 +124,7 @@ CATALOG: dict[str, tuple[float, float, float, tuple[int, int, int], str]] = {
     "Tomato": (0.08, 0.07, 0.08, (220, 40, 30), "box"),
     "Towel": (0.50, 0.80, 0.05, (90, 150, 200), "box"),
     "TowelHolder": (0.50, 0.04, 0.08, (180, 180, 185), "box"),
-    "Vase": (0.15, 0.30, 0.15, (70, 140, 160), "box"),
+    "Vase": (0.10, 0.18, 0.10, (70, 140, 160), "box"),
     "Watch": (0.04, 0.01, 0.04, (180, 160, 60), "box"),
     "WateringCan": (0.30, 0.25, 0.15, (60, 150, 90), "box"),
     "Window": (1.10, 1.20, 0.03, (170, 210, 240), "box"),
@@ -203,7 +203,7 @@ ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
         ("Drawer", 0.95, 1, 2, "wall", ()),  # a low chest of drawers (TV stand)
         ("TableTop", 1.0, 1, 2, "free", ("Sofa",)),
         ("ArmChair", 0.9, 1, 2, "free", ("FloorLamp", "TableTop", "Sofa")),
-        ("Chair", 0.4, 1, 3, "free", ("TableTop",)),
+        ("Chair", 0.6, 2, 4, "free", ("TableTop",)),
         ("FloorLamp", 0.8, 1, 1, "wall", ()),
         ("GarbageCan", 0.6, 1, 1, "wall", ()),
         ("Ottoman", 0.3, 1, 1, "free", ()),
@@ -252,10 +252,10 @@ ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
         ("Drawer", 0.9, 2, 4, "front", ("Dresser", "Desk", "NightStand")),
         # targets (parents: c2p_top3.json)
         ("Blinds", 0.9, 1, 2, "cover", ("Window",)),
-        ("DeskLamp", 0.9, 1, 1, "on", ("Desk", "Dresser", "NightStand")),
+        ("DeskLamp", 0.9, 1, 1, "on", ("Desk", "Dresser")),
         ("Pillow", 0.95, 1, 3, "on", ("Bed", "NightStand")),
-        ("AlarmClock", 0.9, 1, 1, "on", ("NightStand", "Dresser", "Bed")),
-        ("CD", 0.85, 1, 2, "on", ("Desk", "Shelf", "Dresser")),
+        ("AlarmClock", 0.9, 1, 1, "on", ("NightStand", "Bed")),
+        ("CD", 0.85, 1, 2, "on", ("Desk", "Shelf")),
         # distractors
         ("Book", 0.7, 1, 3, "on", ("Shelf", "Desk", "NightStand", "Bed")),
         ("CellPhone", 0.6, 1, 1, "on", ("Bed", "Desk", "NightStand")),
@@ -298,7 +298,7 @@ ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
         # targets (parents: c2p_top3.json)
         ("Mirror", 0.95, 1, 1, "mount", ("CounterTop", "Cabinet", "Drawer")),
         ("ToiletPaper", 0.9, 1, 2, "on", ("Toilet", "CounterTop")),
-        ("SoapBar", 0.9, 1, 2, "on", ("CounterTop", "Toilet", "Bathtub")),
+        ("SoapBar", 0.9, 1, 2, "on", ("CounterTop", "Toilet")),
         ("Towel", 0.9, 1, 2, "mount", ("ShowerDoor", "Bathtub", "Drawer")),
         ("SprayBottle", 0.9, 1, 1, "on", ("CounterTop", "Toilet")),
         # distractors
@@ -315,7 +315,7 @@ ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
 # and the chance of an L-shaped floor. iTHOR: bathrooms smallest, living rooms largest.
 ROOM_SIZE: dict[str, tuple[tuple[float, float], tuple[float, float], float]] = {
     "Kitchen": ((4.0, 6.0), (3.5, 5.0), 0.3),
-    "Living_Room": ((5.5, 7.5), (4.25, 5.75), 0.35),
+    "Living_Room": ((5.75, 7.5), (4.25, 5.75), 0.35),
     "Bedroom": ((4.0, 5.75), (3.5, 4.75), 0.25),
     "Bathroom": ((2.5, 3.5), (2.25, 3.25), 0.15),
 }

@@ -113,13 +113,14 @@ def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.r
     frames: dict[str, np.ndarray] = {}
     for x, z in points.tolist():
         boxes, frame_views, distance = renderer.render_point(x, z)
-        near = distance <= VISIBILITY_DISTANCE
+        near = (distance <= VISIBILITY_DISTANCE).tolist()
+        box_lists = boxes.tolist()
+        detected_views = boxes[:, :, 0] >= 0
         for v, (rotation, horizon) in enumerate(views):
             key = state_key(x, z, rotation, horizon)
             by_type: dict[str, list[int]] = {}
-            detected = np.flatnonzero(boxes[v, :, 0] >= 0)
-            for index in detected.tolist():
-                by_type.setdefault(types[index], []).extend(int(c) for c in boxes[v, index])
+            for index in np.flatnonzero(detected_views[v]).tolist():
+                by_type.setdefault(types[index], []).extend(box_lists[v][index])
                 if near[index]:
                     visible_doc[object_ids[index]].append(key)
             boxes_doc[key] = by_type

@@ -8,7 +8,7 @@ point; yaw = the state's rotation (0 faces +z, 90 faces +x), pitch = the horizon
 
 All 16 states of a grid point share the camera centre, so rays are cast once per point
 over an equirectangular panorama (``PANO_COLUMNS`` azimuths x rows of ``PANO_STEP_DEG``
-elevation); each state's id buffer (``ID_SAMPLES`` squared pixel samples, one per 4x4
+elevation); each state's id buffer (``ID_SAMPLES`` squared pixel samples, one per 5x5
 block of the 300 frame) and RGB frame are looked up from it. Detection of an instance in
 a state: at least one id sample shows it, or, for an instance whose projected box is
 smaller than two samples, a ray from the camera to its centre or top centre hits it first
@@ -34,11 +34,11 @@ from ditaeval.world.scene import FRAME_SIZE, HORIZONS, ROTATIONS
 FOV_DEG = 90.0
 CAMERA_HEIGHT = 1.5
 VISIBILITY_DISTANCE = 1.5
-PANO_COLUMNS = 240  # 1.5 degrees per column; divisible by 8 so rotations shift whole columns
-PANO_STEP_DEG = 1.5
-PANO_TOP_DEG = 46.5  # highest elevation a horizon-0 view sees is 45
-PANO_ROWS = 83  # down to -78 degrees (a horizon-30 view sees down to -75)
-ID_SAMPLES = 75  # id samples per frame side (one per 4x4 pixels)
+PANO_COLUMNS = 200  # 1.8 degrees per column; divisible by 8 so rotations shift whole columns
+PANO_STEP_DEG = 1.8
+PANO_TOP_DEG = 46.8  # highest elevation a horizon-0 view sees is 45
+PANO_ROWS = 69  # down to -77.4 degrees (a horizon-30 view sees down to -75)
+ID_SAMPLES = 60  # id samples per frame side (one per 5x5 pixels)
 FRAME_PIXELS = 64  # side of the stored RGB frame
 
 STRUCTURE = {"wall": -1, "floor": -2, "ceiling": -3}
@@ -184,9 +184,10 @@ class PointRenderer:
         self.sample_view = np.repeat(np.arange(num_views), samples * samples)
         self.sample_row = np.tile(np.repeat(np.arange(samples), samples), num_views)
         self.sample_col = np.tile(np.tile(np.arange(samples), samples), num_views)
-        self.color = np.clip(mesh.color, 0, 255).astype(np.uint8)
+        rgb = np.clip(mesh.color, 0, 255).astype(np.uint32)
+        packed = rgb[:, 0] | (rgb[:, 1] << 8) | (rgb[:, 2] << 16)  # little-endian RGBA bytes
+        self.packed_color = np.append(packed, np.uint32(0))  # index -1 (no hit) -> black
         self.owner = np.append(mesh.owner, np.int16(MISS))  # index -1 (no hit) -> MISS
-        self.color = np.concatenate([self.color, np.zeros((1, 3), dtype=np.uint8)])
 
     def render_point(self, x: float, z: float):
         """Detections and frames of the 16 views at grid point (x, z).
@@ -197,7 +198,8 @@ class PointRenderer:
         eye = np.array([x, CAMERA_HEIGHT, z])
         triangles = self.mesh.cast(np.broadcast_to(eye, self.directions.shape), self.directions)
         owner = self.owner[triangles]
-        frames = self.color[triangles[self.frame_lookup]]
+        rgba = self.packed_color[triangles][self.frame_lookup].astype("<u4")
+        frames = np.ascontiguousarray(rgba.view(np.uint8).reshape(*rgba.shape, 4)[..., :3])
 
         num_views, n = len(self.id_lookup), self.num_instances
         ids = owner[self.id_lookup]  # [V, S, S]
@@ -292,7 +294,8 @@ def frame_features(frames: np.ndarray, cells: int = 4) -> np.ndarray:
     b = FEATURE_BLOCK
     hb, wb = height // b, width // b
     blocks = frames[:, :hb * b, :wb * b].reshape(n, hb, b, wb * b, 3).sum(axis=2, dtype=np.float32)
-    blocks = blocks.reshape(n, hb, wb, b, 3).sum(axis=3) / (255.0 * b * b)  # [N, hb, wb, 3]
+    blocks = blocks.reshape(n, hb, wb, b * 3)
+    blocks = sum(blocks[..., 3 * k:3 * k + 3] for k in range(b)) / (255.0 * b * b)  # [N, hb, wb, 3]
     ch, cw = hb // cells, wb // cells
     blocks = blocks[:, :ch * cells, :cw * cells]
     luminance = blocks @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
@@ -304,7 +307,8 @@ def frame_features(frames: np.ndarray, cells: int = 4) -> np.ndarray:
     bins = bits[..., 0] * 4 + bits[..., 1] * 2 + bits[..., 2]
     histogram = (bins[..., None] == np.arange(8)).astype(np.float32)
     stack = np.concatenate([blocks, blocks * blocks, gx[..., None], gy[..., None], histogram], axis=-1)
-    pooled = stack.reshape(n, cells, ch, cells, cw, 16).mean(axis=(2, 4))
+    pooled = stack.reshape(n, cells, ch, cells * cw * 16).sum(axis=2)
+    pooled = pooled.reshape(n, cells, cells, cw, 16).sum(axis=3) / (ch * cw)
     mean, square = pooled[..., 0:3], pooled[..., 3:6]
     std = np.sqrt(np.maximum(square - mean * mean, 0.0))
     out = np.concatenate([mean, std, pooled[..., 6:]], axis=-1)

@@ -63,6 +63,10 @@ def start_server(host: str, port: int, label: str):
     busy = port != 0 and not port_is_free(host, port)
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; the command prints the URL
         server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+    # No shadows and no environment map: both cost much (in software WebGL above all: the map's
+    # prefiltering stalls a headless browser for seconds) and say nothing about an episode.
+    server.scene.configure_default_lights(cast_shadow=False)
+    server.scene.configure_environment_map(hdri=None)
     return server, busy
 
 

@@ -21,7 +21,7 @@ CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser")
 CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--enable-unsafe-swiftshader")
-VIEWPORT = {"width": 1200, "height": 760}
+VIEWPORT = {"width": 1000, "height": 680}
 PANEL_WIDTH = 340  # viser's control panel covers the right of the canvas
 
 

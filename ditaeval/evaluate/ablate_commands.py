@@ -85,8 +85,8 @@ def failures_command(
     for agent in sorted(counts["agent"].unique()):
         part = counts[counts["agent"] == agent]
         rooms = list(dict.fromkeys(part["room"]))
-        table = Table("category", *(ROOM_LABELS.get(r, r) for r in rooms), "examples",
-                      title=f"failure categories: {agent}")
+        table = Table("category (in decision order)", *(ROOM_LABELS.get(r, r) for r in rooms),
+                      "example ids", title=f"failure categories: {agent}")
         of_agent = failures[failures["agent"] == agent]
         sample = examples(of_agent, examples_per_category)
         for category in FAILURE_CATEGORIES:
@@ -94,9 +94,10 @@ def failures_command(
             for room in rooms:
                 row = part[(part["room"] == room) & (part["category"] == category)].iloc[0]
                 cells.append(f"{row['count']} ({100 * row['share']:.1f}%)")
-            table.add_row(f"{category}\n[dim]{CATEGORY_LABELS[category]}[/]", *cells,
-                          ", ".join(map(str, sample[category])) or "-")
+            table.add_row(category, *cells, ", ".join(map(str, sample[category])) or "-")
         console.print(table)
+    for number, category in enumerate(FAILURE_CATEGORIES, start=1):
+        console.print(f"[dim]{number}. {category}: {CATEGORY_LABELS[category]}[/]")
     console.print(f"open one with `ditaeval view episode ID --run {run}`; wrote "
                   + ", ".join(p.name for p in paths) + f" in {run}")
 

@@ -11,11 +11,14 @@ the ratio of the fast modes to the reference:
 - fast, no cache: ``forward`` at batch B in train mode (dedupe of identical rows only);
 - fast, eval cached: ``forward`` at batch B, eval + no_grad, GCN cache warm;
 - agent step: ``build_agent("mjolnir-o").act`` at batch B (encoding + forward + sampling).
+
+Wall and CPU time per call are both printed (CPU time is steadier on a shared machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -31,14 +34,15 @@ REFERENCE_SCENE = (Path(__file__).resolve().parents[2] / "shared" / "reference" 
                    / "FloorPlan227")
 
 
-def timed(function, seconds: float) -> float:
-    """Mean seconds per call over at least ``seconds`` of calls (after one warm-up call)."""
+def timed(function, seconds: float) -> tuple[float, float]:
+    """Mean wall and CPU seconds per call over at least ``seconds`` of calls (after one
+    warm-up call). CPU time is the steadier figure on a shared machine."""
     function()
-    calls, start = 0, time.perf_counter()
+    calls, start, cpu_start = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         function()
         calls += 1
-    return (time.perf_counter() - start) / calls
+    return (time.perf_counter() - start) / calls, (time.process_time() - cpu_start) / calls
 
 
 def random_walks(scene, batch: int, steps: int, seed: int) -> np.ndarray:
@@ -57,11 +61,15 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--seconds", type=float, default=3.0)
     parser.add_argument("--steps", type=int, default=64, help="distinct walk steps cycled through")
+    parser.add_argument("--embed-dim", type=int, default=None,
+                        help="random class embeddings of this width (default: the built-in ones)")
     args = parser.parse_args()
 
     torch.manual_seed(0)
-    embeddings = builtin_embeddings()
     rng = np.random.default_rng(0)
+    embeddings = builtin_embeddings()
+    if args.embed_dim is not None:
+        embeddings = rng.standard_normal((len(embeddings), args.embed_dim)).astype(np.float32)
     adjacency = (rng.random((len(embeddings),) * 2) < 0.05).astype(np.float32)
     model = MjolnirO(MjolnirConfig(embed_dim=embeddings.shape[1]), embeddings, adjacency)
     encoder = ObservationEncoder(embeddings, "largest")
@@ -139,11 +147,14 @@ def main() -> None:
 
         rows.append((f"mjolnir-o agent act, batch {b} (encode + forward + sample)",
                      timed(agent_step, args.seconds), b))
-    reference_rate = 1 / reference_s
-    for label, seconds, batch in rows:
-        rate = batch / seconds
-        print(f"{label:58s} {seconds * 1000:9.2f} ms/call {rate:10.0f} steps/s "
-              f"{rate / reference_rate:7.1f}x reference")
+    if os.name == "posix":
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    reference_wall, reference_cpu = rows[0][1]
+    print(f"{'':58s} {'wall ms/call':>12s} {'steps/s':>9s} {'ratio':>7s} {'CPU ms/call':>12s} "
+          f"{'steps/s':>9s} {'ratio':>7s}")
+    for label, (wall, cpu), batch in rows:
+        print(f"{label:58s} {wall * 1000:12.2f} {batch / wall:9.0f} {reference_wall * batch / wall:6.1f}x "
+              f"{cpu * 1000:12.2f} {batch / cpu:9.0f} {reference_cpu * batch / cpu:6.1f}x")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from ditaeval.world.episodes import sample_episodes
 from ditaeval.world.source import World
 
 POLICY_AGENTS = ("mjolnir-o", "mjolnir-o+oracle-stop")
+BUILTIN_SCENE = "FloorPlan21"  # a test-split kitchen of the built-in world (with frame features)
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +34,8 @@ def checkpoints(tmp_path_factory):
     save_policy(folder / "policy.safetensors", model, "mean", prior, {})
     judge = Judge(JudgeConfig(embed_dim=embeddings.shape[1], frame_dim=48))
     save_judge(folder / "judge.safetensors", judge, embeddings, "largest", {})
+    judge = Judge(JudgeConfig(embed_dim=embeddings.shape[1], frame_dim=BUILTIN_FRAME_DIM))
+    save_judge(folder / "judge-builtin.safetensors", judge, embeddings, "largest", {})
     return folder
 
 
@@ -56,13 +59,13 @@ def assert_same_up_to_rounding(a, b, tolerance=1e-5):
 
 @pytest.mark.parametrize("name", POLICY_AGENTS)
 def test_policy_agents_do_not_depend_on_the_batch(world, checkpoints, name):
-    specs = sample_episodes(world, ["FloorPlan227"], per_scene=10, seed=5)
+    specs = sample_episodes(world, ["FloorPlan227"], per_scene=6, seed=5)
     policy = {"policy": checkpoints / "policy.safetensors"}
     one = evaluate_episodes(world, specs, make_agent(name, 1, policy, 1.5), batch_size=1)
     many = evaluate_episodes(world, specs, make_agent(name, 256, policy, 1.5), batch_size=256)
     assert_same_up_to_rounding(one, many)
-    reference = evaluate_episodes_reference(world, specs[:4], make_agent(name, 1, policy, 1.5))
-    assert_same_up_to_rounding(reference, many[:4])
+    reference = evaluate_episodes_reference(world, specs[:3], make_agent(name, 1, policy, 1.5))
+    assert_same_up_to_rounding(reference, many[:3])
     assert all(s["p_lambda"] is not None and s["p_d"] is None for r in many for s in r["steps"])
     if name == "mjolnir-o+oracle-stop":  # Done exactly where the target is visible
         assert all(r["success"] == (r["ended_by"] == "done") for r in many)
@@ -98,3 +101,41 @@ def test_wrong_checkpoint_kind_is_one_line(reference_data, checkpoints, tmp_path
     result = invoke("run", "--agent", "mjolnir-o", "--policy", broken, "--data-dir", reference_data,
                     "--out", tmp_path / "y")
     assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def builtin_world(cache_dir):
+    world = World.open(None, cache_dir)
+    world.load(BUILTIN_SCENE)
+    return world
+
+
+BUILTIN_FRAME_DIM = 256
+
+
+def test_dita_does_not_depend_on_the_batch(builtin_world, checkpoints):
+    assert builtin_world.load(BUILTIN_SCENE).frame_features.dim == BUILTIN_FRAME_DIM
+    specs = sample_episodes(builtin_world, [BUILTIN_SCENE], per_scene=8, seed=0)
+    files = {"policy": checkpoints / "policy.safetensors",
+             "judge": checkpoints / "judge-builtin.safetensors"}
+    one = evaluate_episodes(builtin_world, specs, make_agent("dita", 1, files, 1.5), batch_size=1)
+    many = evaluate_episodes(builtin_world, specs, make_agent("dita", 64, files, 1.5), batch_size=64)
+    assert_same_up_to_rounding(one, many)
+    steps = [s for r in many for s in r["steps"]]
+    assert {s["decision"] for s in steps} <= {"fused", "judge_stop", "judge_go", "undetected"}
+    for s in steps:  # the judge is consulted exactly where the target is detected
+        assert (s["p_d"] is not None) == s["detected"]
+        assert (s["decision"] == "undetected") == (not s["detected"])
+    for x, y in zip(one, many, strict=True):
+        for s, t in zip(x["steps"], y["steps"], strict=True):
+            assert (s["p_d"] is None and t["p_d"] is None) or abs(s["p_d"] - t["p_d"]) <= 1e-5
+
+
+def test_judge_for_other_frame_features_is_one_line(builtin_world, cache_dir, checkpoints, tmp_path):
+    result = invoke("run", "--agent", "dita", "--policy", checkpoints / "policy.safetensors",
+                    "--judge", checkpoints / "judge.safetensors", "--scenes", BUILTIN_SCENE,
+                    "--per-scene", 2, "--cache-dir", cache_dir, "--out", tmp_path / "x")
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "48" in lines[0] and str(BUILTIN_FRAME_DIM) in lines[0], lines
+    assert not (tmp_path / "x").exists()

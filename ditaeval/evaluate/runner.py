@@ -469,6 +469,7 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
 
     agent = make_agent(config.agent, min(batch_size, max(1, len(specs) - len(finished))),
                        checkpoints, config.threshold)
+    _preflight(agent, world, specs)
     if not existing:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(manifest_path, {
@@ -491,16 +492,21 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     display = _Progress(len(specs), len(finished), sum(s for s, _ in outcomes), config.agent,
                         enabled=progress)
 
+    log = _EpisodeLog(episodes_path)
+
     def write(record: dict) -> None:
-        append_line(episodes_path, record_line(record))
+        log.add(record)
         display.advance(record["success"])
         if on_record is not None:
             on_record(record)
 
     new_records: list[dict] = []
     with display:
-        if remaining:
-            new_records = evaluate_episodes(world, remaining, agent, batch_size, on_record=write)
+        try:
+            if remaining:
+                new_records = evaluate_episodes(world, remaining, agent, batch_size, on_record=write)
+        finally:  # also on Ctrl-C or an error: every finished episode reaches the file
+            log.flush()
     from ditaeval.evaluate.metrics import summarize, tables_csv, tables_markdown  # pandas, scipy
 
     records = finished + new_records
@@ -514,6 +520,43 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     atomic_write_text(out / "tables.csv", tables_csv([summary]))
     return RunResult(out=out, summary=summary, episodes=len(records), new_episodes=len(new_records),
                      seconds=time.perf_counter() - started)
+
+
+def _preflight(agent: Agent, world: World, specs: list[EpisodeSpec]) -> None:
+    """Start the first episode of every scene once, so an agent that cannot run on some
+    scene (e.g. a judge made for other frame features) fails before any file is written."""
+    first_of_scene = {}
+    for spec in specs:
+        first_of_scene.setdefault(spec.scene, spec)
+    for spec in first_of_scene.values():
+        agent.reset(np.zeros(1, dtype=np.int64), [spec], [world.load(spec.scene)])
+
+
+class _EpisodeLog:
+    """Appends finished records to ``episodes.jsonl`` in order.
+
+    Lines are written (and fsynced, ``io.append_line``) together at most every
+    ``FLUSH_SECONDS`` and on ``flush``: one fsync per episode would cost more than the
+    stepping. A hard kill loses at most that much finished work, which ``--resume`` redoes.
+    """
+
+    FLUSH_SECONDS = 0.5
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.pending: list[str] = []
+        self.last_flush = time.perf_counter()
+
+    def add(self, record: dict) -> None:
+        self.pending.append(record_line(record))
+        if time.perf_counter() - self.last_flush >= self.FLUSH_SECONDS:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.pending:
+            append_line(self.path, "\n".join(self.pending))
+            self.pending = []
+        self.last_flush = time.perf_counter()
 
 
 class _Progress:

@@ -148,6 +148,13 @@ class MjolnirO(nn.Module):
         bias = self.lstm.bias_ih + self.lstm.bias_hh + w_gcn @ self.final_mapping.bias
         return weight, bias
 
+    def _propagate(self, nodes: torch.Tensor) -> torch.Tensor:
+        """A @ x for every x of a batch [U, N, D], as one [N, N] x [N, U*D] GEMM (faster than a
+        broadcast batched matmul, forward and backward)."""
+        u, n, d = nodes.shape
+        flat = nodes.transpose(0, 1).reshape(n, u * d)
+        return (self.A @ flat).reshape(n, u, d).transpose(0, 1)
+
     def _detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
         """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
         n = self.config.num_classes
@@ -156,8 +163,8 @@ class MjolnirO(nn.Module):
         constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
         h1 = F.relu(ones_term[None, :, None] * (patterns @ w0_detection.T)[:, None, :]
                     + constant[None])
-        h2 = F.relu(self.W1(torch.matmul(self.A, h1)))
-        h3 = F.relu(self.W2(torch.matmul(self.A, h2)))  # [U, N, 5]
+        h2 = F.relu(self.W1(self._propagate(h1)))
+        h3 = F.relu(self.W2(self._propagate(h2)))  # [U, N, 5]
         w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
         return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)
 

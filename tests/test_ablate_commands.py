@@ -101,11 +101,12 @@ def test_threshold_sweep_paired_and_equal_to_run_at_1_5(tmp_path, tiny_data, che
     # Resumable: a lost cell is recomputed, the finished ones are reused, same results.
     (out / "cells" / "val-threshold=2.0.jsonl").unlink()
     before = (out / "cells" / "test-threshold=1.0.jsonl").stat().st_mtime_ns
-    first_csv = (out / "threshold.csv").read_bytes()
+    first = {name: (out / name).read_bytes() for name in ("threshold.csv", "threshold.md", "threshold.png",
+                                                          "threshold.json")}
     invoke("ablate", "threshold", "--values", "1.0,1.5,2.0", "--policy", checkpoints["policy-largest"],
            "--judge", checkpoints["judge"], "--out", out, *common)
     assert (out / "cells" / "test-threshold=1.0.jsonl").stat().st_mtime_ns == before
-    assert (out / "threshold.csv").read_bytes() == first_csv
+    assert {name: (out / name).read_bytes() for name in first} == first  # byte-identical
 
 
 def test_threshold_sweep_refuses_other_checkpoints_in_the_same_folder(tmp_path, tiny_data, checkpoints,
@@ -162,7 +163,8 @@ def test_gamma_ablation_retrains_the_judge_per_gamma(tmp_path, tiny_data, checkp
     report = json.loads((out / "gamma.json").read_text())
     assert report["train_samples"] > 0 and report["heldout_samples"] > 0
     judges = sorted(p.name for p in (out / "judges").iterdir())
-    assert judges == ["gamma=0.0.safetensors", "gamma=2.0.safetensors"]
+    key = report["judge_key"]
+    assert judges == [f"gamma=0.0-{key}.safetensors", f"gamma=2.0-{key}.safetensors"]
     assert (out / "judges" / judges[0]).read_bytes() != (out / "judges" / judges[1]).read_bytes()
     assert (out / "gamma.png").is_file() and "ECE" in (out / "gamma.md").read_text()
     # Everything cached: a rerun reuses states, judges and cells and gives the same table.
@@ -171,6 +173,12 @@ def test_gamma_ablation_retrains_the_judge_per_gamma(tmp_path, tiny_data, checkp
     invoke(*args)
     assert (out / "effective_states" / "train.npz").stat().st_mtime_ns == states
     assert (out / "gamma.csv").read_bytes() == first
+    # Other judge settings: the cached states are reused, new judges are trained.
+    more_epochs = list(args)
+    more_epochs[more_epochs.index("--epochs") + 1] = 3
+    invoke(*more_epochs)
+    assert (out / "effective_states" / "train.npz").stat().st_mtime_ns == states
+    assert len(list((out / "judges").iterdir())) == 4
 
 
 def test_gamma_ablation_refuses_too_few_effective_states(tmp_path, tiny_data, checkpoints, cache_dir):

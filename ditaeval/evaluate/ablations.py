@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -645,6 +645,21 @@ class JudgeTraining:
     collect_per_scene: int = 50  # episodes per scene collected with the frozen policy
     collect_max_steps: int = 30  # the original training episode length
 
+    def collect_settings(self) -> dict:
+        """What the cached effective states depend on."""
+        return {"collect_per_scene": self.collect_per_scene, "collect_max_steps": self.collect_max_steps}
+
+    def judge_settings(self) -> dict:
+        """What a trained judge depends on besides gamma and the states."""
+        return {"epochs": self.epochs, "batch": self.batch, "learning_rate": self.learning_rate,
+                "seed": self.seed}
+
+    def judge_key(self) -> str:
+        """8 hex digits naming the judge settings: other settings, other judges and cells."""
+        from ditaeval.io import sha256_bytes
+
+        return sha256_bytes(dumps_json(self.judge_settings()).encode())[:8]
+
 
 def collect_effective_states(episodes_world, names: list[str], policy_path: Path, per_scene: int,
                              seed: int, max_steps: int, batch_size: int,
@@ -737,6 +752,11 @@ def judge_quality(judge, inputs: np.ndarray, labels: np.ndarray, bins: int = 10)
             "reliability": reliability_bins(p_stop, should_stop, bins)}
 
 
+def judge_path(out: Path, gamma: float, training: JudgeTraining) -> Path:
+    """Where the judge of one gamma and one set of judge settings is kept."""
+    return Path(out) / "judges" / f"gamma={value_label(gamma)}-{training.judge_key()}.safetensors"
+
+
 def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: JudgeTraining,
                    policy: Path | None = None, cache_dir: Path | None = None) -> dict:
     """Retrain only the judge for each focal gamma, then evaluate policy + judge (DITA).
@@ -764,7 +784,7 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
     out = Path(out)
     store = CellStore(out, {"ablation": "gamma", "agent": "dita",
                             "checkpoint_sha256": checkpoint_hashes({"policy": policy_path}),
-                            "training": asdict(training),
+                            "collect": training.collect_settings(),
                             "collect_scenes": collect, **episodes.fingerprint()})
 
     # 1. effective states, once (cached)
@@ -797,7 +817,7 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
         quality = {}
         task = progress.add_task("judges", total=len(values))
         for gamma in values:
-            path = out / "judges" / f"gamma={value_label(gamma)}.safetensors"
+            path = judge_path(out, gamma, training)
             if not path.is_file():
                 judge, losses = train_judge(samples["train"]["inputs"], samples["train"]["labels"],
                                             policy_checkpoint.embeddings.shape[1], frame_dim, gamma,
@@ -806,7 +826,7 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
                 save_judge(path, judge, policy_checkpoint.embeddings, policy_checkpoint.box_rule,
                            metadata={"ablation": {"focal_gamma": gamma, "updates": len(losses),
                                                   "final_loss": losses[-1] if losses else None,
-                                                  "training": asdict(training)}})
+                                                  "training": training.judge_settings()}})
             from ditaeval.agents.checkpoints import load_judge
 
             loaded = load_judge(path)
@@ -815,15 +835,16 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
             progress.advance(task)
 
     # 3. evaluation cells
-    cells = [Cell(f"test-gamma={value_label(g)}", "test", {"gamma": g}) for g in values]
+    key = training.judge_key()
+    cells = [Cell(f"test-gamma={value_label(g)}-{key}", "test", {"gamma": g}) for g in values]
 
     def evaluate(cell: Cell, on_record):
-        judge_path = out / "judges" / f"gamma={value_label(cell.settings['gamma'])}.safetensors"
+        path = judge_path(out, cell.settings["gamma"], training)
         return episodes.evaluate("test", lambda slots: build_agent(
-            "dita", slots, policy=policy_path, judge=judge_path), on_record)
+            "dita", slots, policy=policy_path, judge=path), on_record)
 
     results = run_cells(store, cells, lambda cell: len(episodes.specs["test"]), evaluate, "gamma sweep")
-    table = paired_table({value_label(g): results[f"test-gamma={value_label(g)}"] for g in values},
+    table = paired_table({value_label(c.settings["gamma"]): results[c.name] for c in cells},
                          value_label(0.0), setup.bootstrap_resamples, setup.bootstrap_seed)
     table.insert(0, "gamma", values)
     for name in ("samples", "positives", "updates", "precision", "recall", "auc", "ece"):
@@ -836,6 +857,7 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
               "train_positives": int((samples["train"]["labels"] == 0).sum()),
               "heldout_samples": int(len(samples["val"]["labels"])),
               "episodes": len(episodes.specs["test"]), "policy": str(policy_path),
+              "judge_settings": training.judge_settings(), "judge_key": key,
               "rows": [{k: _json_number(row[k]) for k in (
                   "gamma", "judge_precision", "judge_recall", "judge_auc", "judge_ece", "n", "sr",
                   "sr_low", "sr_high", "spl", "spl_low", "spl_high", "d_sr", "mcnemar_p", "holm_p")}

@@ -10,8 +10,9 @@ MJOLNIR-o, for N classes with E-wide class embeddings:
   H1 = relu(W0 (A X)), H2 = relu(W1 (A H1)), H3 = relu(W2 (A H2)) [N, 5],
   H4 = relu(W3 (A [H3 | context])) [N, 1], flattened and mapped by ``final_mapping``
   (N -> 512);
-- LSTMCell on [relu(embed_action(prev action probs)) (10) | flattened context (5N) |
-  GCN output (512)], then actor (6 logits) and critic (1 value).
+- LSTMCell on [flattened context (5N) | relu(embed_action(prev action probs)) (10) |
+  GCN output (512)] (the original's concatenation order, so imported weights line up),
+  then actor (6 logits) and critic (1 value).
 
 Two ways to compute the same forward pass:
 
@@ -123,11 +124,11 @@ class MjolnirO(nn.Module):
         gcn_nodes = F.relu(detection_part + context_term)  # [B, N]
         action = F.relu(self.embed_action(prev_action_probs))
         if folded is None:
-            features = torch.cat([action, context.flatten(1), self.final_mapping(gcn_nodes)], dim=1)
+            features = torch.cat([context.flatten(1), action, self.final_mapping(gcn_nodes)], dim=1)
             h, c = self.lstm(features, hidden)
         else:
             weight, bias = folded
-            inputs = torch.cat([action, context.flatten(1), gcn_nodes, hidden[0]], dim=1)
+            inputs = torch.cat([context.flatten(1), action, gcn_nodes, hidden[0]], dim=1)
             gates = torch.addmm(bias, inputs, weight.T)
             in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
             c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
@@ -135,7 +136,7 @@ class MjolnirO(nn.Module):
         return self.actor_linear(h), self.critic_linear(h), (h, c)
 
     def _folded_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """LSTM gate weights over [action | context | GCN nodes (N) | h] and their bias.
+        """LSTM gate weights over [context | action | GCN nodes (N) | h] and their bias.
 
         W_ih's GCN block times final_mapping replaces the 512-wide GCN output by the N node
         values (exact algebra: W (M x + m) = (W M) x + W m), so a step costs one GEMM of
@@ -226,7 +227,7 @@ class MjolnirO(nn.Module):
             x = F.relu(self.W3(self.A @ x)).view(1, n)
             gcn = self.final_mapping(x)
             action = F.relu(self.embed_action(prev_action_probs[row:row + 1].to(torch.float32)))
-            features = torch.cat([action, context[row].reshape(1, -1).to(torch.float32), gcn], 1)
+            features = torch.cat([context[row].reshape(1, -1).to(torch.float32), action, gcn], 1)
             h, c = self.lstm(features, (hidden[0][row:row + 1], hidden[1][row:row + 1]))
             h_all.append(h)
             c_all.append(c)

@@ -40,6 +40,7 @@ def _files(out: Path) -> dict[str, bytes]:
     state = torch.load(out / "resume.pt", weights_only=True)
     counters = json.loads(state.pop("counters"))
     counters.pop("wall_seconds")
+    counters.pop("cpu_seconds")
     files["counters"] = json.dumps(counters, sort_keys=True).encode()
     buffer = io.BytesIO()
     torch.save({key: state[key] for key in sorted(state)}, buffer)

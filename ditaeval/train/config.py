@@ -80,7 +80,7 @@ PAPER = TrainConfig(
 
 REDUCED = TrainConfig(
     preset="reduced",
-    total_episodes=24_000,
+    total_episodes=60_000,
     num_envs=128,
     rollout_steps=10,
     gae_lambda=0.95,
@@ -88,8 +88,8 @@ REDUCED = TrainConfig(
     amsgrad=False,
     max_grad_norm=10.0,
     train_gcn=False,
-    val_interval_episodes=4_000,
-    val_per_scene=2,
+    val_interval_episodes=6_000,
+    val_per_scene=4,
 )
 
 SMOKE = TrainConfig(

@@ -352,7 +352,8 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
     prev_probs = torch.zeros(b, policy.config.num_actions, device=device)
     counters = {"updates": 0, "env_steps": 0, "episodes": 0, "judge_updates": 0,
                 "judge_samples": 0, "next_val": config.val_interval_episodes,
-                "best_val_sr": -1.0, "best_episodes": 0, "wall_seconds": 0.0}
+                "best_val_sr": -1.0, "best_episodes": 0, "wall_seconds": 0.0,
+                "cpu_seconds": 0.0}
     validations: list[dict] = []
     out.mkdir(parents=True, exist_ok=True)
     if options.resume:
@@ -378,6 +379,7 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
         envs.start(np.arange(b), rng)
         logs.start(out)
     started = time.perf_counter() - counters["wall_seconds"]
+    cpu_started = time.process_time() - counters.get("cpu_seconds", 0.0)
     judge_phase_end = config.judge_joint_fraction * config.total_episodes
 
     def metadata(val: dict | None = None) -> dict:
@@ -395,6 +397,7 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
     def checkpoint_and_resume_state(val: dict) -> None:
         """Validation result in; best checkpoint kept; the resume state written."""
         counters["wall_seconds"] = time.perf_counter() - started
+        counters["cpu_seconds"] = time.process_time() - cpu_started
         validations.append(val)
         if val["sr"] > counters["best_val_sr"]:
             counters["best_val_sr"] = val["sr"]
@@ -549,8 +552,10 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
                 progress({"validation": val})
 
     counters["wall_seconds"] = time.perf_counter() - started
+    counters["cpu_seconds"] = time.process_time() - cpu_started
     atomic_write_json(out / "training.json", {**metadata(), "wall_seconds": round(
-        counters["wall_seconds"], 1), "best_val_sr": counters["best_val_sr"],
+        counters["wall_seconds"], 1), "cpu_seconds": round(counters["cpu_seconds"], 1),
+        "best_val_sr": counters["best_val_sr"],
         "best_episodes": counters["best_episodes"], "device": str(device),
         "threads": TRAIN_THREADS})
     return TrainResult(out=out, updates=counters["updates"], env_steps=counters["env_steps"],

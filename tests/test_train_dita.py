@@ -1,0 +1,45 @@
+"""``ditaeval train`` for DITA on the built-in world: policy + judge checkpoints that load."""
+
+from __future__ import annotations
+
+from typer.testing import CliRunner
+
+from ditaeval.cli import app
+from ditaeval.io import read_jsonl
+
+runner = CliRunner()
+# Two built-in scenes keep the test fast: one kitchen to train on, one val kitchen.
+SCENES = ["--train-scenes", "FloorPlan1", "--val-scenes", "FloorPlan31"]
+
+
+def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_path):
+    out = tmp_path / "dita"
+    result = runner.invoke(app, ["train", "--preset", "smoke", *SCENES, "--seed", "1",
+                                 "--focal-gamma", "0.5", "--cache-dir", str(cache_dir),
+                                 "--out", str(out)])
+    assert result.exit_code == 0, result.output
+
+    from ditaeval.agents.checkpoints import load_judge, load_policy
+
+    policy = load_policy(out / "policy.safetensors")
+    judge = load_judge(out / "judge.safetensors", embedding_sha256=policy.metadata["embedding_sha256"])
+    assert policy.box_rule == "largest" and judge.metadata["box_rule"] == "largest"
+    training = policy.metadata["training"]
+    assert training["agent"] == "dita" and training["config"]["focal_gamma"] == 0.5
+    assert training["val_scenes"] == ["FloorPlan31"]  # validation never on test scenes
+    assert judge.metadata["steps"] == policy.metadata["steps"]
+
+    judge_log = read_jsonl(out / "logs" / "judge.jsonl")
+    assert judge_log, "the smoke run should fill the judge's buffer at least once"
+    for line in judge_log:
+        assert line["samples"] == 8 and 0 <= line["positives"] <= 8
+        assert 0.0 <= line["accuracy"] <= 1.0 and line["loss"] >= 0.0
+    assert (out / "logs" / "judge_loss.png").is_file()
+
+    run_out = tmp_path / "run"
+    evaluated = runner.invoke(app, ["run", "--agent", "dita", "--policy", str(out / "policy.safetensors"),
+                                    "--judge", str(out / "judge.safetensors"), "--scenes", "FloorPlan31",
+                                    "--per-scene", "2", "--cache-dir", str(cache_dir),
+                                    "--out", str(run_out)])
+    assert evaluated.exit_code == 0, evaluated.output
+    assert len(read_jsonl(run_out / "episodes.jsonl")) == 2

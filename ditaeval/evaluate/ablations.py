@@ -596,8 +596,9 @@ def box_ablation(setup: SweepSetup, out: Path, policy_largest: Path | None = Non
     atomic_write_text(out / "box.md", "\n".join([
         f"# Ablation: largest vs mean box ({agent})", "",
         "Rows: the box rule the policy was trained with / the rule its encoder uses at "
-        "evaluation. `swapped` is the mismatch of the original release (DITA's encoder with "
-        "largest boxes running MJOLNIR-o weights trained with mean boxes). Same episodes and "
+        "evaluation; `swapped` rows use the other rule than in training. `mean / largest` is "
+        "the mismatch of the original release (DITA's encoder with largest boxes running "
+        "MJOLNIR-o weights trained with mean boxes). Same episodes and "
         "random streams in every row; tests against the largest-box policy as trained "
         "(McNemar exact, Holm-corrected; paired bootstrap differences). Percent, 95% intervals.",
         "", table_markdown(table.assign(setting=[f"{s} ({u})" for s, u in zip(

@@ -104,22 +104,27 @@ def episodes_command(
 
 # --- built-in world: build, export, compare (issue 3) --------------------------------------------
 
-def _build_one(args: tuple[str, int, str]) -> tuple[str, float, bool]:
-    """Worker: build one built-in scene (returns name, seconds, whether it was built)."""
+def _build_one(args: tuple[str, int, str, str]) -> tuple[str, float, bool]:
+    """Worker: build one built-in scene and parse it into the binary cache.
+
+    Returns (name, seconds, whether it was built rather than found complete).
+    """
     import time
 
     from ditaeval.world.builtin import ensure_scene
     from ditaeval.world.builtin.generate import is_complete
+    from ditaeval.world.cache import load_scene
 
-    name, world_seed, folder = args
+    name, world_seed, folder, cache_dir = args
     start = time.perf_counter()
     cached = is_complete(Path(folder))
     ensure_scene(name, world_seed, Path(folder))
+    load_scene(folder, cache_dir)
     return name, time.perf_counter() - start, not cached
 
 
 def build_builtin(world: World, names: list[str], jobs: int = 1, progress: bool = True) -> dict[str, float]:
-    """Build the named built-in scenes (``jobs`` processes) and load them through the cache.
+    """Build the named built-in scenes (``jobs`` processes) and parse them into the cache.
 
     Returns the seconds each scene took to build (0 for a cache hit).
     """
@@ -134,7 +139,7 @@ def build_builtin(world: World, names: list[str], jobs: int = 1, progress: bool 
         raise DitaevalError("`world build` builds the built-in world; drop --data-dir")
     if jobs < 1:
         raise DitaevalError(f"--jobs must be at least 1 (got {jobs})")
-    tasks = [(name, world.world_seed, str(world.scene_folder(name))) for name in names]
+    tasks = [(name, world.world_seed, str(world.scene_folder(name)), str(world.cache_dir)) for name in names]
     seconds: dict[str, float] = {}
     columns = (TextColumn("[bold]building[/] {task.fields[scene]}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn())
@@ -143,7 +148,6 @@ def build_builtin(world: World, names: list[str], jobs: int = 1, progress: bool 
 
         def done(name: str, took: float, built: bool) -> None:
             seconds[name] = took if built else 0.0
-            world.load(name)  # parse into the binary cache
             bar.update(task, advance=1, scene=name)
 
         if jobs == 1 or len(tasks) <= 1:

@@ -124,7 +124,7 @@ CATALOG: dict[str, tuple[float, float, float, tuple[int, int, int], str]] = {
     "Tomato": (0.08, 0.07, 0.08, (220, 40, 30), "box"),
     "Towel": (0.50, 0.80, 0.05, (90, 150, 200), "box"),
     "TowelHolder": (0.50, 0.04, 0.08, (180, 180, 185), "box"),
-    "Vase": (0.10, 0.18, 0.10, (70, 140, 160), "box"),
+    "Vase": (0.08, 0.15, 0.08, (70, 140, 160), "box"),
     "Watch": (0.04, 0.01, 0.04, (180, 160, 60), "box"),
     "WateringCan": (0.30, 0.25, 0.15, (60, 150, 90), "box"),
     "Window": (1.10, 1.20, 0.03, (170, 210, 240), "box"),
@@ -214,8 +214,8 @@ ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
         ("Cabinet", 0.4, 1, 4, "mount", ()),
         ("Curtains", 0.4, 1, 1, "cover", ("Window",)),
         # targets (parents: c2p_top3.json)
+        ("Television", 0.9, 1, 1, "mount", ("Drawer", "TableTop", "Shelf")),
         ("Painting", 0.9, 1, 2, "mount", ("Drawer", "Shelf")),
-        ("Television", 0.9, 1, 1, "on", ("Drawer", "TableTop", "Shelf")),
         ("Laptop", 0.85, 1, 1, "on", ("TableTop", "Drawer", "Sofa")),
         ("RemoteControl", 0.85, 1, 1, "on", ("Sofa", "TableTop", "Drawer")),
         ("Vase", 0.9, 1, 4, "on", ("Shelf", "TableTop", "Drawer")),
@@ -315,7 +315,7 @@ ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
 # and the chance of an L-shaped floor. iTHOR: bathrooms smallest, living rooms largest.
 ROOM_SIZE: dict[str, tuple[tuple[float, float], tuple[float, float], float]] = {
     "Kitchen": ((4.0, 6.0), (3.5, 5.0), 0.3),
-    "Living_Room": ((5.75, 7.5), (4.25, 5.75), 0.35),
+    "Living_Room": ((5.5, 7.25), (4.25, 5.5), 0.35),
     "Bedroom": ((4.0, 5.75), (3.5, 4.75), 0.25),
     "Bathroom": ((2.5, 3.5), (2.25, 3.25), 0.15),
 }

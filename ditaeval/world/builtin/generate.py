@@ -21,7 +21,6 @@ import numpy as np
 from ditaeval.errors import DitaevalError
 from ditaeval.io import atomic_write_json, dumps_json
 from ditaeval.world.builtin.layout import (
-    AGENT_RADIUS,
     WALL_HEIGHT,
     WALL_THICKNESS,
     Layout,
@@ -40,7 +39,7 @@ from ditaeval.world.builtin.render import (
 from ditaeval.world.classes import ROOM_OFFSET, ROOM_TARGETS, ROOMS, room_of
 from ditaeval.world.scene import FRAME_SIZE, GRID_STEP, HORIZONS, ROTATIONS, state_key
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 BUILTIN_SCENES = tuple(f"FloorPlan{ROOM_OFFSET[room] + k}" for room in ROOMS for k in range(1, 36))
 COMPLETE_MARKER = "builtin.json"  # written last: the folder holds a complete scene
 AGENT_Y = 0.9  # grid.json y of the agent (its camera is CAMERA_HEIGHT above the floor)
@@ -166,7 +165,6 @@ def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.r
                       for oid, inst in zip(object_ids, instances, strict=True)],
         "camera": {"fov_deg": FOV_DEG, "height_m": CAMERA_HEIGHT, "frame_size": FRAME_SIZE,
                    "frame_pixels": FRAME_PIXELS},
-        "agent_radius_m": AGENT_RADIUS, "visibility_distance_m": VISIBILITY_DISTANCE,
     }
     frame_stack = np.stack([frames[k] for k in keys])
     features = frame_features(frame_stack)

@@ -30,6 +30,8 @@ LSTM's, several times faster on a CPU. ``paper`` trains everything.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import io
 import json
 import time
@@ -246,10 +248,19 @@ def limit_per_room(names: list[str], per_room: int | None) -> list[str]:
     return kept
 
 
-def _set_determinism(seed: int) -> None:
+@contextlib.contextmanager
+def _deterministic_torch(seed: int):
+    """One thread, deterministic kernels, a seeded generator; restored afterwards."""
+    threads = torch.get_num_threads()
+    deterministic = torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(TRAIN_THREADS)
     torch.use_deterministic_algorithms(True)
     torch.manual_seed(seed)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
 
 
 # -- validation -------------------------------------------------------------------------------
@@ -260,6 +271,9 @@ def validate(world: World, specs, agent_name: str, policy: MjolnirO, judge: Judg
     from ditaeval.evaluate.runner import evaluate_episodes
 
     was_training = policy.training
+    if next(policy.parameters()).device.type != "cpu":  # the agents run on the CPU
+        policy = copy.deepcopy(policy).cpu()
+        judge = copy.deepcopy(judge).cpu() if judge is not None else None
     policy.eval()
     if judge is not None:
         judge.eval()
@@ -297,7 +311,17 @@ def _load_resume(path: Path) -> dict:
 
 # -- the trainer ------------------------------------------------------------------------------
 def train(options: TrainOptions, progress: Callable[[dict], None] | None = None) -> TrainResult:
-    """Train ``options.agent`` as configured; write checkpoints and logs under ``out``."""
+    """Train ``options.agent`` as configured; write checkpoints and logs under ``out``.
+
+    ``progress(event)`` is called after every update (the update's log line) and after
+    every validation (``{"validation": ...}``); an exception raised there (e.g. Ctrl-C)
+    stops the training, which ``resume=True`` continues from the last checkpoint.
+    """
+    with _deterministic_torch(options.seed):
+        return _train(options, progress)
+
+
+def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> TrainResult:
     config, out = options.config, Path(options.out)
     if options.agent not in AGENTS:
         raise DitaevalError(f"unknown agent {options.agent!r} to train: use one of "
@@ -311,7 +335,6 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
     device = torch.device(options.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise DitaevalError("--device cuda: no CUDA device is available; use --device cpu")
-    _set_determinism(options.seed)
     is_dita = options.agent == "dita"
 
     # World, scenes and the fixed validation episodes (the val split, never test).

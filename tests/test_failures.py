@@ -213,6 +213,13 @@ def test_failures_command_on_a_real_run(tmp_path, reference_data, cache_dir):
     assert (out / "failures.md").is_file() and (out / "failures.png").is_file()
     printed = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])
     assert printed.exit_code == 0 and "never_detected" in printed.output
+    summary["all"]["successes"] += 1
+    (out / "summary.json").write_text(json.dumps(summary))
+    stale = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])
+    assert stale.exit_code == 2 and "counts" in stale.output
+    (out / "summary.json").write_text("{not json")
+    broken = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])
+    assert broken.exit_code == 2 and "not a ditaeval summary" in broken.output
 
 
 def test_failures_command_refuses_a_missing_run(tmp_path):

@@ -65,8 +65,12 @@ def failures_command(
     failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions)
     summary_path = Path(run) / "summary.json"
     if summary_path.is_file():
-        overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
-        expected = overall["n"] - overall["successes"]
+        try:
+            overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
+            expected = int(overall["n"]) - int(overall["successes"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise DitaevalError(f"{summary_path} is not a ditaeval summary; rerun "
+                                "`ditaeval run --resume` to rewrite it") from None
         if expected != len(failures):
             raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
                                 f"{len(failures)}; rerun `ditaeval run --resume` to refresh it")

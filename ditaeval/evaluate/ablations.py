@@ -459,9 +459,11 @@ def threshold_ablation(values: list[float], setup: SweepSetup, out: Path, policy
 
 
 def _json_number(value):
+    """A table cell as JSON: ints stay ints, floats rounded, NaN -> null."""
+    if isinstance(value, int | np.integer):
+        return int(value)
     value = float(value)
-    return None if np.isnan(value) else (int(value) if value.is_integer() and abs(value) > 1 else
-                                         round(value, VALUE_DIGITS))
+    return None if np.isnan(value) else round(value, VALUE_DIGITS)
 
 
 def threshold_markdown(tables: dict[str, pd.DataFrame], report: dict) -> str:
@@ -584,7 +586,7 @@ def box_ablation(setup: SweepSetup, out: Path, policy_largest: Path | None = Non
     write_table_csv(out / "box.csv", table)
     report = {"ablation": "box", "agent": agent, "episodes": len(episodes.specs["test"]),
               "checkpoints": {k: str(v) for k, v in checkpoints.items()},
-              "rows": [{k: _json_number(row[k]) if isinstance(row[k], float) else row[k]
+              "rows": [{k: row[k] if isinstance(row[k], str) else _json_number(row[k])
                         for k in ("setting", "use", "n", "sr", "sr_low", "sr_high", "spl", "spl_low",
                                   "spl_high", "d_sr", "mcnemar_p", "holm_p")}
                        for row in table.to_dict("records")]}

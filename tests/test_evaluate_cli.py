@@ -218,3 +218,34 @@ def test_default_out_folder_name(reference_data, tmp_path, monkeypatch):
     result = invoke("run", "--agent", "oracle", "--data-dir", reference_data, "--per-scene", 3)
     assert result.exit_code == 0, result.output
     assert (Path("runs") / "oracle-test-s0" / "summary.json").is_file()
+
+
+def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
+    """SIGKILL a real `ditaeval run` once it has logged episodes, then --resume it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = ["--agent", "oracle", "--data-dir", str(reference_data), "--per-scene", "2500"]
+    killed = tmp_path / "killed"
+    process = subprocess.Popen([sys.executable, "-m", "ditaeval.cli", "run", *args, "--batch-size", "1",
+                                "--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+    log = killed / "episodes.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and process.poll() is None:
+        if log.is_file() and log.stat().st_size > 0:
+            break
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    logged = len(log.read_text().splitlines())
+    assert 0 < logged < 2500 and not (killed / "summary.json").exists(), "the run ended before the kill"
+    resumed = invoke("run", *args, "--resume", "--out", killed)
+    assert resumed.exit_code == 0, resumed.output
+    whole = invoke("run", *args, "--out", tmp_path / "whole")
+    assert whole.exit_code == 0, whole.output
+    for name in RESULT_FILES:
+        assert (killed / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name

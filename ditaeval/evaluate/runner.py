@@ -20,7 +20,7 @@ import math
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
 
@@ -340,12 +340,13 @@ class RunConfig:
 
 @dataclass
 class RunResult:
+    """What `run` did: the folder, its summary, episodes in all and new this time, wall seconds."""
+
     out: Path
     summary: dict
     episodes: int
     new_episodes: int
     seconds: float = 0.0
-    notes: list[str] = field(default_factory=list)
 
 
 def default_run_name(config: RunConfig) -> str:
@@ -487,10 +488,9 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
         })
         episodes_path.touch()
 
-    outcomes = [(r["success"], r["id"]) for r in finished]
     remaining = specs[len(finished):]
-    display = _Progress(len(specs), len(finished), sum(s for s, _ in outcomes), config.agent,
-                        enabled=progress)
+    display = _Progress(len(specs), len(finished), sum(bool(r["success"]) for r in finished),
+                        config.agent, enabled=progress)
 
     log = _EpisodeLog(episodes_path)
 
@@ -514,7 +514,8 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     summary["run"] = {"agent": config.agent, "split": config.split, "seed": config.seed,
                       "scenes": len(names)}
     atomic_write_json(out / "summary.json", summary)
-    title = (f"{config.agent} on {config.split or ', '.join(names)} ({len(records)} episodes, "
+    where = ", ".join(names) if config.scenes or not config.split else config.split
+    title = (f"{config.agent} on {where} ({len(records)} episodes, "
              f"seed {config.seed}, {world.describe_short()})")
     atomic_write_text(out / "tables.md", tables_markdown([summary], title))
     atomic_write_text(out / "tables.csv", tables_csv([summary]))

@@ -20,6 +20,7 @@ from ditaeval.world.source import World
 
 POLICY_AGENTS = ("mjolnir-o", "mjolnir-o+oracle-stop")
 BUILTIN_SCENE = "FloorPlan21"  # a test-split kitchen of the built-in world (with frame features)
+BUILTIN_FRAME_DIM = 256
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +37,7 @@ def checkpoints(tmp_path_factory):
     save_judge(folder / "judge.safetensors", judge, embeddings, "largest", {})
     judge = Judge(JudgeConfig(embed_dim=embeddings.shape[1], frame_dim=BUILTIN_FRAME_DIM))
     save_judge(folder / "judge-builtin.safetensors", judge, embeddings, "largest", {})
+    save_judge(folder / "judge-other-embeddings.safetensors", judge, 2 * embeddings, "largest", {})
     return folder
 
 
@@ -110,9 +112,6 @@ def builtin_world(cache_dir):
     return world
 
 
-BUILTIN_FRAME_DIM = 256
-
-
 def test_dita_does_not_depend_on_the_batch(builtin_world, checkpoints):
     assert builtin_world.load(BUILTIN_SCENE).frame_features.dim == BUILTIN_FRAME_DIM
     specs = sample_episodes(builtin_world, [BUILTIN_SCENE], per_scene=8, seed=0)
@@ -131,11 +130,16 @@ def test_dita_does_not_depend_on_the_batch(builtin_world, checkpoints):
             assert (s["p_d"] is None and t["p_d"] is None) or abs(s["p_d"] - t["p_d"]) <= 1e-5
 
 
-def test_judge_for_other_frame_features_is_one_line(builtin_world, cache_dir, checkpoints, tmp_path):
+@pytest.mark.parametrize("judge,fragments", [
+    ("judge.safetensors", ["48", str(BUILTIN_FRAME_DIM)]),
+    ("judge-other-embeddings.safetensors", ["other class embeddings"]),
+])
+def test_judge_not_matching_policy_or_data_is_one_line(builtin_world, cache_dir, checkpoints, tmp_path,
+                                                       judge, fragments):
     result = invoke("run", "--agent", "dita", "--policy", checkpoints / "policy.safetensors",
-                    "--judge", checkpoints / "judge.safetensors", "--scenes", BUILTIN_SCENE,
+                    "--judge", checkpoints / judge, "--scenes", BUILTIN_SCENE,
                     "--per-scene", 2, "--cache-dir", cache_dir, "--out", tmp_path / "x")
     assert result.exit_code == 2 and "Traceback" not in result.output
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "48" in lines[0] and str(BUILTIN_FRAME_DIM) in lines[0], lines
+    assert len(lines) == 1 and all(f in lines[0] for f in fragments), lines
     assert not (tmp_path / "x").exists()

@@ -128,7 +128,8 @@ def test_frame_features_are_a_fixed_function_of_the_frame(living):
 
 def test_same_seed_gives_byte_identical_files(tmp_path, bath):
     first, second = tmp_path / "a", tmp_path / "b"
-    write_scene(build_scene(BATH, 0), first, 0)
+    built = build_scene(BATH, 0)
+    write_scene(built, first, 0)
     write_scene(build_scene(BATH, 0), second, 0)
     names = sorted(p.name for p in first.iterdir())
     assert "graph.json" in names and "frames.hdf5" in names
@@ -137,7 +138,7 @@ def test_same_seed_gives_byte_identical_files(tmp_path, bath):
     # ... and the cached copy of the session was built the same way
     assert (bath.folder / "objects_bb.json").read_bytes() == (first / "objects_bb.json").read_bytes()
     other = build_scene(BATH, 1)
-    assert other["boxes"] != build_scene(BATH, 0)["boxes"]
+    assert other["boxes"] != built["boxes"]
 
 
 def test_ensure_scene_is_a_no_op_on_a_complete_folder(world, bath):

@@ -262,3 +262,29 @@ def test_manifest_names_the_data_source(tiny_run, reference_data):
     manifest = json.loads((tiny_run / "manifest.json").read_text())
     assert manifest["world"]["kind"] == "offline"
     assert Path(manifest["world"]["path"]) == reference_data.resolve()
+
+
+def test_viewer_on_the_builtin_world_shows_room_and_frames(tmp_path, cache_dir):
+    from ditaeval.evaluate.runner import RunConfig, run
+    from ditaeval.viewer.app import serve
+    from ditaeval.viewer.draw import read_geometry
+    from ditaeval.viewer.frames import FrameSource, state_frame
+
+    out = tmp_path / "runs" / "builtin"
+    run(RunConfig(split=None, agent="oracle", scenes=["FloorPlan227"], per_scene=3, bootstrap_resamples=20),
+        out=out, cache_dir=cache_dir, progress=False)
+    loaded_run = load_run(out)
+    world = open_run_world(loaded_run, cache_dir=cache_dir)
+    assert world.kind == "builtin"
+    viewer, _, _ = serve(loaded_run, world, 0, port=0)
+    try:
+        assert viewer.frame.visible and not viewer.no_frame.visible
+        scene, track = viewer.scene, viewer._shown.track
+        expected = state_frame(FrameSource(world.scene_folder(scene.name)), scene, int(track.states[0]),
+                               track.target_class)
+        np.testing.assert_array_equal(viewer.frame.image, expected)
+        assert read_geometry(world.scene_folder(scene.name))["walls"]
+        viewer.set_step(track.num_steps)  # the oracle ends at a goal: 0 moves left
+        assert "distance to the nearest goal: 0 moves" in viewer.step_panel.content
+    finally:
+        viewer.close()

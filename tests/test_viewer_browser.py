@@ -30,13 +30,13 @@ START_TIMEOUT_S = 60.0
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, reference_data, cache_dir) -> Path:
+def tiny_run(tmp_path_factory, cache_dir) -> Path:
+    """A real `ditaeval run` on the built-in world (geometry and frames): 20 random episodes."""
     from ditaeval.evaluate.runner import RunConfig, run
 
     out = tmp_path_factory.mktemp("viewer-browser") / "runs" / "random-227"
-    run(RunConfig(split=None, agent="random", scenes=["FloorPlan227"], per_scene=20,
-                  data_dir=str(reference_data), bootstrap_resamples=20), out=out, cache_dir=cache_dir,
-        progress=False)
+    run(RunConfig(split=None, agent="random", scenes=["FloorPlan227"], per_scene=20, bootstrap_resamples=20),
+        out=out, cache_dir=cache_dir, progress=False)
     return out
 
 
@@ -108,6 +108,9 @@ def test_viewer_in_headless_chromium(tiny_run, cache_dir, tmp_path):
                 # The S, E and R labels reached the browser's scene ...
                 assert wait_until(lambda: page.marker_labels() == ["E", "R", "S"], 10, page.page), page.labels
                 assert "rotated 4 times in place" in page.text()  # ... and the legend explains them
+                assert page.page.get_by_text("Egocentric view").first.is_visible()  # built-in world: frames
+                widths = [box["width"] for img in page.page.locator("img").all() if (box := img.bounding_box())]
+                assert max(widths, default=0) > 150, widths
                 page.page.wait_for_timeout(1000)  # let the software renderer draw a few frames
                 before = page.canvas_png()
                 variance, colours = pixel_stats(before)

@@ -166,14 +166,6 @@ class EpisodeViewer:
     def _build_gui(self) -> None:
         gui = self.server.gui
         ids = sorted(self.run.records)
-        with gui.add_folder("Episode"):
-            self.summary = gui.add_markdown("")
-            self.outcome = gui.add_dropdown("Outcome", OUTCOMES, initial_value=ALL)
-            self.category = gui.add_dropdown("Failure category", (ALL,), initial_value=ALL,
-                                             hint="Filled in once the failures are categorized")
-            self.picker = gui.add_dropdown("Episode", tuple(str(i) for i in ids), initial_value=str(ids[0]))
-            self.previous = gui.add_button("Previous episode")
-            self.next = gui.add_button("Next episode")
         with gui.add_folder("Playback"):
             self.slider = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0)
             self.playing = gui.add_checkbox("Play", initial_value=False)
@@ -183,6 +175,14 @@ class EpisodeViewer:
             self.frame = gui.add_image(NO_FRAME, label="Egocentric view (detected boxes)")
             self.no_frame = gui.add_markdown("This data has no frames (offline AI2-THOR data); the built-in world "
                                              "has them.", visible=False)
+        with gui.add_folder("Episode"):
+            self.summary = gui.add_markdown("")
+            self.outcome = gui.add_dropdown("Outcome", OUTCOMES, initial_value=ALL)
+            self.category = gui.add_dropdown("Failure category", (ALL,), initial_value=ALL,
+                                             hint="Filled in once the failures are categorized")
+            self.picker = gui.add_dropdown("Episode", tuple(str(i) for i in ids), initial_value=str(ids[0]))
+            self.previous = gui.add_button("Previous episode")
+            self.next = gui.add_button("Next episode")
         with gui.add_folder("Display"):
             self.show_object_labels = gui.add_checkbox("Object labels", initial_value=False,
                                                       hint="Names of the non-target instances")

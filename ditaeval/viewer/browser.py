@@ -155,3 +155,35 @@ def changed_fraction(png_a: bytes, png_b: bytes) -> float:
     a = np.asarray(Image.open(io.BytesIO(png_a)).convert("RGB"), dtype=np.int16)
     b = np.asarray(Image.open(io.BytesIO(png_b)).convert("RGB"), dtype=np.int16)
     return float((np.abs(a - b).max(axis=2) > 8).mean())
+
+
+def save_screenshot(url: str, out: Path, step: int = 0, viewport: dict | None = None, settle_s: float = 2.0) -> None:
+    """Open a running viewer, move the Step slider to ``step`` and save a PNG of the page."""
+    with headless_page(viewport) as page:
+        page.open(url)
+        if step:
+            page.move_slider(step)
+        page.page.wait_for_timeout(settle_s * 1000)
+        page.screenshot(Path(out))
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m ditaeval.viewer.browser URL OUT.png [--step N]`` (e.g. the README screenshot)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("url")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--step", type=int, default=0)
+    parser.add_argument("--width", type=int, default=1400)
+    parser.add_argument("--height", type=int, default=860)
+    args = parser.parse_args(argv)
+    reason = browser_unavailable()
+    if reason:
+        raise SystemExit(f"error: {reason}")
+    save_screenshot(args.url, args.out, args.step, {"width": args.width, "height": args.height})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -134,7 +134,10 @@ def draw_room(server, geometry: dict) -> None:
 
 
 def draw_scene(server, scene: Scene, geometry: dict | None, target_class: int) -> tuple[list, object]:
-    """Room, instances (target highlighted), reachable grid and goal states.
+    """Room, instances (target highlighted), reachable grid.
+
+    Instances are boxes coloured by class: the built-in world's geometry gives each class the
+    colour its frames are rendered with; offline data gets ``class_color``.
 
     Returns the label handles of the non-target instances and the grid's point cloud (both
     toggled by the GUI); the target's labels are part of its highlight and always shown.
@@ -159,7 +162,8 @@ def draw_scene(server, scene: Scene, geometry: dict | None, target_class: int) -
         center = to_viser(instance["center"])
         wxyz = yaw_wxyz(float(instance.get("yaw_deg", 0.0)))
         name = f"/scene/instances/{index}"
-        server.scene.add_box(name, color=TARGET_COLOR if is_target else class_color(klass),
+        color = tuple(instance["color"]) if "color" in instance else class_color(klass)  # built-in: frame colours
+        server.scene.add_box(name, color=TARGET_COLOR if is_target else color,
                              dimensions=tuple(size), wxyz=wxyz, position=tuple(center),
                              opacity=None if is_target else 0.7)
         if is_target:

@@ -56,6 +56,9 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--reference-episodes", type=int, default=50,
                         help="episodes the slow reference runs (spread evenly); 0 = all")
+    parser.add_argument("--reference-network", choices=("literal", "fast"), default="literal",
+                        help="the reference's policy forward: the literal per-row computation "
+                             "(MjolnirO.forward_reference, as the original) or the fast path")
     args = parser.parse_args()
 
     world = World.open(args.data_dir)
@@ -78,6 +81,9 @@ def main() -> None:
     picked = [int(i * stride) for i in range(count)]
     subset = [specs[i] for i in picked]
     reference_agent = make_agent(args.agent, 1, checkpoints, 1.5)
+    policy = getattr(reference_agent, "policy", None)
+    if policy is not None and args.reference_network == "literal":
+        policy.forward = policy.forward_reference  # no GCN cache, no folded weights
     started = time.perf_counter()
     reference = evaluate_episodes_reference(world, subset, reference_agent)
     reference_seconds = time.perf_counter() - started
@@ -93,7 +99,8 @@ def main() -> None:
         f"{reference_seconds:.1f} s) at {reference_steps_per_s:.0f} steps/s")
     print(f"batched (B={args.batch_size}): {len(specs)} episodes, {total_steps} steps in "
           f"{batched_seconds:.2f} s = {batched_rate:.1f} episodes/s ({total_steps / batched_seconds:.0f} steps/s)")
-    print(f"reference (one episode at a time, batch 1): {reference_full_seconds:.1f} s for the same "
+    network = f", {args.reference_network} policy forward" if policy is not None else ""
+    print(f"reference (one episode at a time, batch 1{network}): {reference_full_seconds:.1f} s for the same "
           f"{len(specs)} episodes = {reference_rate:.2f} episodes/s ({measured})")
     print(f"ratio batched / reference: {batched_rate / reference_rate:.1f}x")
     print(f"agreement on the {count} shared episodes: actions and outcomes "

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 import shutil
 from pathlib import Path
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
@@ -34,18 +31,9 @@ def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = Fa
 
 
 def _files(out: Path) -> dict[str, bytes]:
-    """The checkpoint and logs (bytes), and the resume state but its wall-clock time."""
-    names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl"]
-    files = {name: (out / name).read_bytes() for name in names}
-    state = torch.load(out / "resume.pt", weights_only=True)
-    counters = json.loads(state.pop("counters"))
-    counters.pop("wall_seconds")
-    counters.pop("cpu_seconds")
-    files["counters"] = json.dumps(counters, sort_keys=True).encode()
-    buffer = io.BytesIO()
-    torch.save({key: state[key] for key in sorted(state)}, buffer)
-    files["resume-state"] = hashlib.sha256(buffer.getvalue()).hexdigest().encode()
-    return files
+    """The checkpoint and the logs of a finished training (bytes)."""
+    names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl", "logs/train.csv"]
+    return {name: (out / name).read_bytes() for name in names}
 
 
 def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
@@ -106,13 +94,14 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
     with pytest.raises(KeyboardInterrupt):
         train(_options(reference_data, cache_dir, interrupted), stop_after_first_validation)
     partial = read_jsonl(interrupted / "logs" / "val.jsonl")
-    assert len(partial) == 1
+    assert len(partial) == 1 and (interrupted / "resume.pt").is_file()
     # Work done after the checkpoint is dropped on resume: append a line a kill would leave.
     with open(interrupted / "logs" / "train.jsonl", "a") as handle:
         handle.write('{"update": 999')
     result = train(_options(reference_data, cache_dir, interrupted, resume=True))
     assert result.episodes >= SMOKE.total_episodes
     assert _files(interrupted) == _files(straight)
+    assert not (interrupted / "resume.pt").exists()  # a finished training has nothing to resume
 
 
 def test_train_refuses_bad_input_with_one_line(reference_data, cache_dir, tmp_path):

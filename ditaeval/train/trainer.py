@@ -581,6 +581,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> Tr
         "best_val_sr": counters["best_val_sr"],
         "best_episodes": counters["best_episodes"], "device": str(device),
         "threads": TRAIN_THREADS})
+    resume_path.unlink(missing_ok=True)  # finished: nothing to resume (and ~60 MB less)
     return TrainResult(out=out, updates=counters["updates"], env_steps=counters["env_steps"],
                        episodes=counters["episodes"], wall_seconds=counters["wall_seconds"],
                        best_val_sr=counters["best_val_sr"],

@@ -135,13 +135,17 @@ def test_coordinates_and_camera_orientation():
     assert class_color(3) != class_color(4) and class_color(-1) == (128, 128, 128)
 
 
-def test_floor_triangles_cover_an_l_shaped_room():
-    outline = np.array([[0, 0], [4, 0], [4, 2], [3, 2], [3, 3], [0, 3]], dtype=float)  # counter-clockwise
-    triangles = floor_triangles(outline)
-    corners = outline[triangles]
+@pytest.mark.parametrize("outline, area", [
+    ([[0, 0], [4, 0], [4, 2], [3, 2], [3, 3], [0, 3]], 11.0),  # L-shaped: a fan from (0, 0)
+    ([[3, 3], [0, 3], [0, 0], [4, 0], [4, 2], [3, 2]], 11.0),  # the same room, listed from the notch
+    ([[0, 0], [3, 0], [3, 3], [2, 3], [2, 1], [1, 1], [1, 3], [0, 3]], 7.0),  # U-shaped: no fan, Delaunay
+])
+def test_floor_triangles_cover_the_room(outline, area):
+    outline = np.array(outline, dtype=float)  # counter-clockwise
+    corners = outline[floor_triangles(outline)]
     u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    area = 0.5 * np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]).sum()
-    assert area == pytest.approx(4 * 3 - 1 * 1)
+    signed = 0.5 * (u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+    assert np.all(signed >= 0) and signed.sum() == pytest.approx(area)
 
 
 def test_polyline_drops_turns_in_place():

@@ -100,16 +100,21 @@ def scene_camera(geometry: dict | None) -> Camera:
 def floor_triangles(outline: np.ndarray) -> np.ndarray:
     """Triangles (int [K, 3]) covering a simple polygon given counter-clockwise as [V, 2].
 
-    Delaunay triangulation of the outline's vertices, keeping the triangles whose centroid
-    lies inside the polygon (exact for the convex and rectilinear rooms of the built-in world).
+    A fan from a vertex that sees the whole polygon (it lies left of every edge): exact for
+    the convex and L-shaped rooms of the built-in world, and cheap. Other polygons fall back
+    to a Delaunay triangulation of the vertices, keeping triangles whose centroid is inside.
     """
+    count = len(outline)
+    edges = np.roll(outline, -1, axis=0) - outline
+    for apex in range(count):
+        offset = outline[apex] - outline
+        if np.all(edges[:, 0] * offset[:, 1] - edges[:, 1] * offset[:, 0] >= -1e-9):
+            return np.array([(apex, (apex + i) % count, (apex + i + 1) % count) for i in range(1, count - 1)])
     import matplotlib.path
     import matplotlib.tri
 
-    triangulation = matplotlib.tri.Triangulation(outline[:, 0], outline[:, 1])
-    triangles = triangulation.triangles
-    centroids = outline[triangles].mean(axis=1)
-    inside = matplotlib.path.Path(outline).contains_points(centroids)
+    triangles = matplotlib.tri.Triangulation(outline[:, 0], outline[:, 1]).triangles
+    inside = matplotlib.path.Path(outline).contains_points(outline[triangles].mean(axis=1))
     return triangles[inside]
 
 

@@ -292,3 +292,22 @@ def test_viewer_on_the_builtin_world_shows_room_and_frames(tmp_path, cache_dir):
         assert "distance to the nearest goal: 0 moves" in viewer.step_panel.content
     finally:
         viewer.close()
+
+
+def test_run_of_another_world_version_is_refused(tiny_run, tmp_path):
+    from ditaeval.world.builtin import GENERATOR_VERSION
+
+    run = load_run(tiny_run)
+    run.manifest = {"world": {"kind": "builtin", "world_seed": 0, "generator_version": GENERATOR_VERSION - 1}}
+    with pytest.raises(DitaevalError, match="rerun `ditaeval run`"):
+        open_run_world(run)
+
+
+def test_data_hash_check(loaded):
+    from ditaeval.viewer.episode import data_matches_run
+
+    run, world = loaded
+    assert data_matches_run(run, world)
+    run_copy = type(run)(folder=run.folder, records=run.records,
+                         manifest=dict(run.manifest, world=dict(run.manifest["world"], hash="0" * 64)))
+    assert not data_matches_run(run_copy, world)

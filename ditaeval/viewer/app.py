@@ -297,7 +297,7 @@ class EpisodeViewer:
         extent = float(np.max(grid.max(axis=0) - grid.min(axis=0)))
         middle[2] = 0.0
         self.server.initial_camera.look_at = tuple(middle)
-        self.server.initial_camera.position = tuple(middle + np.array([0.0, -0.45 * extent, 0.75 * extent + 1.0]))
+        self.server.initial_camera.position = tuple(middle + np.array([0.0, -0.6 * extent - 0.5, 0.9 * extent + 1.5]))
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def set_step(self, step: int) -> None:

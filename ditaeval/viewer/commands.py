@@ -28,7 +28,7 @@ def episode_command(
 
     R marks a run of at least 4 consecutive rotations (RotateLeft/RotateRight) at one position.
     """
-    from ditaeval.viewer.episode import load_run, open_run_world
+    from ditaeval.viewer.episode import data_matches_run, load_run, open_run_world
 
     loaded = load_run(run)
     loaded.record(episode_id)
@@ -52,6 +52,9 @@ def episode_command(
 
     def categorize() -> None:  # loads every scene of the run: after the page is up
         try:
+            if not data_matches_run(loaded, world):
+                typer.echo(f"warning: the scenes here differ from those {loaded.folder} was made on; "
+                           f"what you see may not be what the agent saw", err=True)
             viewer.set_categories(failure_categories(world, list(loaded.records.values())))
         except Exception as err:  # the filter stays at outcome only; the viewer keeps running
             typer.echo(f"warning: failure categories unavailable ({err}); filtering by outcome only", err=True)

@@ -107,7 +107,21 @@ def open_run_world(run: Run, data_dir=None, cache_dir=None):
         if not path or not Path(path).is_dir():
             raise DitaevalError(f"the run was made on {path}, which is not there any more; pass --data-dir")
         return World.open(path, cache_dir)
+    from ditaeval.world.builtin import GENERATOR_VERSION
+
+    made_with = source.get("generator_version", GENERATOR_VERSION)
+    if made_with != GENERATOR_VERSION:
+        raise DitaevalError(f"{run.folder} was made on version {made_with} of the built-in world, this is version "
+                            f"{GENERATOR_VERSION}; rerun `ditaeval run` to view it")
     return World.open(None, cache_dir, int(source.get("world_seed", 0)))
+
+
+def data_matches_run(run: Run, world) -> bool:
+    """Whether the scenes here hash as those the run was made on (loads every scene of the run)."""
+    source, scenes = run.manifest.get("world", {}), run.manifest.get("scenes")
+    if "hash" not in source or not scenes:
+        return True
+    return world.describe(list(scenes))["hash"] == source["hash"]
 
 
 # -- one episode ---------------------------------------------------------------------------------

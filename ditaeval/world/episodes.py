@@ -4,7 +4,7 @@ Goal states of (scene, target class): states where some instance of the class is
 visible. The optimal length of a start is the graph distance to the nearest goal state
 plus one (the Done action), i.e. ``len(nx.shortest_path(G, start, goal))`` minimised
 over goals, as the original code counts it. One reverse multi-source search per
-(scene, target) serves every start. Unreachable starts get ``UNREACHABLE`` (-1).
+(scene, target) serves every start (networkx breadth-first layers). Unreachable starts get ``UNREACHABLE`` (-1).
 """
 
 from __future__ import annotations
@@ -41,10 +41,11 @@ def optimal_lengths(scene: Scene, target_class: int) -> np.ndarray:
         if goals:
             reverse = scene._cache.get("reverse_graph")
             if reverse is None:
-                reverse = scene._cache["reverse_graph"] = scene.graph().reverse(copy=True)
-            distances = nx.multi_source_dijkstra_path_length(reverse, goals)
-            states = np.fromiter(distances.keys(), dtype=np.int64, count=len(distances))
-            lengths[states] = np.fromiter(distances.values(), dtype=np.int64, count=len(distances)) + 1
+                reverse = scene._cache["reverse_graph"] = scene.graph().reverse(copy=False)
+            # Breadth-first layers from all goals at once on the reversed graph: layer k
+            # holds the states k moves away from the nearest goal.
+            for distance, layer in enumerate(nx.bfs_layers(reverse, goals)):
+                lengths[layer] = distance + 1
         lengths.setflags(write=False)
         scene._cache[key] = lengths
     return scene._cache[key]

@@ -22,6 +22,7 @@ from ditaeval.viewer.draw import (
     draw_agent,
     draw_episode,
     draw_scene,
+    frame_camera,
     read_geometry,
     scene_camera,
 )
@@ -286,19 +287,7 @@ class EpisodeViewer:
             self._apply_visibility()
             self.set_step(0)
             if not same_scene:
-                self._frame_camera(scene)
-
-    def _frame_camera(self, scene) -> None:
-        """Point the initial camera of new browsers at the scene from above and to the south."""
-        from ditaeval.viewer.draw import to_viser
-
-        grid = to_viser(scene.grid_xyz)
-        middle = (grid.min(axis=0) + grid.max(axis=0)) / 2
-        extent = float(np.max(grid.max(axis=0) - grid.min(axis=0)))
-        middle[2] = 0.0
-        self.server.initial_camera.look_at = tuple(middle)
-        self.server.initial_camera.position = tuple(middle + np.array([0.0, -0.6 * extent - 0.5, 0.9 * extent + 1.5]))
-        self.server.initial_camera.up = (0.0, 0.0, 1.0)
+                frame_camera(self.server, scene)
 
     def set_step(self, step: int) -> None:
         """Move the agent to ``step`` (0..T) and update the step panel and the frame."""
@@ -386,6 +375,7 @@ def export_html(run: Run, world, episode_id: int, seconds_per_step: float = 1.0 
         server.scene.add_frame("/episode", show_axes=False)
         draw_episode(server, scene, track)
         agent = draw_agent(server, scene, int(track.states[0]), camera)
+        frame_camera(server, scene)
         serializer = server.get_scene_serializer()
         for state in track.states[1:].tolist():
             serializer.insert_sleep(seconds_per_step)

@@ -124,7 +124,7 @@ def draw_room(server, geometry: dict) -> None:
     vertices = np.column_stack([outline, np.zeros(len(outline))])
     server.scene.add_mesh_simple("/scene/floor", vertices=vertices.astype(np.float32),
                                  faces=floor_triangles(outline).astype(np.uint32),
-                                 color=(225, 220, 210), side="double", flat_shading=True)
+                                 color=(225, 220, 210), side="front", flat_shading=True)
     height = float(geometry.get("wall_height", 2.5))
     for index, wall in enumerate(geometry.get("walls", [])):
         start, end = np.asarray(wall["start"], float), np.asarray(wall["end"], float)
@@ -176,7 +176,7 @@ def draw_scene(server, scene: Scene, geometry: dict | None, target_class: int) -
                                  wireframe=True)
         label = server.scene.add_label(f"/scene/labels/{index}", instance["type"],
                                        position=tuple(center + [0, 0, size[2] / 2 + 0.05]),
-                                       font_screen_scale=1.2 if is_target else 0.8)
+                                       font_screen_scale=1.2 if is_target else 0.8, visible=is_target)
         if not is_target:
             labels.append(label)
     grid = to_viser(scene.grid_xyz)
@@ -266,3 +266,14 @@ def draw_agent(server, scene: Scene, state: int, camera: Camera):
     wxyz, position = agent_pose(scene, state, camera)
     return server.scene.add_camera_frustum("/agent", fov=math.radians(camera.fov_deg), aspect=1.0, scale=0.35,
                                            color=AGENT_COLOR, wxyz=wxyz, position=position, thickness=0.02)
+
+
+def frame_camera(server, scene: Scene) -> None:
+    """Point the initial camera of new browsers at the scene, from above and to the south."""
+    grid = to_viser(scene.grid_xyz)
+    middle = (grid.min(axis=0) + grid.max(axis=0)) / 2
+    extent = float(np.max(grid.max(axis=0) - grid.min(axis=0)))
+    middle[2] = 0.0
+    server.initial_camera.look_at = tuple(middle)
+    server.initial_camera.position = tuple(middle + np.array([0.0, -0.6 * extent - 0.5, 0.9 * extent + 1.5]))
+    server.initial_camera.up = (0.0, 0.0, 1.0)

@@ -30,7 +30,7 @@ from ditaeval.agents.base import (
 )
 from ditaeval.agents.control import DEFAULT_THRESHOLD, fused_control
 from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import Judge, MjolnirO
+from ditaeval.agents.networks import Judge, MjolnirO, pad_rows
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.scene import DONE, Scene
@@ -85,10 +85,13 @@ class PolicyAgent:
             context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
         index = torch.from_numpy(slots).to(self.device)
         with torch.no_grad():
-            logits, _, (h, c) = self.policy(torch.from_numpy(detection).to(self.device),
-                                            torch.from_numpy(context).to(self.device),
-                                            self.prev_probs[index], (self.h[index], self.c[index]))
-            probs = torch.softmax(logits, dim=1)
+            # Padded to MIN_INVARIANT_ROWS so a row's numbers do not depend on the batch.
+            logits, _, (h, c) = self.policy(pad_rows(torch.from_numpy(detection).to(self.device)),
+                                            pad_rows(torch.from_numpy(context).to(self.device)),
+                                            pad_rows(self.prev_probs[index]),
+                                            (pad_rows(self.h[index]), pad_rows(self.c[index])))
+            probs = torch.softmax(logits[:batch], dim=1)
+            h, c = h[:batch], c[:batch]
         self.h[index] = h
         self.c[index] = c
         self.prev_probs[index] = probs
@@ -171,7 +174,7 @@ class DitaAgent(PolicyAgent):
                 inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
                                                               self.targets[slots[picked]])
             with torch.no_grad():
-                stop = self.judge(torch.from_numpy(inputs).to(self.device))[:, 0]
+                stop = self.judge(pad_rows(torch.from_numpy(inputs).to(self.device)))[:len(inputs), 0]
             p_d[rows_detected] = stop.double().cpu().numpy()
         control = fused_control(probs, p_d, detected, uniforms, self.threshold)
         return StepResult(action=control.action, p_lambda=probs[:, DONE].copy(), p_d=p_d,

@@ -39,6 +39,18 @@ from torch import nn
 from ditaeval.world.scene import NUM_ACTIONS
 
 CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]
+# CPU GEMM kernels give a row bitwise the same result whatever the other rows are once a
+# matrix has at least this many rows (fewer rows take another kernel). Evaluation pads to
+# it so an episode's logged probabilities do not depend on the batch it ran in.
+MIN_INVARIANT_ROWS = 16
+
+
+def pad_rows(x: torch.Tensor, minimum: int = MIN_INVARIANT_ROWS) -> torch.Tensor:
+    """x with zero rows appended up to ``minimum`` rows (unchanged when it has enough)."""
+    missing = minimum - x.shape[0]
+    if missing <= 0:
+        return x
+    return torch.cat([x, x.new_zeros((missing, *x.shape[1:]))])
 
 
 def normalize_adjacency(adjacency: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -119,8 +131,11 @@ class MjolnirO(nn.Module):
         ``folded``: the eval-time weights of ``_folded_weights`` (final_mapping folded into
         the LSTM's input weights, one GEMM for all gates), else the modules as they are.
         """
-        w3_context = self.W3.weight[:, self.config.gcn_node_out:]  # [1, 5]
-        context_term = torch.matmul(self.A, context @ w3_context.T).squeeze(-1)  # [B, N]
+        w3_context = self.W3.weight[0, self.config.gcn_node_out:]  # [5]
+        # A (context W3_c^T) per row, written as [B, N] x A^T: one GEMM over the rows, so a
+        # row's result does not depend on where it sits in the batch (a broadcast matmul
+        # over [B, N, 1] does).
+        context_term = (context * w3_context).sum(-1) @ self.A.T  # [B, N]
         gcn_nodes = F.relu(detection_part + context_term)  # [B, N]
         action = F.relu(self.embed_action(prev_action_probs))
         if folded is None:
@@ -149,25 +164,34 @@ class MjolnirO(nn.Module):
         bias = self.lstm.bias_ih + self.lstm.bias_hh + w_gcn @ self.final_mapping.bias
         return weight, bias
 
-    def _propagate(self, nodes: torch.Tensor) -> torch.Tensor:
-        """A @ x for every x of a batch [U, N, D], as one [N, N] x [N, U*D] GEMM (faster than a
-        broadcast batched matmul, forward and backward)."""
+    def _propagate(self, nodes: torch.Tensor, batch_invariant: bool = False) -> torch.Tensor:
+        """A @ x for every x of a batch [U, N, D].
+
+        Training: one [N, N] x [N, U*D] GEMM (faster than a broadcast batched matmul,
+        forward and backward). ``batch_invariant``: one equal-shaped GEMM per pattern, so a
+        pattern's result is bitwise the same whatever other patterns share the batch.
+        """
+        if batch_invariant:
+            return torch.matmul(self.A, nodes)
         u, n, d = nodes.shape
         flat = nodes.transpose(0, 1).reshape(n, u * d)
         return (self.A @ flat).reshape(n, u, d).transpose(0, 1)
 
-    def _detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
+    def _detection_part(self, patterns: torch.Tensor, batch_invariant: bool = False) -> torch.Tensor:
         """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
         n = self.config.num_classes
+        count = patterns.shape[0]
+        if batch_invariant:
+            patterns = pad_rows(patterns)
         ones_term = self.A.sum(dim=1)  # A 1, [N]
         w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
         constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
         h1 = F.relu(ones_term[None, :, None] * (patterns @ w0_detection.T)[:, None, :]
                     + constant[None])
-        h2 = F.relu(self.W1(self._propagate(h1)))
-        h3 = F.relu(self.W2(self._propagate(h2)))  # [U, N, 5]
+        h2 = F.relu(self.W1(self._propagate(h1, batch_invariant)))
+        h3 = F.relu(self.W2(self._propagate(h2, batch_invariant)))  # [U, N, 5]
         w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
-        return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)
+        return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)[:count]
 
     def _weights_key(self) -> tuple:
         return tuple((id(p), p._version) for p in self.parameters())
@@ -185,7 +209,7 @@ class MjolnirO(nn.Module):
         keys = [row.tobytes() for row in rows]
         missing = [index for index, k in enumerate(keys) if k not in self._pattern_cache]
         if missing:
-            computed = self._detection_part(patterns[missing])
+            computed = self._detection_part(patterns[missing], batch_invariant=True)
             for index, row in zip(missing, computed, strict=True):
                 self._pattern_cache[keys[index]] = row
         return torch.stack([self._pattern_cache[k] for k in keys])

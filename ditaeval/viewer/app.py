@@ -337,6 +337,9 @@ class EpisodeViewer:
                     self.set_step(step + 1)
 
     def close(self) -> None:
+        """Stop playback and the server (idempotent)."""
+        if self._stop.is_set():
+            return
         self._stop.set()
         self._player.join(timeout=2.0)
         if self._frames is not None:
@@ -386,12 +389,11 @@ def export_html(run: Run, world, episode_id: int, seconds_per_step: float = 1.0 
         server.stop()
 
 
-def wait_forever(viewer: EpisodeViewer) -> None:
-    """Serve until Ctrl-C, then stop the server."""
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        viewer.close()
+def wait_forever() -> None:
+    """Block until Ctrl-C (KeyboardInterrupt reaches the caller, which stops the server).
+
+    Short sleeps: a SIGINT that the OS hands to one of the server's threads does not wake
+    the main thread, whose pending KeyboardInterrupt is raised at its next wake-up.
+    """
+    while True:
+        time.sleep(0.25)

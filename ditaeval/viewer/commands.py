@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from ditaeval.cliutil import CacheDir, DataDir, user_errors
+from ditaeval.errors import DitaevalError
 
 view_app = typer.Typer(no_args_is_help=True, help="Look at logged episodes in a 3D viewer (viser, in the browser).")
 
@@ -41,24 +42,26 @@ def episode_command(
         typer.echo(f"wrote {export_html} (episode {episode_id} of {loaded.folder}); open it in a browser")
         return
 
-    import threading
-
     from ditaeval.viewer.app import failure_categories, serve, wait_forever
 
     viewer, url, busy = serve(loaded, world, episode_id, host, port)
-    if busy:
-        typer.echo(f"port {port} is busy; using {viewer.server.get_port()}", err=True)
-    typer.echo(f"viewer: {url}  (episode {episode_id} of {loaded.folder}; Ctrl-C to stop)")
+    try:  # from here on, Ctrl-C at any moment stops the server (its threads would keep the process alive)
+        if busy:
+            typer.echo(f"port {port} is busy; using {viewer.server.get_port()}", err=True)
+        typer.echo(f"viewer: {url}  (episode {episode_id} of {loaded.folder}; Ctrl-C to stop)")
 
-    def categorize() -> None:  # loads every scene of the run: after the page is up
+        # The failure categories load every scene of the run: done after the page is up, in this
+        # thread, so Ctrl-C never leaves a worker thread inside h5py while Python shuts down.
         try:
             if not data_matches_run(loaded, world):
                 typer.echo(f"warning: the scenes here differ from those {loaded.folder} was made on; "
                            f"what you see may not be what the agent saw", err=True)
             viewer.set_categories(failure_categories(world, list(loaded.records.values())))
-        except Exception as err:  # the filter stays at outcome only; the viewer keeps running
+        except DitaevalError as err:  # the filter stays at outcome only; the viewer keeps running
             typer.echo(f"warning: failure categories unavailable ({err}); filtering by outcome only", err=True)
-
-    threading.Thread(target=categorize, name="viewer-categories", daemon=True).start()
-    wait_forever(viewer)
+        wait_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
     typer.echo("viewer stopped")

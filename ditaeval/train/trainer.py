@@ -43,11 +43,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ditaeval.agents.agents import build_agent
 from ditaeval.agents.base import sample_categorical
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
 from ditaeval.agents.relations import RelationPrior
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.runner import evaluate_episodes
 from ditaeval.io import atomic_write_bytes, atomic_write_json, dumps_json
 from ditaeval.train import logs
 from ditaeval.train.config import TrainConfig
@@ -267,9 +269,6 @@ def _deterministic_torch(seed: int):
 def validate(world: World, specs, agent_name: str, policy: MjolnirO, judge: Judge | None,
              box_rule: str, config: TrainConfig) -> dict:
     """SR / SPL of the current weights on the fixed val episodes (evaluation runner)."""
-    from ditaeval.agents.agents import build_agent
-    from ditaeval.evaluate.runner import evaluate_episodes
-
     was_training = policy.training
     if next(policy.parameters()).device.type != "cpu":  # the agents run on the CPU
         policy = copy.deepcopy(policy).cpu()

@@ -244,7 +244,19 @@ def test_export_html_is_a_standalone_page(tiny_run, tmp_path):
     assert result.exit_code == 0, result.output
     page = out.read_text()
     assert page.startswith("<!doctype html>") and "window.__VISER_EMBED_DATA__=" in page
-    assert "ws://" not in page.split("window.__VISER_EMBED_DATA__=")[0][-200:]
+    import base64
+
+    import msgspec
+    import zstandard
+
+    payload = base64.b64decode(page.split('window.__VISER_EMBED_DATA__="')[1].split('"')[0])
+    inner = zstandard.ZstdDecompressor().decompress(payload[8:], max_output_size=int.from_bytes(payload[:8], "little"))
+    recording = msgspec.msgpack.decode(inner[8:8 + int.from_bytes(inner[:8], "little")])
+    messages = [message for _, message in recording["messages"]]
+    labels = {m["props"]["text"] for m in messages if m["type"] == "LabelMessage" and "marker_labels" in m["name"]}
+    assert labels == {"S", "E", "R"}
+    steps = len(load_run(tiny_run).record(R_EPISODE)["steps"])
+    assert recording["durationSeconds"] == pytest.approx((steps + 1) * 0.5)  # the agent replayed step by step
 
 
 def test_busy_port_moves_to_the_next_free_one(loaded):

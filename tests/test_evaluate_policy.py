@@ -14,7 +14,7 @@ from ditaeval.agents.embeddings import builtin_embeddings
 from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
 from ditaeval.agents.relations import RelationPrior
 from ditaeval.cli import app
-from ditaeval.evaluate.runner import evaluate_episodes, evaluate_episodes_reference, make_agent
+from ditaeval.evaluate.runner import evaluate_episodes, evaluate_episodes_reference, make_agent, record_line
 from ditaeval.world.episodes import sample_episodes
 from ditaeval.world.source import World
 
@@ -51,8 +51,10 @@ def outcomes(records):
             for r in records]
 
 
-def assert_same_up_to_rounding(a, b, tolerance=1e-5):
+def assert_same_up_to_rounding(a, b, tolerance=1e-5, exact=True):
     assert outcomes(a) == outcomes(b)
+    if exact:  # the fast path is batch-invariant (rows padded, per-row GEMMs): same bytes
+        assert [record_line(r) for r in a] == [record_line(r) for r in b]
     for x, y in zip(a, b, strict=True):
         for s, t in zip(x["steps"], y["steps"], strict=True):
             assert s["decision"] == t["decision"] and s["policy_action"] == t["policy_action"]
@@ -67,7 +69,7 @@ def test_policy_agents_do_not_depend_on_the_batch(world, checkpoints, name):
     many = evaluate_episodes(world, specs, make_agent(name, 256, policy, 1.5), batch_size=256)
     assert_same_up_to_rounding(one, many)
     reference = evaluate_episodes_reference(world, specs[:3], make_agent(name, 1, policy, 1.5))
-    assert_same_up_to_rounding(reference, many[:3])
+    assert_same_up_to_rounding(reference, many[:3], exact=False)  # other arithmetic
     assert all(s["p_lambda"] is not None and s["p_d"] is None for r in many for s in r["steps"])
     if name == "mjolnir-o+oracle-stop":  # Done exactly where the target is visible
         assert all(r["success"] == (r["ended_by"] == "done") for r in many)

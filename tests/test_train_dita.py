@@ -6,6 +6,7 @@ from typer.testing import CliRunner
 
 from ditaeval.cli import app
 from ditaeval.io import read_jsonl
+from ditaeval.train.config import SMOKE
 
 runner = CliRunner()
 # Two built-in scenes keep the test fast: one kitchen to train on, one val kitchen.
@@ -32,7 +33,7 @@ def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_pa
     judge_log = read_jsonl(out / "logs" / "judge.jsonl")
     assert judge_log, "the smoke run should fill the judge's buffer at least once"
     for line in judge_log:
-        assert line["samples"] == 8 and 0 <= line["positives"] <= 8
+        assert line["samples"] == SMOKE.judge_buffer and 0 <= line["positives"] <= SMOKE.judge_buffer
         assert 0.0 <= line["accuracy"] <= 1.0 and line["loss"] >= 0.0
     assert (out / "logs" / "judge_loss.png").is_file()
 

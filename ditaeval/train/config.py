@@ -94,14 +94,14 @@ REDUCED = TrainConfig(
 
 SMOKE = TrainConfig(
     preset="smoke",
-    total_episodes=48,
+    total_episodes=64,
     num_envs=8,
     scenes_per_room=1,
     rollout_steps=8,
     learning_rate=7e-4,
     train_gcn=False,
-    judge_buffer=8,
-    val_interval_episodes=24,
+    judge_buffer=4,
+    val_interval_episodes=32,
     val_per_scene=1,
     val_batch_size=32,
 )

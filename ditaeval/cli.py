@@ -1,38 +1,34 @@
-"""The ``ditaeval`` command line. Thin: parsing and printing; the work lives in the packages.
+"""The ``ditaeval`` command line. Thin: it only registers the command modules of each package.
 
 Every command is wrapped by ``ditaeval.cliutil.user_errors``: an expected failure is one
-line on stderr and exit code 2, never a traceback.
+line on stderr and exit code 2, never a traceback. Command modules import their heavy
+dependencies (torch, viser, matplotlib) inside the commands, so ``--help`` stays fast.
 """
 
 from __future__ import annotations
 
 import typer
 
+from ditaeval.agents.commands import checkpoints_app
+from ditaeval.evaluate.ablate_commands import ablate_app, failures_command
+from ditaeval.evaluate.commands import compare_command, report_command, run_command
+from ditaeval.train.commands import train_command
+from ditaeval.viewer.commands import view_app
+from ditaeval.world.commands import episodes_command, world_app
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="Train, evaluate and explain object-navigation agents that learn when to stop.")
 
-
-def _register() -> None:
-    from ditaeval.world.commands import episodes_command, world_app
-
-    app.add_typer(world_app, name="world")
-    app.command("episodes")(episodes_command)
-    from ditaeval.train.commands import train_command
-    app.command("train")(train_command)
-    from ditaeval.evaluate.commands import compare_command, report_command, run_command
-    app.command("run")(run_command)
-    app.command("compare")(compare_command)
-    app.command("report")(report_command)
-    from ditaeval.evaluate.ablate_commands import ablate_app, failures_command
-    app.command("failures")(failures_command)
-    app.add_typer(ablate_app, name="ablate")
-    from ditaeval.viewer.commands import view_app
-    app.add_typer(view_app, name="view")
-    from ditaeval.agents.commands import checkpoints_app
-    app.add_typer(checkpoints_app, name="checkpoints")
-
-
-_register()
+app.command("run")(run_command)
+app.command("compare")(compare_command)
+app.command("report")(report_command)
+app.command("failures")(failures_command)
+app.add_typer(ablate_app, name="ablate")
+app.command("train")(train_command)
+app.add_typer(view_app, name="view")
+app.add_typer(world_app, name="world")
+app.command("episodes")(episodes_command)
+app.add_typer(checkpoints_app, name="checkpoints")
 
 
 def main() -> None:

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Regenerate reports/ from the shipped checkpoints (the figures quoted in the README).
+# Runs go to runs/ (not committed); the markdown, CSV and figures are copied to reports/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita; do
+  ditaeval run --split test --agent "$agent" --out "runs/$agent-test-s0" --resume
+done
+ditaeval report runs/dita-test-s0 --out reports/dita-test
+ditaeval report runs/mjolnir-o-test-s0 --out reports/mjolnir-o-test
+ditaeval report runs/mjolnir-o+oracle-stop-test-s0 --out reports/mjolnir-o+oracle-stop-test
+ditaeval report runs/random-test-s0 --out reports/random-test
+ditaeval compare runs/mjolnir-o-test-s0 runs/dita-test-s0 --out reports/compare-dita-vs-mjolnir-o.md
+for agent in dita mjolnir-o; do
+  ditaeval failures "runs/$agent-test-s0"
+  mkdir -p "reports/failures/$agent"
+  cp runs/$agent-test-s0/failure* "reports/failures/$agent/"
+done
+ditaeval ablate threshold --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-threshold
+ditaeval ablate box --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box
+ditaeval ablate box --agent dita --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box-dita
+ditaeval ablate gamma --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-gamma
+for name in threshold box box-dita gamma; do
+  mkdir -p "reports/ablations/$name"
+  find "runs/ablate-$name" -maxdepth 1 -type f \( -name '*.md' -o -name '*.csv' -o -name '*.png' \) \
+    -exec cp {} "reports/ablations/$name/" \;
+done

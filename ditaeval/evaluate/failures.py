@@ -21,8 +21,9 @@ of stopping (the paper's subject), then errors of navigation, refined by the sce
    scene's 0.25 m grid positions (default 20, i.e. 1.25 m^2: under a fifth of the ~7 m^2
    disc of radius 1.5 m from which an unobstructed object is visible). The paper's
    failure case: the agent sees the target but must reach a small patch of floor to be
-   close enough (built-in kitchens FloorPlan31-35: 3 of 27 (scene, target) pairs are
-   narrow by this rule; the real FloorPlan227: none, its goal regions cover 50-117).
+   close enough (built-in kitchens FloorPlan31-35, generator v3, world seed 0: 4 of 27
+   (scene, target) pairs are narrow by this rule, 10-19 positions; the real FloorPlan227:
+   none, its goal regions cover 50-117).
 6. ``did_not_approach``: the episode ran out of steps, the target was detected at some
    step but never visible (and its goal region is not narrow).
 7. ``never_detected``: the episode ran out of steps and the target was never detected.

@@ -15,6 +15,7 @@ Rows are grouped by scene for the encoder.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,25 @@ from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.scene import DONE, Scene
 
 AGENT_NAMES = ("random", "oracle", "mjolnir-o", "dita", "mjolnir-o+oracle-stop")
+
+
+@contextmanager
+def one_thread():
+    """Run torch on one thread for the block, then restore the caller's setting.
+
+    With several threads the CPU GEMMs split their work by matrix shape, so a row's
+    numbers would depend on the batch it ran in (and a resumed run would log other
+    digits than an uninterrupted one). One thread and rows padded to
+    ``MIN_INVARIANT_ROWS`` make every episode's log independent of the batch.
+    """
+    threads = torch.get_num_threads()
+    if threads != 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if threads != 1:
+            torch.set_num_threads(threads)
 
 
 def _group_by_scene(scenes: list[Scene]) -> list[tuple[Scene, np.ndarray]]:
@@ -84,7 +104,7 @@ class PolicyAgent:
             detection[rows] = self.encoder.detection(scene, states[rows])
             context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
         index = torch.from_numpy(slots).to(self.device)
-        with torch.no_grad():
+        with torch.no_grad(), one_thread():
             # Padded to MIN_INVARIANT_ROWS so a row's numbers do not depend on the batch.
             logits, _, (h, c) = self.policy(pad_rows(torch.from_numpy(detection).to(self.device)),
                                             pad_rows(torch.from_numpy(context).to(self.device)),
@@ -173,7 +193,7 @@ class DitaAgent(PolicyAgent):
                 picked = rows_detected[rows]
                 inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
                                                               self.targets[slots[picked]])
-            with torch.no_grad():
+            with torch.no_grad(), one_thread():
                 stop = self.judge(pad_rows(torch.from_numpy(inputs).to(self.device)))[:len(inputs), 0]
             p_d[rows_detected] = stop.double().cpu().numpy()
         control = fused_control(probs, p_d, detected, uniforms, self.threshold)

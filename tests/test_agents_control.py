@@ -120,3 +120,18 @@ def test_relation_prior_from_original_files(tmp_path):
 
     with pytest.raises(DitaevalError, match="shape"):
         RelationPrior.from_files(tmp_path / "bad.dat")
+
+
+def test_networks_run_on_one_thread_during_evaluation():
+    import torch
+
+    from ditaeval.agents.agents import one_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with one_thread():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

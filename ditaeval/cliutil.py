@@ -13,7 +13,8 @@ from ditaeval.errors import DitaevalError
 
 
 def user_errors(function):
-    """Turn a ``DitaevalError`` into one line on stderr and exit code 2 (no traceback).
+    """Turn a ``DitaevalError`` (or an ``OSError`` of a path the user gave) into one line on
+    stderr and exit code 2 (no traceback).
 
     Applied to every command, so the behaviour is the same under ``typer.testing``
     and the console script.
@@ -25,6 +26,11 @@ def user_errors(function):
             return function(*args, **kwargs)
         except DitaevalError as err:
             print(f"error: {err}", file=sys.stderr)
+            raise typer.Exit(2) from None
+        except OSError as err:  # a path that is a file, not a folder; no permission; disk full
+            where = f"{err.filename}: " if err.filename is not None else ""
+            print(f"error: {where}{err.strerror or err}; check the path and its permissions, "
+                  f"then rerun", file=sys.stderr)
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
             print("interrupted: finished work is saved; rerun with --resume where the command "

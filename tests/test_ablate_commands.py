@@ -187,3 +187,16 @@ def test_gamma_ablation_refuses_too_few_effective_states(tmp_path, tiny_data, ch
         "--judge-batch", 10000, "--collect-per-scene", 2, "--train-scenes", "FloorPlan227",
         "--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 1, "--out", tmp_path / "g")])
     assert result.exit_code == 2 and "--judge-batch" in result.output
+
+
+@pytest.mark.parametrize("values", ["1:inf:1", "1,,2"])
+def test_threshold_sweep_bad_values_are_one_line(tmp_path, reference_data, values):
+    out = tmp_path / "sweep"
+    args = ["ablate", "threshold", "--values", values, "--data-dir", reference_data,
+            "--val-scenes", "FloorPlan227", "--test-scenes", "FloorPlan227", "--per-scene", 1,
+            "--out", out]
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: --values '{values}'"), result.stderr
+    assert not out.exists()

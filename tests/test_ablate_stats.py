@@ -118,3 +118,11 @@ def test_a_damaged_cell_file_is_refused(tmp_path):
 
     with pytest.raises(DitaevalError, match="delete the file"):
         run_cells(store, [cell], lambda c: 2, evaluate, "t")
+
+
+def test_parse_values_refuses_infinite_huge_and_gappy_input():
+    for bad, message in (("1:inf:1", "must be finite"), ("nan:2:0.1", "must be finite"),
+                         ("1:2:0.0000001", "at most 1000"), ("1,,2", "empty entry"),
+                         ("1,2,", "empty entry")):
+        with pytest.raises(DitaevalError, match=message):
+            parse_values(bad)

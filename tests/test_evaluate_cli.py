@@ -249,3 +249,45 @@ def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
     assert whole.exit_code == 0, whole.output
     for name in RESULT_FILES:
         assert (killed / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
+
+
+def _copy_run(source: Path, target: Path) -> Path:
+    target.mkdir()
+    for name in (*RESULT_FILES, "manifest.json"):
+        (target / name).write_bytes((source / name).read_bytes())
+    return target
+
+
+@pytest.mark.parametrize("command", ["report", "compare", "failures"])
+def test_run_files_of_the_wrong_shape_are_one_line(runs, reference_data, tmp_path, command):
+    lines = (runs / "random" / "episodes.jsonl").read_text().splitlines()
+    not_a_manifest = _copy_run(runs / "random", tmp_path / "manifest-list")
+    (not_a_manifest / "manifest.json").write_text("[1, 2]\n")
+    not_records = _copy_run(runs / "random", tmp_path / "records-list")
+    (not_records / "episodes.jsonl").write_text("[1, 2]\n")
+    keyless = _copy_run(runs / "random", tmp_path / "keyless")
+    first = json.loads(lines[0])
+    del first["key"]
+    (keyless / "episodes.jsonl").write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n")
+    cases = [(not_a_manifest, "not a ditaeval run manifest"),
+             (not_records, "record 1 is not an episode record"), (keyless, "lacks 'key'")]
+    for folder, message in cases:
+        before = {p.name: p.read_bytes() for p in folder.iterdir()}
+        args = {"report": ["report", folder, "--out", tmp_path / "report"],
+                "compare": ["compare", runs / "random", folder],
+                "failures": ["failures", folder, "--data-dir", reference_data]}[command]
+        assert_one_line_error(invoke(*args), str(folder), message)
+        assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+
+
+def test_bad_batch_size_split_and_out_path_are_one_line(reference_data, tmp_path):
+    out = tmp_path / "run"
+    assert_one_line_error(invoke(*run_args(reference_data, out, "random", "--batch-size", 0)),
+                          "--batch-size must be at least 1")
+    assert_one_line_error(invoke("run", "--split", "nope", "--scenes", "FloorPlan227", "--data-dir",
+                                 reference_data, "--per-scene", 2, "--out", out), "unknown split 'nope'")
+    assert not out.exists()
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep me\n")
+    assert_one_line_error(invoke(*run_args(reference_data, a_file, "random")), str(a_file))
+    assert a_file.read_text() == "keep me\n"

@@ -28,6 +28,7 @@ from ditaeval.io import atomic_write_json, atomic_write_text, dumps_json, read_j
 
 REFERENCE_THRESHOLD = 1.5  # the paper's fusion threshold (eq. 2)
 VALUE_DIGITS = 6
+MAX_VALUES = 1000  # a longer sweep is a typo in STEP, not an experiment to run for days
 
 
 # -- pure functions ---------------------------------------------------------------------------
@@ -40,13 +41,25 @@ def parse_values(text: str, name: str = "--values") -> list[float]:
             if len(parts) != 3:
                 raise ValueError
             start, stop, step = parts
+            if not all(math.isfinite(p) for p in parts):
+                raise DitaevalError(f"{name} {text!r}: START, STOP and STEP must be finite numbers")
             if step <= 0 or stop < start:
                 raise DitaevalError(f"{name} {text!r}: a range START:STOP:STEP needs STEP > 0 "
                                     "and STOP >= START")
             count = int(math.floor((stop - start) / step + 1e-9)) + 1
+            if count > MAX_VALUES:
+                raise DitaevalError(f"{name} {text!r}: {count} values; a sweep takes at most "
+                                    f"{MAX_VALUES}, use a larger STEP")
             values = [start + k * step for k in range(count)]
         else:
-            values = [float(p) for p in text.split(",") if p.strip()]
+            entries = text.split(",")
+            if len(entries) > 1 and not all(entry.strip() for entry in entries):
+                raise DitaevalError(f"{name} {text!r}: an empty entry in the comma list; "
+                                    "give numbers separated by single commas, e.g. 1.0,1.5,2.0")
+            values = [float(p) for p in entries if p.strip()]
+            if len(values) > MAX_VALUES:
+                raise DitaevalError(f"{name} {text!r}: {len(values)} values; a sweep takes at "
+                                    f"most {MAX_VALUES}")
     except ValueError:
         raise DitaevalError(f"{name} {text!r}: give START:STOP:STEP or a comma list of "
                             "numbers, e.g. 1.0:2.0:0.1 or 1.0,1.5,2.0") from None

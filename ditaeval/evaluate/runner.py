@@ -37,7 +37,7 @@ from ditaeval.io import (
     sha256_bytes,
     sha256_file,
 )
-from ditaeval.world.classes import CLASS_INDEX
+from ditaeval.world.classes import CLASS_INDEX, split_scene_names
 from ditaeval.world.episodes import DEFAULT_PER_SCENE, EpisodeSpec, sample_episodes
 from ditaeval.world.scene import DONE, NUM_ACTIONS, Scene
 from ditaeval.world.source import World
@@ -439,6 +439,10 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     out = Path(out) if out is not None else Path("runs") / default_run_name(config)
     if config.agent not in AGENT_NAMES:
         raise DitaevalError(f"unknown agent {config.agent!r}: use one of {', '.join(AGENT_NAMES)}")
+    if batch_size < 1:
+        raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
+    if config.split is not None:
+        split_scene_names(config.split)  # an unknown split is an error even beside --scenes
     world = World.open(config.data_dir, cache_dir, config.world_seed)
     names = world.scene_names(config.split, config.scenes)
     check_frame_features(config.agent, world, names)
@@ -608,6 +612,11 @@ class _Progress:
         return False
 
 
+LOADED_RECORD_FIELDS = ("id", "key", "scene", "room", "target", "index", "start", "optimal_length",
+                        "max_steps", "seed", "success", "length", "spl", "ended_by", "steps")
+"""Fields of an episode record that ``report``, ``compare`` and ``failures`` read."""
+
+
 def load_run(folder: Path) -> tuple[dict, list[dict]]:
     """(manifest, records) of a finished run folder, checked."""
     folder = Path(folder)
@@ -619,9 +628,20 @@ def load_run(folder: Path) -> tuple[dict, list[dict]]:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
     except json.JSONDecodeError:
         raise DitaevalError(f"{manifest_path}: not valid JSON; the file is corrupt") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("config", {}), dict):
+        raise DitaevalError(f"{manifest_path}: not a ditaeval run manifest; rerun the run "
+                            f"into a new --out")
     records = read_jsonl(episodes_path)
     if not records:
         raise DitaevalError(f"{episodes_path}: holds no episodes")
+    for number, record in enumerate(records, start=1):
+        if not isinstance(record, dict):
+            raise DitaevalError(f"{episodes_path}: record {number} is not an episode record; it is "
+                                f"not an episodes.jsonl of `ditaeval run`")
+        missing = [name for name in LOADED_RECORD_FIELDS if name not in record]
+        if missing:
+            raise DitaevalError(f"{episodes_path}: episode record {number} lacks {missing[0]!r}; "
+                                f"it is not an episodes.jsonl of `ditaeval run`")
     expected = manifest.get("config", {}).get("episodes")
     if expected is not None and len(records) != expected:
         raise DitaevalError(f"{folder}: {len(records)} of {expected} episodes finished; "

@@ -230,3 +230,21 @@ def test_failures_command_refuses_a_missing_run(tmp_path):
     result = CliRunner().invoke(app, ["failures", str(tmp_path / "nope")])
     assert result.exit_code == 2
     assert "not a run folder" in result.output
+
+
+def test_failures_command_refuses_a_negative_example_count(tmp_path, reference_data, cache_dir):
+    from typer.testing import CliRunner
+
+    from ditaeval.cli import app
+    from ditaeval.evaluate.runner import RunConfig, run
+
+    out = tmp_path / "run"
+    run(RunConfig(split=None, agent="random", scenes=["FloorPlan227"], per_scene=2, seed=3,
+                  data_dir=str(reference_data), bootstrap_resamples=50), out=out, batch_size=2,
+        cache_dir=cache_dir, progress=False)
+    before = sorted(p.name for p in out.iterdir())
+    result = CliRunner().invoke(app, ["failures", str(out), "--examples", "-1",
+                                      "--cache-dir", str(cache_dir)])
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip() == "error: --examples must be >= 0 (got -1)"
+    assert sorted(p.name for p in out.iterdir()) == before

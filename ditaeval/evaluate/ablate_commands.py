@@ -60,6 +60,8 @@ def failures_command(
         narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
     if narrow_goal_positions < 0:
         raise DitaevalError(f"--narrow-goal-positions must be >= 0 (got {narrow_goal_positions})")
+    if examples_per_category < 0:
+        raise DitaevalError(f"--examples must be >= 0 (got {examples_per_category})")
     manifest, records = load_run(run)
     world = world_of_run(manifest, data_dir, cache_dir)
     failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions)

@@ -121,3 +121,14 @@ def test_train_refuses_bad_input_with_one_line(reference_data, cache_dir, tmp_pa
         bad = runner.invoke(app, ["train", *args, "--out", str(tmp_path / flag.strip("-"))])
         assert bad.exit_code == 2, (flag, bad.output)
         assert "Traceback" not in bad.output
+
+
+@pytest.mark.parametrize("option", ["--train-scenes", "--val-scenes"])
+def test_train_refuses_a_scene_list_naming_no_scene(reference_data, cache_dir, tmp_path, option):
+    args = _real_args(reference_data, cache_dir)
+    args[args.index(option) + 1] = ",,"
+    out = tmp_path / "train"
+    result = runner.invoke(app, ["train", *args, "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip().startswith(f"error: {option} ',,' names no scene"), result.stderr
+    assert not out.exists()

@@ -16,8 +16,14 @@ from ditaeval.train.config import PRESETS, preset
 AgentOption = Annotated[str, typer.Option("--agent", help="mjolnir-o or dita (policy + judge).")]
 
 
-def _scene_list(value: str | None) -> list[str] | None:
-    return [name.strip() for name in value.split(",") if name.strip()] if value else None
+def _scene_list(value: str | None, option: str) -> list[str] | None:
+    if value is None:
+        return None
+    names = [name.strip() for name in value.split(",") if name.strip()]
+    if not names:  # an empty list would silently mean "the whole split"
+        raise DitaevalError(f"{option} {value!r} names no scene; give comma-separated scenes, "
+                            f"e.g. FloorPlan1,FloorPlan2, or leave the option out for the split")
+    return names
 
 
 def _command_line(pairs: list[tuple[str, object]]) -> str:
@@ -81,8 +87,8 @@ def train_command(
     options = TrainOptions(agent=agent, config=config, out=out, box_rule=box, seed=seed,
                            resume=resume, device=device, command=command,
                            data_dir=data_dir, cache_dir=cache_dir, world_seed=world_seed,
-                           train_scenes=_scene_list(train_scenes),
-                           val_scenes=_scene_list(val_scenes))
+                           train_scenes=_scene_list(train_scenes, "--train-scenes"),
+                           val_scenes=_scene_list(val_scenes, "--val-scenes"))
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]train {task.fields[agent]}"), BarColumn(),

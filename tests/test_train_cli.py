@@ -10,9 +10,10 @@ import pytest
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
+from ditaeval.errors import DitaevalError
 from ditaeval.io import read_jsonl
 from ditaeval.train.config import SMOKE
-from ditaeval.train.trainer import TrainOptions, train
+from ditaeval.train.trainer import TrainOptions, _load_resume, train
 
 runner = CliRunner()
 SCENE = "FloorPlan227"
@@ -95,6 +96,15 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
         train(_options(reference_data, cache_dir, interrupted), stop_after_first_validation)
     partial = read_jsonl(interrupted / "logs" / "val.jsonl")
     assert len(partial) == 1 and (interrupted / "resume.pt").is_file()
+    # A damaged training state is refused with one line (torch.load alone would load it).
+    state = interrupted / "resume.pt"
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    raw = bytearray(state.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (damaged / "resume.pt").write_bytes(bytes(raw))
+    with pytest.raises(DitaevalError, match="damaged"):
+        _load_resume(damaged / "resume.pt")
     # Work done after the checkpoint is dropped on resume: append a line a kill would leave.
     with open(interrupted / "logs" / "train.jsonl", "a") as handle:
         handle.write('{"update": 999')

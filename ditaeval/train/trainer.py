@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import io
 import json
 import time
@@ -294,16 +295,27 @@ def validate(world: World, specs, agent_name: str, policy: MjolnirO, judge: Judg
 
 
 # -- resume state -----------------------------------------------------------------------------
+RESUME_MAGIC = b"ditaeval-resume-1\n"
+
+
 def _save_resume(path: Path, payload: dict) -> None:
+    """The training state: a header, the sha256 of the torch.save bytes, then those bytes
+    (torch.load would happily load a file with a flipped byte in a tensor)."""
     buffer = io.BytesIO()
     torch.save(payload, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+    data = buffer.getvalue()
+    atomic_write_bytes(path, RESUME_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
 
 
 def _load_resume(path: Path) -> dict:
+    raw = path.read_bytes()
+    digest, data = raw[len(RESUME_MAGIC):len(RESUME_MAGIC) + 64], raw[len(RESUME_MAGIC) + 65:]
+    if not raw.startswith(RESUME_MAGIC) or hashlib.sha256(data).hexdigest().encode() != digest:
+        raise DitaevalError(f"{path}: the training state is damaged or not ditaeval's (checksum "
+                            f"mismatch); start again without --resume in a new --out folder")
     try:
-        return torch.load(path, weights_only=True)
-    except Exception as err:  # a truncated or foreign file
+        return torch.load(io.BytesIO(data), weights_only=True)
+    except Exception as err:  # a foreign payload with a valid header
         raise DitaevalError(f"{path}: cannot read the training state ({type(err).__name__}); "
                             f"start again without --resume in a new --out folder") from None
 

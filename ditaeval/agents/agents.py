@@ -31,7 +31,7 @@ from ditaeval.agents.base import (
 )
 from ditaeval.agents.control import DEFAULT_THRESHOLD, fused_control
 from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import Judge, MjolnirO, pad_rows
+from ditaeval.agents.networks import Judge, MjolnirO
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.scene import DONE, Scene
@@ -46,7 +46,7 @@ def one_thread():
     With several threads the CPU GEMMs split their work by matrix shape, so a row's
     numbers would depend on the batch it ran in (and a resumed run would log other
     digits than an uninterrupted one). One thread and rows padded to
-    ``MIN_INVARIANT_ROWS`` make every episode's log independent of the batch.
+    ``MIN_INVARIANT_ROWS`` (networks.py) make every episode's log independent of the batch.
     """
     threads = torch.get_num_threads()
     if threads != 1:
@@ -105,13 +105,10 @@ class PolicyAgent:
             context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
         index = torch.from_numpy(slots).to(self.device)
         with torch.no_grad(), one_thread():
-            # Padded to MIN_INVARIANT_ROWS so a row's numbers do not depend on the batch.
-            logits, _, (h, c) = self.policy(pad_rows(torch.from_numpy(detection).to(self.device)),
-                                            pad_rows(torch.from_numpy(context).to(self.device)),
-                                            pad_rows(self.prev_probs[index]),
-                                            (pad_rows(self.h[index]), pad_rows(self.c[index])))
-            probs = torch.softmax(logits[:batch], dim=1)
-            h, c = h[:batch], c[:batch]
+            logits, _, (h, c) = self.policy(torch.from_numpy(detection).to(self.device),
+                                            torch.from_numpy(context).to(self.device),
+                                            self.prev_probs[index], (self.h[index], self.c[index]))
+            probs = torch.softmax(logits, dim=1)
         self.h[index] = h
         self.c[index] = c
         self.prev_probs[index] = probs
@@ -194,7 +191,7 @@ class DitaAgent(PolicyAgent):
                 inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
                                                               self.targets[slots[picked]])
             with torch.no_grad(), one_thread():
-                stop = self.judge(pad_rows(torch.from_numpy(inputs).to(self.device)))[:len(inputs), 0]
+                stop = self.judge(torch.from_numpy(inputs).to(self.device))[:, 0]
             p_d[rows_detected] = stop.double().cpu().numpy()
         control = fused_control(probs, p_d, detected, uniforms, self.threshold)
         return StepResult(action=control.action, p_lambda=probs[:, DONE].copy(), p_d=p_d,

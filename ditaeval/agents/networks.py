@@ -221,19 +221,22 @@ class MjolnirO(nn.Module):
 
         detection [B, N], context [B, N, 5], prev_action_probs [B, 6], hidden (h, c)
         [B, H] each -> logits [B, 6], value [B, 1], (h, c). Differentiable; in eval mode
-        with gradients off, GCN results are cached per detection pattern.
+        with gradients off, GCN results are cached per detection pattern and the rows are
+        padded to ``MIN_INVARIANT_ROWS``, so a row's result does not depend on the batch.
         """
         detection = detection.to(torch.float32)
         patterns, inverse = torch.unique(detection.detach(), dim=0, return_inverse=True)
-        folded = None
-        if not self.training and not torch.is_grad_enabled():
-            self._refresh_eval_cache()
-            unique_part = self._cached_detection_part(patterns.contiguous())
-            folded = self._folded
-        else:
-            unique_part = self._detection_part(patterns)
-        return self._head(unique_part[inverse], context.to(torch.float32),
-                          prev_action_probs.to(torch.float32), hidden, folded)
+        if self.training or torch.is_grad_enabled():
+            return self._head(self._detection_part(patterns)[inverse], context.to(torch.float32),
+                              prev_action_probs.to(torch.float32), hidden)
+        self._refresh_eval_cache()
+        batch = detection.shape[0]
+        unique_part = self._cached_detection_part(patterns.contiguous())
+        logits, value, (h, c) = self._head(
+            pad_rows(unique_part[inverse]), pad_rows(context.to(torch.float32)),
+            pad_rows(prev_action_probs.to(torch.float32)),
+            (pad_rows(hidden[0]), pad_rows(hidden[1])), self._folded)
+        return logits[:batch], value[:batch], (h[:batch], c[:batch])
 
     def forward_reference(self, detection: torch.Tensor, context: torch.Tensor,
                           prev_action_probs: torch.Tensor,
@@ -317,8 +320,12 @@ class Judge(nn.Module):
         return self.final(joined)
 
     def forward(self, judge_input: torch.Tensor) -> torch.Tensor:
-        """judge_input [B, 5 + E + F + 1] -> probabilities [B, 2] (index 0 = stop)."""
-        return F.softmax(self.logits(judge_input), dim=1)
+        """judge_input [B, 5 + E + F + 1] -> probabilities [B, 2] (index 0 = stop).
+
+        With gradients off the rows are padded to ``MIN_INVARIANT_ROWS`` (see there)."""
+        if torch.is_grad_enabled():
+            return F.softmax(self.logits(judge_input), dim=1)
+        return F.softmax(self.logits(pad_rows(judge_input)), dim=1)[:judge_input.shape[0]]
 
 
 def focal_loss(probs: torch.Tensor, labels: torch.Tensor, gamma: float) -> torch.Tensor:

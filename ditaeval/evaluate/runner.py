@@ -15,9 +15,11 @@ continues, so the final files equal those of an uninterrupted run.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import platform
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -110,6 +112,24 @@ class _StackedScenes:
         self.visible = np.concatenate([s.visible_class for s in self.scenes])
 
 
+def _one_torch_thread(function):
+    """Run an evaluation on one torch thread (``agents.agents.one_thread``), set once for
+    the whole loop rather than per network call, so batch-1 loops pay no thread switching.
+    Agents without torch (random, oracle) never load it, and then nothing is set."""
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        if "torch" not in sys.modules:
+            return function(*args, **kwargs)
+        from ditaeval.agents.agents import one_thread
+
+        with one_thread():
+            return function(*args, **kwargs)
+
+    return wrapper
+
+
+@_one_torch_thread
 def evaluate_episodes(world: World, specs: list[EpisodeSpec], agent: Agent, batch_size: int,
                       on_record: Callable[[dict], None] | None = None) -> list[dict]:
     """Run ``specs`` with ``agent`` in ``batch_size`` slots; return their records in order.
@@ -209,6 +229,7 @@ def evaluate_episodes(world: World, specs: list[EpisodeSpec], agent: Agent, batc
     return records
 
 
+@_one_torch_thread
 def evaluate_episodes_reference(world: World, specs: list[EpisodeSpec], agent: Agent,
                                 on_record: Callable[[dict], None] | None = None) -> list[dict]:
     """The plain evaluator: one episode at a time, one slot, batch-1 calls (as the original

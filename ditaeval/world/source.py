@@ -13,7 +13,7 @@ from pathlib import Path
 from ditaeval.errors import DitaevalError
 from ditaeval.io import sha256_bytes
 from ditaeval.world.cache import load_scene, resolve_cache_dir
-from ditaeval.world.classes import split_scene_names
+from ditaeval.world.classes import scene_number, split_scene_names
 from ditaeval.world.scene import Scene
 
 DEFAULT_WORLD_SEED = 0
@@ -80,7 +80,8 @@ class World:
         if split is None:
             return available
         wanted = split_scene_names(split)
-        present = [name for name in wanted if name in set(available)]
+        available_set = set(available)
+        present = [name for name in wanted if name in available_set]
         if not present:
             raise DitaevalError(f"{self.describe_short()} holds no scene of the {split} split "
                                 f"(scenes numbered like {wanted[0]}); name scenes with --scenes")
@@ -136,8 +137,6 @@ class World:
 
 
 def split_scene_order(name: str) -> tuple[int, int]:
-    from ditaeval.world.classes import scene_number
-
     number = scene_number(name)
     return (number // 100, number % 100)
 

@@ -10,8 +10,9 @@ from __future__ import annotations
 import typer
 
 from ditaeval.agents.commands import checkpoints_app
-from ditaeval.evaluate.ablate_commands import ablate_app, failures_command
+from ditaeval.evaluate.ablate_commands import ablate_app
 from ditaeval.evaluate.commands import compare_command, report_command, run_command
+from ditaeval.evaluate.failure_commands import failures_command
 from ditaeval.train.commands import train_command
 from ditaeval.viewer.commands import view_app
 from ditaeval.world.commands import episodes_command, world_app

@@ -1,111 +1,16 @@
-"""``ditaeval failures RUN`` and ``ditaeval ablate threshold|box|gamma``."""
+"""``ditaeval ablate threshold|box|gamma``."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Json, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, user_errors
 from ditaeval.errors import DitaevalError
 
 ablate_app = typer.Typer(no_args_is_help=True, help="Ablations on any checkpoints (paired, resumable).")
-
-
-def world_of_run(manifest: dict, data_dir: Path | None, cache_dir: Path | None):
-    """The world a run was made on (from its manifest), or the one ``--data-dir`` names."""
-    from ditaeval.world.source import World
-
-    if data_dir is not None:
-        return World.open(data_dir, cache_dir)
-    info = manifest.get("world", {})
-    if info.get("kind") == "offline":
-        if not info.get("path") or not Path(info["path"]).is_dir():
-            raise DitaevalError(f"the run's data folder {info.get('path')!r} is gone; pass --data-dir")
-        return World.open(info["path"], cache_dir)
-    return World.open(None, cache_dir, int(info.get("world_seed", 0)))
-
-
-@user_errors
-def failures_command(
-    run: Annotated[Path, typer.Argument(help="A run folder made by `ditaeval run`.")],
-    narrow_goal_positions: Annotated[int | None, typer.Option(
-        "--narrow-goal-positions",
-        help="A goal region covering at most this many grid positions counts as narrow "
-             "(needs_precise_path); default 20 (1.25 m^2).")] = None,
-    examples_per_category: Annotated[int, typer.Option("--examples", help="Example ids per category.")] = 5,
-    data_dir: DataDir = None, cache_dir: CacheDir = None, as_json: Json = False,
-) -> None:
-    """Give every failed episode of RUN one failure category; counts per room and agent.
-
-    Writes failures.md, failures.csv (one row per failed episode), failure_counts.csv and
-    failures.png into RUN.
-    """
-    from ditaeval.evaluate.failures import (
-        CATEGORY_LABELS,
-        DEFAULT_NARROW_GOAL_POSITIONS,
-        FAILURE_CATEGORIES,
-        categorize_records,
-        category_counts,
-        examples,
-        goal_regions,
-        write_failure_report,
-    )
-    from ditaeval.evaluate.runner import load_run
-    from ditaeval.world.classes import ROOM_LABELS
-
-    if narrow_goal_positions is None:
-        narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
-    if narrow_goal_positions < 0:
-        raise DitaevalError(f"--narrow-goal-positions must be >= 0 (got {narrow_goal_positions})")
-    if examples_per_category < 0:
-        raise DitaevalError(f"--examples must be >= 0 (got {examples_per_category})")
-    manifest, records = load_run(run)
-    world = world_of_run(manifest, data_dir, cache_dir)
-    failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions)
-    summary_path = Path(run) / "summary.json"
-    if summary_path.is_file():
-        try:
-            overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
-            expected = int(overall["n"]) - int(overall["successes"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            raise DitaevalError(f"{summary_path} is not a ditaeval summary; rerun "
-                                "`ditaeval run --resume` to rewrite it") from None
-        if expected != len(failures):
-            raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
-                                f"{len(failures)}; rerun `ditaeval run --resume` to refresh it")
-    counts = category_counts(failures)
-    paths = write_failure_report(Path(run), failures, counts, Path(run).name, narrow_goal_positions)
-    if as_json:
-        typer.echo(json.dumps({"failures": len(failures), "counts": counts.to_dict("records"),
-                               "examples": examples(failures, examples_per_category),
-                               "files": [str(p) for p in paths]}, sort_keys=True))
-        return
-    from rich.console import Console
-    from rich.table import Table
-
-    console = Console()
-    console.print(f"[bold]{len(failures)}[/] failed episodes of {len(records)} in {run}")
-    for agent in sorted(counts["agent"].unique()):
-        part = counts[counts["agent"] == agent]
-        rooms = list(dict.fromkeys(part["room"]))
-        table = Table("category (in decision order)", *(ROOM_LABELS.get(r, r) for r in rooms),
-                      "example ids", title=f"failure categories: {agent}")
-        of_agent = failures[failures["agent"] == agent]
-        sample = examples(of_agent, examples_per_category)
-        for category in FAILURE_CATEGORIES:
-            cells = []
-            for room in rooms:
-                row = part[(part["room"] == room) & (part["category"] == category)].iloc[0]
-                cells.append(f"{row['count']} ({100 * row['share']:.1f}%)")
-            table.add_row(category, *cells, ", ".join(map(str, sample[category])) or "-")
-        console.print(table)
-    for number, category in enumerate(FAILURE_CATEGORIES, start=1):
-        console.print(f"[dim]{number}. {category}: {CATEGORY_LABELS[category]}[/]")
-    console.print(f"open one with `ditaeval view episode ID --run {run}`; wrote "
-                  + ", ".join(p.name for p in paths) + f" in {run}")
 
 
 # -- ablate ---------------------------------------------------------------------------------------

@@ -22,11 +22,10 @@ from pathlib import Path
 
 import torch
 
-from ditaeval.evaluate.runner import (
+from ditaeval.agents.shipped import make_agent, resolve_checkpoints
+from ditaeval.evaluate.rollout import (
     evaluate_episodes,
     evaluate_episodes_reference,
-    make_agent,
-    resolve_checkpoints,
 )
 from ditaeval.world.episodes import sample_episodes
 from ditaeval.world.source import World

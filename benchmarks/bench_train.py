@@ -34,14 +34,11 @@ from ditaeval.agents.encoding import ObservationEncoder  # noqa: E402
 from ditaeval.agents.networks import MjolnirConfig, MjolnirO  # noqa: E402
 from ditaeval.agents.relations import RelationPrior  # noqa: E402
 from ditaeval.train.config import REDUCED  # noqa: E402
+from ditaeval.train.forward import encode  # noqa: E402
 from ditaeval.train.rewards import RewardConfig, step_rewards  # noqa: E402
-from ditaeval.train.trainer import (  # noqa: E402
-    TrainingEpisodes,
-    TrainOptions,
-    encode,
-    parent_table,
-    train,
-)
+from ditaeval.train.state import TrainOptions  # noqa: E402
+from ditaeval.train.trainer import train  # noqa: E402
+from ditaeval.train.training_episodes import TrainingEpisodes, parent_table  # noqa: E402
 from ditaeval.world.classes import NUM_CLASSES  # noqa: E402
 from ditaeval.world.scene import DONE  # noqa: E402
 from ditaeval.world.source import World  # noqa: E402
@@ -80,23 +77,23 @@ def reference_loop(world: World, scene_name: str, seconds: float, warmup: int = 
         prev = torch.zeros(1, 6)
         log_probs, entropies, values, rewards = [], [], [], []
         for _ in range(30):
-            groups = ([scene], [np.array([0])])
-            detection, context, _ = encode(encoder, *groups, envs.state, envs.target)
+            state, target = envs.env.state.copy(), envs.env.target
+            detection, context, _ = encode(encoder, [(scene, np.array([0]))], state, target)
             logits, value, hidden = policy.forward_reference(
                 torch.from_numpy(detection), torch.from_numpy(context), prev, hidden)
             log_prob = F.log_softmax(logits, dim=1)
             probs = log_prob.exp()
             action = sample_categorical(probs.detach().numpy(), rng.random(1))
-            next_state = scene.next_state[envs.state, action]
-            success = (action == DONE) & scene.visible_class[envs.state, envs.target]
-            reward = step_rewards(action, envs.state, next_state, success,
+            next_state = scene.next_state[state, action]
+            success = (action == DONE) & scene.visible_class[state, target]
+            reward = step_rewards(action, state, next_state, success,
                                   scene.visible_class[next_state], envs.parent_probs,
                                   envs.seen_parents, config)
             log_probs.append(log_prob[0, int(action[0])])
             entropies.append(-(probs * log_prob).sum())
             values.append(value[0, 0])
             rewards.append(float(reward[0]))
-            envs.state = next_state
+            envs.env.state[:] = next_state
             prev = probs.detach()
             steps += 1
             if action[0] == DONE:

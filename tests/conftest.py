@@ -3,14 +3,14 @@ generated once per session and shared by all tests)."""
 
 from __future__ import annotations
 
+import gzip
 import os
 import tempfile
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-REFERENCE_DATA = REPO.parent / "shared" / "reference" / "thor_v1_offline_data"
+FIXTURE = Path(__file__).resolve().parent / "data" / "thor_v1_offline_data"
 
 
 def pytest_configure(config):
@@ -20,11 +20,18 @@ def pytest_configure(config):
 
 
 @pytest.fixture(scope="session")
-def reference_data() -> Path:
-    """The real FloorPlan227 sample beside the repo; tests using it skip when absent."""
-    if not (REFERENCE_DATA / "FloorPlan227" / "graph.json").is_file():
-        pytest.skip(f"real AI2-THOR sample not found at {REFERENCE_DATA}")
-    return REFERENCE_DATA
+def reference_data(tmp_path_factory) -> Path:
+    """The real FloorPlan227 sample (tests/data, see its README), unpacked once per session.
+
+    Returns a ``thor_v1_offline_data`` folder holding ``FloorPlan227/*.json``."""
+    root = tmp_path_factory.mktemp("reference") / FIXTURE.name
+    packed = sorted(FIXTURE.glob("*/*.json.gz"))
+    assert packed, f"test fixture missing under {FIXTURE}"
+    for source in packed:
+        target = root / source.parent.name / source.name.removesuffix(".gz")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(gzip.decompress(source.read_bytes()))
+    return root
 
 
 @pytest.fixture(scope="session")

@@ -1,27 +1,17 @@
-"""The ablations' pure functions: values, Holm, AUC, calibration, best-value choice, cells."""
+"""The sweep machinery of the ablations: values, labels, best-value choice, resumable cells.
+
+(The statistics the ablations use, Holm, AUC and calibration, are tested in
+test_evaluate_stats.py.)
+"""
 
 from __future__ import annotations
 
-import itertools
-
-import numpy as np
 import pandas as pd
 import pytest
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.ablations import (
-    Cell,
-    CellStore,
-    auc_score,
-    choose_best,
-    expected_calibration_error,
-    holm_adjust,
-    parse_values,
-    precision_recall,
-    reliability_bins,
-    run_cells,
-    value_label,
-)
+from ditaeval.evaluate.ablate_threshold import choose_best
+from ditaeval.evaluate.sweep import Cell, CellStore, parse_values, run_cells, value_label, with_reference
 
 
 def test_parse_values_range_and_list():
@@ -33,49 +23,10 @@ def test_parse_values_range_and_list():
             parse_values(bad)
 
 
-def test_holm_by_hand():
-    adjusted = holm_adjust([0.01, 0.04, 0.03, 0.005])
-    np.testing.assert_allclose(adjusted, [0.03, 0.06, 0.06, 0.02])
-    np.testing.assert_allclose(holm_adjust([0.5, 0.9]), [1.0, 1.0])
-    assert len(holm_adjust([])) == 0
-
-
-def test_holm_is_between_raw_and_bonferroni():
-    rng = np.random.default_rng(0)
-    p = rng.random(12) ** 3
-    adjusted = holm_adjust(p)
-    assert np.all(adjusted >= p - 1e-12)
-    assert np.all(adjusted <= np.minimum(1, len(p) * p) + 1e-12)
-    order = np.argsort(p)
-    assert np.all(np.diff(adjusted[order]) >= -1e-12)  # monotone in the raw p-values
-
-
-def test_auc_equals_pairwise_count():
-    rng = np.random.default_rng(1)
-    scores = np.round(rng.random(40), 1)  # ties on purpose
-    labels = rng.random(40) < 0.4
-    pairs = list(itertools.product(scores[labels], scores[~labels]))
-    expected = np.mean([1.0 if a > b else 0.5 if a == b else 0.0 for a, b in pairs])
-    assert auc_score(scores, labels) == pytest.approx(expected)
-    assert auc_score([0.9, 0.8, 0.1], [True, True, False]) == 1.0
-    assert np.isnan(auc_score([0.1, 0.2], [True, True]))
-
-
-def test_calibration_by_hand():
-    probs = np.array([0.05, 0.05, 0.95, 0.95, 1.0])
-    labels = np.array([0, 1, 1, 1, 1])
-    table = reliability_bins(probs, labels, bins=10)
-    assert table["count"].tolist() == [2, 0, 0, 0, 0, 0, 0, 0, 0, 3]
-    # bin 0: |0.5 - 0.05| * 2/5; bin 9: |1 - (0.95+0.95+1)/3| * 3/5
-    expected = 0.45 * 2 / 5 + abs(1 - 2.9 / 3) * 3 / 5
-    assert expected_calibration_error(probs, labels, bins=10) == pytest.approx(expected)
-    assert expected_calibration_error(np.array([0.3, 0.7]), np.array([0, 1]), bins=2) == pytest.approx(0.3)
-
-
-def test_precision_recall():
-    assert precision_recall([1, 1, 0, 0], [1, 0, 1, 0]) == (0.5, 0.5)
-    precision, recall = precision_recall([0, 0], [1, 0])
-    assert np.isnan(precision) and recall == 0.0
+def test_the_reference_value_is_always_swept():
+    assert with_reference([2.0, 1.0, 1.0000001], 1.5) == [1.0, 1.5, 2.0]
+    assert with_reference([0.5], 0.0) == [0.0, 0.5]
+    assert with_reference([1.5], 1.5) == [1.5]
 
 
 def test_choose_best_ties():

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from ditaeval.agents import shipped
 from ditaeval.cli import app
 from ditaeval.evaluate import runner as runner_module
 from ditaeval.evaluate.runner import RunConfig, run
@@ -198,7 +199,7 @@ def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
                           "per-scene")
     assert_one_line_error(invoke("compare", runs / "random", tmp_path), "not a run folder")
     assert_one_line_error(invoke("report", tmp_path / "nothing"), "no such run folder")
-    monkeypatch.setattr(runner_module, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
+    monkeypatch.setattr(shipped, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
     assert_one_line_error(invoke(*run_args(data, tmp_path / "f", "mjolnir-o")),
                           "checkpoints/mjolnir-o/policy.safetensors",
                           "ditaeval train --agent mjolnir-o")
@@ -270,7 +271,7 @@ def test_run_files_of_the_wrong_shape_are_one_line(runs, reference_data, tmp_pat
     del first["key"]
     (keyless / "episodes.jsonl").write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n")
     cases = [(not_a_manifest, "not a ditaeval run manifest"),
-             (not_records, "record 1 is not an episode record"), (keyless, "lacks 'key'")]
+             (not_records, "line 1 is not an episode record"), (keyless, "lacks 'key'")]
     for folder, message in cases:
         before = {p.name: p.read_bytes() for p in folder.iterdir()}
         args = {"report": ["report", folder, "--out", tmp_path / "report"],

@@ -13,8 +13,9 @@ from ditaeval.agents.checkpoints import save_judge, save_policy
 from ditaeval.agents.embeddings import builtin_embeddings
 from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
 from ditaeval.agents.relations import RelationPrior
+from ditaeval.agents.shipped import make_agent
 from ditaeval.cli import app
-from ditaeval.evaluate.runner import evaluate_episodes, evaluate_episodes_reference, make_agent, record_line
+from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference, record_line
 from ditaeval.world.episodes import sample_episodes
 from ditaeval.world.source import World
 

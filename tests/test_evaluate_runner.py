@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ditaeval.agents.base import DECISIONS, OracleAgent, RandomAgent, sample_categorical
-from ditaeval.evaluate.runner import (
+from ditaeval.evaluate.rollout import (
     episode_uniforms,
     evaluate_episodes,
     evaluate_episodes_reference,

@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
+from scipy.stats import mannwhitneyu
 
 from ditaeval.evaluate.metrics import group_metrics, spl_values, summarize
 from ditaeval.evaluate.stats import (
+    auc_score,
     bootstrap_means,
+    expected_calibration_error,
     hierarchical_bootstrap,
+    holm_adjust,
     mcnemar_exact,
     paired_bootstrap,
+    precision_recall,
+    reliability_bins,
     wilson_interval,
 )
 
@@ -106,6 +113,94 @@ def test_paired_bootstrap_difference():
     assert (same.difference, same.low, same.high) == (0.0, 0.0, 0.0)
     better = paired_bootstrap(a, np.ones(8), np.arange(8) % 4)
     assert better.difference == 0.5 and 0.0 <= better.low <= 0.5 <= better.high <= 1.0
+
+
+def test_holm_worked_examples():
+    # Holm (1979) as in the Wikipedia worked example: m = 4, sorted 0.005, 0.01, 0.03, 0.04
+    # -> 4 * 0.005 = 0.02, 3 * 0.01 = 0.03, 2 * 0.03 = 0.06, max(0.06, 1 * 0.04) = 0.06.
+    adjusted = holm_adjust([0.01, 0.04, 0.03, 0.005])
+    np.testing.assert_allclose(adjusted, [0.03, 0.06, 0.06, 0.02])
+    assert (adjusted <= 0.05).tolist() == [True, False, False, True]  # H1 and H4 rejected
+    # R: p.adjust(c(0.01, 0.02, 0.03, 0.04, 0.05), "holm") = 0.05 0.08 0.09 0.09 0.09
+    np.testing.assert_allclose(holm_adjust([0.01, 0.02, 0.03, 0.04, 0.05]), [0.05, 0.08, 0.09, 0.09, 0.09])
+    np.testing.assert_allclose(holm_adjust([0.5, 0.9]), [1.0, 1.0])  # capped at 1
+    np.testing.assert_allclose(holm_adjust([0.01, 0.01]), [0.02, 0.02])  # ties
+    assert len(holm_adjust([])) == 0
+
+
+def literal_holm(p_values):
+    """Step down through the sorted p-values, as the procedure is written."""
+    m = len(p_values)
+    order = sorted(range(m), key=lambda i: p_values[i])
+    adjusted, running = [0.0] * m, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p_values[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+def test_holm_equals_the_literal_step_down():
+    rng = np.random.default_rng(0)
+    p = rng.random(12) ** 3
+    adjusted = holm_adjust(p)
+    np.testing.assert_allclose(adjusted, literal_holm(p.tolist()), rtol=0, atol=1e-15)
+    assert np.all(adjusted >= p) and np.all(adjusted <= np.minimum(1, len(p) * p) + 1e-15)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_auc_is_mann_whitney_u_over_pairs(seed):
+    rng = np.random.default_rng(seed)
+    n = 20 + 15 * seed
+    scores = np.round(rng.random(n), 1)  # ties on purpose
+    labels = rng.random(n) < 0.4
+    positives, negatives = scores[labels], scores[~labels]
+    u = mannwhitneyu(positives, negatives, alternative="two-sided").statistic
+    assert auc_score(scores, labels) == pytest.approx(u / (len(positives) * len(negatives)), abs=1e-12)
+    pairs = list(itertools.product(positives, negatives))  # a tie counts one half
+    expected = np.mean([1.0 if a > b else 0.5 if a == b else 0.0 for a, b in pairs])
+    assert auc_score(scores, labels) == pytest.approx(expected, abs=1e-12)
+
+
+def test_auc_known_values():
+    assert auc_score([0.9, 0.8, 0.1], [True, True, False]) == 1.0
+    assert auc_score([0.1, 0.2, 0.9], [True, True, False]) == 0.0
+    assert auc_score([0.5, 0.5, 0.5, 0.5], [True, False, True, False]) == 0.5
+    assert auc_score([0.2, 0.6, 0.4, 0.8], [False, True, True, False]) == 0.5  # 2 of 4 pairs
+    assert np.isnan(auc_score([0.1, 0.2], [True, True]))
+
+
+def test_reliability_bins_and_ece_by_hand():
+    # 4 bins of width 0.25; 1.0 goes into the last bin.
+    probs = np.array([0.1, 0.2, 0.3, 0.6, 0.9, 1.0])
+    labels = np.array([0, 0, 1, 1, 1, 0])
+    table = reliability_bins(probs, labels, bins=4)
+    np.testing.assert_allclose(table["low"], [0.0, 0.25, 0.5, 0.75])
+    np.testing.assert_allclose(table["high"], [0.25, 0.5, 0.75, 1.0])
+    assert table["count"].tolist() == [2, 1, 1, 2]
+    np.testing.assert_allclose(table["mean_prob"], [0.15, 0.3, 0.6, 0.95])
+    np.testing.assert_allclose(table["observed"], [0.0, 1.0, 1.0, 0.5])
+    # (2 * |0 - 0.15| + |1 - 0.3| + |1 - 0.6| + 2 * |0.5 - 0.95|) / 6 = 2.3 / 6
+    assert expected_calibration_error(probs, labels, bins=4) == pytest.approx(2.3 / 6)
+
+
+def test_calibration_with_empty_bins():
+    probs = np.array([0.05, 0.05, 0.95, 0.95, 1.0])
+    labels = np.array([0, 1, 1, 1, 1])
+    table = reliability_bins(probs, labels, bins=10)
+    assert table["count"].tolist() == [2, 0, 0, 0, 0, 0, 0, 0, 0, 3]
+    assert table["mean_prob"].iloc[1:9].isna().all() and table["observed"].iloc[1:9].isna().all()
+    # bin 0: |0.5 - 0.05| * 2/5; bin 9: |1 - (0.95+0.95+1)/3| * 3/5
+    expected = 0.45 * 2 / 5 + abs(1 - 2.9 / 3) * 3 / 5
+    assert expected_calibration_error(probs, labels, bins=10) == pytest.approx(expected)
+    assert expected_calibration_error(np.array([0.3, 0.7]), np.array([0, 1]), bins=2) == pytest.approx(0.3)
+    assert np.isnan(expected_calibration_error(np.array([]), np.array([])))
+
+
+def test_precision_recall():
+    assert precision_recall([1, 1, 0, 0], [1, 0, 1, 0]) == (0.5, 0.5)
+    assert precision_recall([1, 1, 1, 0], [1, 1, 0, 0]) == (2 / 3, 1.0)
+    precision, recall = precision_recall([0, 0], [1, 0])
+    assert np.isnan(precision) and recall == 0.0
 
 
 def test_group_metrics_and_spl():

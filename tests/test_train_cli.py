@@ -13,7 +13,9 @@ from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.io import read_jsonl
 from ditaeval.train.config import SMOKE
-from ditaeval.train.trainer import TrainOptions, _load_resume, train
+from ditaeval.train.resume import load_resume
+from ditaeval.train.state import TrainOptions
+from ditaeval.train.trainer import train
 
 runner = CliRunner()
 SCENE = "FloorPlan227"
@@ -104,7 +106,7 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
     raw[len(raw) // 2] ^= 0xFF
     (damaged / "resume.pt").write_bytes(bytes(raw))
     with pytest.raises(DitaevalError, match="damaged"):
-        _load_resume(damaged / "resume.pt")
+        load_resume(damaged / "resume.pt")
     # Work done after the checkpoint is dropped on resume: append a line a kill would leave.
     with open(interrupted / "logs" / "train.jsonl", "a") as handle:
         handle.write('{"update": 999')

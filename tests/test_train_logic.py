@@ -6,10 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ditaeval.agents.networks import MjolnirConfig, MjolnirO
-from ditaeval.errors import DitaevalError
-from ditaeval.train.config import PAPER, PAPER_JOINT_FRACTION, PRESETS, preset
-from ditaeval.train.judge_training import (
+from ditaeval.agents.judge_training import (
     GO_ON,
     STOP,
     JudgeBuffer,
@@ -17,9 +14,12 @@ from ditaeval.train.judge_training import (
     effective_done,
     judge_labels,
 )
+from ditaeval.agents.networks import MjolnirConfig, MjolnirO
+from ditaeval.errors import DitaevalError
+from ditaeval.train.config import PAPER, PAPER_JOINT_FRACTION, PRESETS, preset
 from ditaeval.train.logs import smooth
 from ditaeval.train.rewards import RewardConfig, parent_vector, step_rewards
-from ditaeval.train.trainer import limit_per_room
+from ditaeval.train.training_episodes import limit_per_room
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
 from ditaeval.world.scene import DONE, MOVE_AHEAD, ROTATE_LEFT
 
@@ -163,7 +163,7 @@ def test_limit_per_room_keeps_the_first_scenes_of_each_room():
 def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir):
     from ditaeval.agents.embeddings import builtin_embeddings
     from ditaeval.agents.encoding import ObservationEncoder
-    from ditaeval.train.trainer import PolicyForward
+    from ditaeval.train.forward import PolicyForward
     from ditaeval.world.source import World
 
     scene = World.open(reference_data, cache_dir).load("FloorPlan227")
@@ -181,7 +181,7 @@ def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir
     context = torch.from_numpy(encoder.context(scene, states, targets))
     prev = torch.softmax(torch.randn(len(states), 6), dim=1)
     hidden = (torch.randn(len(states), 512), torch.randn(len(states), 512))
-    logits, value, (h, c) = forward([scene], [np.arange(len(states))], states, detection, context,
+    logits, value, (h, c) = forward([(scene, np.arange(len(states)))], states, detection, context,
                                     prev, hidden)
     expected_logits, expected_value, (eh, ec) = policy(detection, context, prev, hidden)
     torch.testing.assert_close(logits, expected_logits, rtol=1e-5, atol=1e-5)

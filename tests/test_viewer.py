@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import socket
 import time
 from pathlib import Path
@@ -18,16 +17,9 @@ from typer.testing import CliRunner
 
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.run_folder import load_run
 from ditaeval.viewer.draw import camera_wxyz, class_color, floor_triangles, polyline, to_viser
-from ditaeval.viewer.episode import (
-    MIN_ROTATIONS,
-    episode_track,
-    latest_run,
-    load_run,
-    open_run_world,
-    rotation_runs,
-    shortest_path_to_goal,
-)
+from ditaeval.viewer.episode import MIN_ROTATIONS, episode_track, rotation_runs, shortest_path_to_goal
 from ditaeval.viewer.frames import annotated_frame
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.episodes import goal_states, optimal_lengths
@@ -51,7 +43,7 @@ def tiny_run(tmp_path_factory, reference_data, cache_dir) -> Path:
 @pytest.fixture(scope="module")
 def loaded(tiny_run, cache_dir):
     run = load_run(tiny_run)
-    return run, open_run_world(run, cache_dir=cache_dir)
+    return run, run.open_world(cache_dir=cache_dir)
 
 
 # -- markers and paths ---------------------------------------------------------------------------
@@ -70,7 +62,7 @@ def test_shortest_path_reaches_the_nearest_goal(loaded):
     run, world = loaded
     scene = world.load("FloorPlan227")
     graph = scene.graph()
-    for record in list(run.records.values())[:5]:
+    for record in run.records[:5]:
         klass = CLASS_INDEX[record["target"]]
         start = scene.key_to_id[record["start"]]
         path = shortest_path_to_goal(scene, start, klass)
@@ -92,7 +84,7 @@ def test_episode_track_markers_and_distances(loaded):
     assert labels[0] == "S" and labels[-1] == "E" and "R" in labels
     for first, last in track.rotation_runs:  # an R run stays at one position
         assert len(set(scene.state_grid[track.states[first:last + 2]].tolist())) == 1
-    for record in run.records.values():  # a success ends at a goal state
+    for record in run.records:  # a success ends at a goal state
         if record["success"]:
             assert episode_track(scene, record).distances[-1] == 0
 
@@ -103,23 +95,6 @@ def test_episode_track_rejects_a_record_of_other_data(loaded):
     record["steps"] = [dict(record["steps"][0], state="99.00|99.00|0|0")] + record["steps"][1:]
     with pytest.raises(DitaevalError, match="other data"):
         episode_track(world.load("FloorPlan227"), record)
-
-
-# -- runs ----------------------------------------------------------------------------------------
-def test_latest_run_and_errors(tmp_path, tiny_run):
-    with pytest.raises(DitaevalError, match="no run found"):
-        latest_run(tmp_path / "runs")
-    for name, stamp in (("old", 1_000_000), ("new", 2_000_000)):
-        folder = tmp_path / "runs" / name
-        folder.mkdir(parents=True)
-        (folder / "episodes.jsonl").write_text((tiny_run / "episodes.jsonl").read_text())
-        os.utime(folder / "episodes.jsonl", (stamp, stamp))
-    assert latest_run(tmp_path / "runs").name == "new"
-    run = load_run(runs_root=tmp_path / "runs")
-    with pytest.raises(DitaevalError, match="no episode 999 .* ids 0..19"):
-        run.record(999)
-    with pytest.raises(DitaevalError, match="does not name the data source"):
-        open_run_world(run)  # no manifest copied
 
 
 # -- drawing helpers -----------------------------------------------------------------------------
@@ -186,7 +161,7 @@ def test_viewer_state_follows_slider_picker_and_filters(loaded):
         assert "Final state" in viewer.step_panel.content
 
         viewer.outcome.value = "failure"  # the filter jumps to a matching episode; next/previous skip others
-        failures = [i for i, r in sorted(run.records.items()) if not r["success"]]
+        failures = [r["id"] for r in run.records if not r["success"]]
         assert viewer.filtered_ids() == failures
         assert viewer.picker.options == tuple(str(i) for i in failures)
         assert int(viewer._shown.track.record["id"]) in failures
@@ -202,8 +177,8 @@ def test_viewer_state_follows_slider_picker_and_filters(loaded):
 
         from ditaeval.viewer.app import failure_categories
 
-        categories = failure_categories(world, list(run.records.values()))
-        assert set(categories) == {i for i, r in run.records.items() if not r["success"]}
+        categories = failure_categories(world, list(run.records))
+        assert set(categories) == set(failures)
         viewer.set_categories(categories)
         first = sorted(set(categories.values()))[0]
         viewer.category.value = first
@@ -227,7 +202,7 @@ def test_cli_errors_are_one_line(tiny_run, tmp_path, monkeypatch):
     result = runner.invoke(app, ["view", "episode", "999", "--run", str(tiny_run)])
     assert result.exit_code == 2 and "no episode 999" in result.output and "Traceback" not in result.output
     result = runner.invoke(app, ["view", "episode", "0", "--run", str(tmp_path / "missing")])
-    assert result.exit_code == 2 and "no episodes.jsonl" in result.output
+    assert result.exit_code == 2 and "not a run folder" in result.output
     monkeypatch.chdir(tmp_path)  # no runs/ here
     result = runner.invoke(app, ["view", "episode", "0"])
     assert result.exit_code == 2 and "no run found under runs/" in result.output
@@ -290,7 +265,7 @@ def test_viewer_on_the_builtin_world_shows_room_and_frames(tmp_path, cache_dir):
     run(RunConfig(split=None, agent="oracle", scenes=["FloorPlan227"], per_scene=3, bootstrap_resamples=20),
         out=out, cache_dir=cache_dir, progress=False)
     loaded_run = load_run(out)
-    world = open_run_world(loaded_run, cache_dir=cache_dir)
+    world = loaded_run.open_world(cache_dir=cache_dir)
     assert world.kind == "builtin"
     viewer, _, _ = serve(loaded_run, world, 0, port=0)
     try:
@@ -304,22 +279,3 @@ def test_viewer_on_the_builtin_world_shows_room_and_frames(tmp_path, cache_dir):
         assert "distance to the nearest goal: 0 moves" in viewer.step_panel.content
     finally:
         viewer.close()
-
-
-def test_run_of_another_world_version_is_refused(tiny_run, tmp_path):
-    from ditaeval.world.builtin import GENERATOR_VERSION
-
-    run = load_run(tiny_run)
-    run.manifest = {"world": {"kind": "builtin", "world_seed": 0, "generator_version": GENERATOR_VERSION - 1}}
-    with pytest.raises(DitaevalError, match="rerun `ditaeval run`"):
-        open_run_world(run)
-
-
-def test_data_hash_check(loaded):
-    from ditaeval.viewer.episode import data_matches_run
-
-    run, world = loaded
-    assert data_matches_run(run, world)
-    run_copy = type(run)(folder=run.folder, records=run.records,
-                         manifest=dict(run.manifest, world=dict(run.manifest["world"], hash="0" * 64)))
-    assert not data_matches_run(run_copy, world)

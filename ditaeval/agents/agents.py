@@ -32,11 +32,11 @@ from ditaeval.agents.base import (
 from ditaeval.agents.control import DEFAULT_THRESHOLD, fused_control
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import Judge, MjolnirO
+from ditaeval.agents.shipped import AGENT_NAMES
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.scene import DONE, Scene
-
-AGENT_NAMES = ("random", "oracle", "mjolnir-o", "dita", "mjolnir-o+oracle-stop")
+from ditaeval.world.vector_env import group_rows
 
 
 @contextmanager
@@ -58,14 +58,6 @@ def one_thread():
             torch.set_num_threads(threads)
 
 
-def _group_by_scene(scenes: list[Scene]) -> list[tuple[Scene, np.ndarray]]:
-    """(scene, row indices) for each distinct scene object among the rows, in first-seen order."""
-    groups: dict[int, tuple[Scene, list[int]]] = {}
-    for row, scene in enumerate(scenes):
-        groups.setdefault(id(scene), (scene, []))[1].append(row)
-    return [(scene, np.asarray(rows, dtype=np.int64)) for scene, rows in groups.values()]
-
-
 class PolicyAgent:
     """Shared machinery of the agents driven by MJOLNIR-o; subclasses decide the action."""
 
@@ -82,17 +74,24 @@ class PolicyAgent:
         self.h, self.c = policy.initial_state(num_slots)
         self.prev_probs = torch.zeros(num_slots, policy.config.num_actions, device=self.device)
         self.scenes: list[Scene | None] = [None] * num_slots
+        self.scene_key = np.full(num_slots, -1, dtype=np.int64)  # one key per scene seen
+        self._keys: dict[str, int] = {}
         self.targets = np.full(num_slots, -1, dtype=np.int64)
 
     def reset(self, slots, episodes, scenes) -> None:
         slots = np.asarray(slots, dtype=np.int64)
         for slot, spec, scene in zip(slots.tolist(), episodes, scenes, strict=True):
             self.scenes[slot] = scene
+            self.scene_key[slot] = self._keys.setdefault(scene.name, len(self._keys))
             self.targets[slot] = CLASS_INDEX[spec.target]
         index = torch.from_numpy(slots).to(self.device)
         self.h[index] = 0.0
         self.c[index] = 0.0
         self.prev_probs[index] = 0.0
+
+    def _groups(self, slots: np.ndarray) -> list[tuple[Scene, np.ndarray]]:
+        """(scene, positions within ``slots``) for each scene among the slots."""
+        return [(self.scenes[slots[rows[0]]], rows) for _, rows in group_rows(self.scene_key[slots])]
 
     def _policy_step(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         """One batched forward for the rows; updates the slots' memory; P_con float64 [B, 6]."""
@@ -100,7 +99,7 @@ class PolicyAgent:
         n = self.encoder.num_classes
         detection = np.empty((batch, n), dtype=np.float32)
         context = np.empty((batch, n, 5), dtype=np.float32)
-        for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
+        for scene, rows in self._groups(slots):
             detection[rows] = self.encoder.detection(scene, states[rows])
             context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
         index = torch.from_numpy(slots).to(self.device)
@@ -116,7 +115,7 @@ class PolicyAgent:
 
     def _detected(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         detected = np.empty(len(slots), dtype=bool)
-        for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
+        for scene, rows in self._groups(slots):
             detected[rows] = self.encoder.target_detected(scene, states[rows], self.targets[slots[rows]])
         return detected
 
@@ -140,7 +139,7 @@ class OracleStopAgent(PolicyAgent):
         states = np.asarray(states, dtype=np.int64)
         probs = self._policy_step(slots, states)
         visible = np.empty(len(slots), dtype=bool)
-        for scene, rows in _group_by_scene([self.scenes[s] for s in slots.tolist()]):
+        for scene, rows in self._groups(slots):
             visible[rows] = scene.visible_class[states[rows], self.targets[slots[rows]]]
         moves = sample_categorical(without_done(probs), uniforms[:, 2])
         action = np.where(visible, DONE, moves).astype(np.int64)
@@ -185,8 +184,7 @@ class DitaAgent(PolicyAgent):
         rows_detected = np.flatnonzero(detected)
         if len(rows_detected):
             inputs = np.empty((len(rows_detected), self.judge.config.input_dim), dtype=np.float32)
-            chosen_scenes = [self.scenes[s] for s in slots[rows_detected].tolist()]
-            for scene, rows in _group_by_scene(chosen_scenes):
+            for scene, rows in self._groups(slots[rows_detected]):
                 picked = rows_detected[rows]
                 inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
                                                               self.targets[slots[picked]])

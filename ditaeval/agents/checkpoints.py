@@ -46,8 +46,6 @@ FORMAT = "ditaeval-checkpoint"
 FORMAT_VERSION = 1
 HEADER_KEY = "ditaeval"
 ADJACENCY_TENSOR = "relation_prior.adjacency"
-KINDS = ("policy", "judge")
-CALLER_SECTIONS = ("training", "steps", "validation")
 
 
 def tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:

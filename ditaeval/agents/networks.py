@@ -125,7 +125,7 @@ class MjolnirO(nn.Module):
         zeros = torch.zeros(batch, self.config.hidden_size, device=self.A.device)
         return zeros, zeros.clone()
 
-    def _head(self, detection_part, context, prev_action_probs, hidden, folded=None):
+    def head(self, detection_part, context, prev_action_probs, hidden, folded=None):
         """From the last GCN layer's detection-only term [B, N] to logits, value, (h, c).
 
         ``folded``: the eval-time weights of ``_folded_weights`` (final_mapping folded into
@@ -177,7 +177,7 @@ class MjolnirO(nn.Module):
         flat = nodes.transpose(0, 1).reshape(n, u * d)
         return (self.A @ flat).reshape(n, u, d).transpose(0, 1)
 
-    def _detection_part(self, patterns: torch.Tensor, batch_invariant: bool = False) -> torch.Tensor:
+    def detection_part(self, patterns: torch.Tensor, batch_invariant: bool = False) -> torch.Tensor:
         """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
         n = self.config.num_classes
         count = patterns.shape[0]
@@ -209,7 +209,7 @@ class MjolnirO(nn.Module):
         keys = [row.tobytes() for row in rows]
         missing = [index for index, k in enumerate(keys) if k not in self._pattern_cache]
         if missing:
-            computed = self._detection_part(patterns[missing], batch_invariant=True)
+            computed = self.detection_part(patterns[missing], batch_invariant=True)
             for index, row in zip(missing, computed, strict=True):
                 self._pattern_cache[keys[index]] = row
         return torch.stack([self._pattern_cache[k] for k in keys])
@@ -227,12 +227,12 @@ class MjolnirO(nn.Module):
         detection = detection.to(torch.float32)
         patterns, inverse = torch.unique(detection.detach(), dim=0, return_inverse=True)
         if self.training or torch.is_grad_enabled():
-            return self._head(self._detection_part(patterns)[inverse], context.to(torch.float32),
+            return self.head(self.detection_part(patterns)[inverse], context.to(torch.float32),
                               prev_action_probs.to(torch.float32), hidden)
         self._refresh_eval_cache()
         batch = detection.shape[0]
         unique_part = self._cached_detection_part(patterns.contiguous())
-        logits, value, (h, c) = self._head(
+        logits, value, (h, c) = self.head(
             pad_rows(unique_part[inverse]), pad_rows(context.to(torch.float32)),
             pad_rows(prev_action_probs.to(torch.float32)),
             (pad_rows(hidden[0]), pad_rows(hidden[1])), self._folded)

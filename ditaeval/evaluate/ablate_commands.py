@@ -26,7 +26,7 @@ TestScenes = Annotated[list[str] | None, typer.Option(
 
 def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, test_scenes,
            batch_size: int, train_scenes=None):
-    from ditaeval.evaluate.ablations import SweepSetup
+    from ditaeval.evaluate.sweep import SweepSetup
 
     if batch_size < 1:
         raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
@@ -50,7 +50,8 @@ def threshold_command(
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Sweep DITA's fusion threshold on the same episodes; choose on val, report on test."""
-    from ditaeval.evaluate.ablations import parse_values, threshold_ablation
+    from ditaeval.evaluate.ablate_threshold import threshold_ablation
+    from ditaeval.evaluate.sweep import parse_values
 
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size)
     out = out or Path("runs") / f"ablate-threshold-s{seed}"
@@ -76,7 +77,7 @@ def box_command(
     test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Largest vs mean box: each policy as trained and with the other rule, same episodes."""
-    from ditaeval.evaluate.ablations import box_ablation
+    from ditaeval.evaluate.ablate_box import box_ablation
 
     setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size)
     out = out or Path("runs") / f"ablate-box-{agent}-s{seed}"
@@ -106,7 +107,8 @@ def gamma_command(
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Retrain only the judge for each focal gamma on cached effective states; evaluate each."""
-    from ditaeval.evaluate.ablations import JudgeTraining, gamma_ablation, parse_values
+    from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
+    from ditaeval.evaluate.sweep import parse_values
 
     for name, value in (("--epochs", epochs), ("--judge-batch", judge_batch),
                         ("--collect-per-scene", collect_per_scene)):

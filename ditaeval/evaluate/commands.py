@@ -7,9 +7,10 @@ from typing import Annotated
 
 import typer
 
+from ditaeval.agents.shipped import AGENT_NAMES
 from ditaeval.cliutil import CacheDir, DataDir, WorldSeed, user_errors
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.runner import AGENT_NAMES, RunConfig, run
+from ditaeval.evaluate.runner import RunConfig, run
 from ditaeval.world.episodes import DEFAULT_PER_SCENE
 
 

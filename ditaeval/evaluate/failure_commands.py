@@ -12,20 +12,6 @@ from ditaeval.cliutil import CacheDir, DataDir, Json, user_errors
 from ditaeval.errors import DitaevalError
 
 
-def world_of_run(manifest: dict, data_dir: Path | None, cache_dir: Path | None):
-    """The world a run was made on (from its manifest), or the one ``--data-dir`` names."""
-    from ditaeval.world.source import World
-
-    if data_dir is not None:
-        return World.open(data_dir, cache_dir)
-    info = manifest.get("world", {})
-    if info.get("kind") == "offline":
-        if not info.get("path") or not Path(info["path"]).is_dir():
-            raise DitaevalError(f"the run's data folder {info.get('path')!r} is gone; pass --data-dir")
-        return World.open(info["path"], cache_dir)
-    return World.open(None, cache_dir, int(info.get("world_seed", 0)))
-
-
 @user_errors
 def failures_command(
     run: Annotated[Path, typer.Argument(help="A run folder made by `ditaeval run`.")],
@@ -51,7 +37,7 @@ def failures_command(
         goal_regions,
         write_failure_report,
     )
-    from ditaeval.evaluate.runner import load_run
+    from ditaeval.evaluate.run_folder import load_run
     from ditaeval.world.classes import ROOM_LABELS
 
     if narrow_goal_positions is None:
@@ -60,10 +46,11 @@ def failures_command(
         raise DitaevalError(f"--narrow-goal-positions must be >= 0 (got {narrow_goal_positions})")
     if examples_per_category < 0:
         raise DitaevalError(f"--examples must be >= 0 (got {examples_per_category})")
-    manifest, records = load_run(run)
-    world = world_of_run(manifest, data_dir, cache_dir)
+    loaded = load_run(run)
+    records = list(loaded.records)
+    world = loaded.open_world(data_dir, cache_dir)  # the same scenes as the run's, or refused
     failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions)
-    summary_path = Path(run) / "summary.json"
+    summary_path = loaded.folder / "summary.json"
     if summary_path.is_file():
         try:
             overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
@@ -75,7 +62,7 @@ def failures_command(
             raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
                                 f"{len(failures)}; rerun `ditaeval run --resume` to refresh it")
     counts = category_counts(failures)
-    paths = write_failure_report(Path(run), failures, counts, Path(run).name, narrow_goal_positions)
+    paths = write_failure_report(loaded.folder, failures, counts, loaded.name, narrow_goal_positions)
     if as_json:
         typer.echo(json.dumps({"failures": len(failures), "counts": counts.to_dict("records"),
                                "examples": examples(failures, examples_per_category),

@@ -45,6 +45,7 @@ import numpy as np
 import pandas as pd
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.run_folder import validate_record
 from ditaeval.io import atomic_write_bytes, atomic_write_text
 from ditaeval.world.classes import CLASS_INDEX, ROOM_LABELS, ROOMS
 from ditaeval.world.episodes import goal_states
@@ -69,8 +70,6 @@ CATEGORY_LABELS = {
     "never_detected": "target never detected",
 }
 DEFAULT_NARROW_GOAL_POSITIONS = 20
-_REQUIRED_FIELDS = ("id", "scene", "room", "target", "agent", "steps", "success", "ended_by")
-_REQUIRED_STEP_FIELDS = ("action", "decision", "policy_action", "detected", "visible")
 
 
 @dataclass(frozen=True)
@@ -102,18 +101,6 @@ def goal_regions(world, records: list[dict]) -> dict[tuple[str, str], GoalRegion
     return {(scene, target): goal_region(world.load(scene), target) for scene, target in pairs}
 
 
-def _check_record(record: dict) -> None:
-    missing = [name for name in _REQUIRED_FIELDS if name not in record]
-    if missing:
-        raise DitaevalError(f"episode record {record.get('id', '?')} lacks {missing[0]!r}; "
-                            "it is not an episodes.jsonl record of `ditaeval run`")
-    for step in record["steps"]:
-        absent = [name for name in _REQUIRED_STEP_FIELDS if name not in step]
-        if absent:
-            raise DitaevalError(f"episode {record['id']}: a step lacks {absent[0]!r}; "
-                                "the log is not an episodes.jsonl record of `ditaeval run`")
-
-
 def categorize(record: dict, goal_positions: int,
                narrow_goal_positions: int = DEFAULT_NARROW_GOAL_POSITIONS) -> str:
     """The failure category of one failed episode (see the module docstring for the order).
@@ -122,7 +109,7 @@ def categorize(record: dict, goal_positions: int,
     goal_positions:        grid positions covered by the goal states of (scene, target)
     narrow_goal_positions: a goal region with at most this many positions is narrow
     """
-    _check_record(record)
+    validate_record(record, f"episode {record.get('id', '?')}")
     if record["success"]:
         raise DitaevalError(f"episode {record['id']} succeeded; only failed episodes have a "
                             "failure category")
@@ -144,9 +131,6 @@ def categorize(record: dict, goal_positions: int,
             raise DitaevalError(f"episode {record['id']} took Done at a visible state but is "
                                 "logged as a failure; the log is inconsistent")
         return "stopped_too_early" if last["detected"] else "stopped_on_nothing"
-    if record["ended_by"] != "max_steps":
-        raise DitaevalError(f"episode {record['id']}: unknown ended_by {record['ended_by']!r} "
-                            "(expected 'done' or 'max_steps')")
     if visible.any():
         return "missed_stop"
     if detected.any():

@@ -21,7 +21,7 @@ from ditaeval.evaluate.metrics import (
     table1_markdown,
     table2_markdown,
 )
-from ditaeval.evaluate.runner import load_run
+from ditaeval.evaluate.run_folder import Run, load_run
 from ditaeval.evaluate.stats import mcnemar_exact, paired_bootstrap
 from ditaeval.io import atomic_write_bytes, atomic_write_text
 from ditaeval.world.classes import ROOM_LABELS
@@ -29,23 +29,22 @@ from ditaeval.world.classes import ROOM_LABELS
 SPEC_FIELDS = ("scene", "room", "target", "index", "start", "optimal_length", "max_steps", "seed")
 
 
-def _bootstrap_settings(manifest: dict) -> tuple[int, int]:
-    config = manifest.get("config", {})
-    return int(config.get("bootstrap_resamples", 2000)), int(config.get("bootstrap_seed", 0))
+def _bootstrap_settings(run: Run) -> tuple[int, int]:
+    config = run.manifest["config"]
+    return config["bootstrap_resamples"], config["bootstrap_seed"]
 
 
-def _label(manifest: dict, folder: Path) -> str:
-    return f"{manifest.get('config', {}).get('agent', '?')} ({Path(folder).name})"
+def _label(run: Run) -> str:
+    return f"{run.manifest['config']['agent']} ({run.name})"
 
 
 # -- compare -------------------------------------------------------------------------------------
 def compare_runs(run_a: Path, run_b: Path) -> dict:
     """Paired comparison of two run folders (B minus A); see the module docstring."""
-    manifest_a, records_a = load_run(run_a)
-    manifest_b, records_b = load_run(run_b)
-    by_key_b = {record["key"]: record for record in records_b}
+    loaded_a, loaded_b = load_run(run_a), load_run(run_b)
+    by_key_b = {record["key"]: record for record in loaded_b.records}
     pairs, mismatched = [], 0
-    for record in records_a:
+    for record in loaded_a.records:
         other = by_key_b.get(record["key"])
         if other is None:
             continue
@@ -56,7 +55,7 @@ def compare_runs(run_a: Path, run_b: Path) -> dict:
     if not pairs:
         raise DitaevalError(f"{run_a} and {run_b} share no episode (same scene, index and spec); "
                             f"compare runs made with the same --seed and scenes")
-    resamples, seed = _bootstrap_settings(manifest_a)
+    resamples, seed = _bootstrap_settings(loaded_a)
     frame_a = outcome_frame([a for a, _ in pairs])
     frame_b = outcome_frame([b for _, b in pairs])
 
@@ -82,11 +81,11 @@ def compare_runs(run_a: Path, run_b: Path) -> dict:
         rows.append(row(f"L>={LONG_EPISODE}", long))
     rooms = frame_a["room"].to_numpy()
     rows += [row(ROOM_LABELS[room], rooms == room) for room in TABLE2_ROOMS if (rooms == room).any()]
-    notes = [f"{len(pairs)} paired episodes; {len(records_a) - len(pairs) - mismatched} only in A, "
-             f"{len(records_b) - len(pairs)} in B but not paired, {mismatched} with the same key "
+    notes = [f"{len(pairs)} paired episodes; {len(loaded_a.records) - len(pairs) - mismatched} only in A, "
+             f"{len(loaded_b.records) - len(pairs)} in B but not paired, {mismatched} with the same key "
              f"but another spec (left out)."]
-    return {"a": {"folder": str(run_a), "label": _label(manifest_a, run_a)},
-            "b": {"folder": str(run_b), "label": _label(manifest_b, run_b)},
+    return {"a": {"folder": str(loaded_a.folder), "label": _label(loaded_a)},
+            "b": {"folder": str(loaded_b.folder), "label": _label(loaded_b)},
             "rows": rows, "notes": notes, "bootstrap": {"resamples": resamples, "seed": seed}}
 
 
@@ -171,22 +170,22 @@ def write_report(run_dir: Path, out: Path) -> Path:
     """Write ``out/report.md`` with ``out/sr_spl_by_room.png`` and ``out/length_by_outcome.png``."""
     import matplotlib.pyplot as plt
 
-    manifest, records = load_run(run_dir)
-    resamples, seed = _bootstrap_settings(manifest)
+    run = load_run(run_dir)
+    records = list(run.records)
+    resamples, seed = _bootstrap_settings(run)
     summary = summarize(records, resamples, seed)
     out = Path(out)
     for name, figure in (("sr_spl_by_room.png", room_figure(summary)),
                          ("length_by_outcome.png", length_figure(records))):
         atomic_write_bytes(out / name, _png_bytes(figure))
         plt.close(figure)
-    world = manifest.get("world", {})
-    checkpoints = manifest.get("checkpoints", {})
-    lines = [f"# Evaluation report: {summary['agent']} ({Path(run_dir).name})", "",
-             f"- command: `{manifest.get('command', '?')}`",
+    world = run.manifest["world"]
+    lines = [f"# Evaluation report: {summary['agent']} ({run.name})", "",
+             f"- command: `{run.manifest['command']}`",
              f"- episodes: {summary['episodes']} in {len(summary['per_scene'])} scenes; data: "
-             f"{world.get('kind', '?')} (hash {str(world.get('hash', '?'))[:12]})"]
-    for kind, info in sorted(checkpoints.items()):
-        lines.append(f"- {kind} checkpoint: `{info['path']}` (sha256 {info['sha256'][:12]})")
+             f"{world['kind']} (hash {world['hash'][:12]})"]
+    for kind, checkpoint in sorted(run.checkpoints.items()):
+        lines.append(f"- {kind} checkpoint: `{checkpoint.path}` (sha256 {checkpoint.sha256[:12]})")
     overall = summary["all"]
     lines += [f"- mean episode length {overall['mean_length']:.2f} steps; "
               f"{100 * overall['done_share']:.1f}% of episodes ended by Done", "",

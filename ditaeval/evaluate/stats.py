@@ -8,6 +8,10 @@
   discordant pairs).
 - ``paired_bootstrap``: the same hierarchical bootstrap applied to per-episode differences
   of two runs on the same episodes.
+- ``holm_adjust``: Holm's step-down adjusted p-values (family-wise error control).
+- ``auc_score``: the ROC AUC of scores against binary labels (Mann-Whitney U / (n+ n-)).
+- ``reliability_bins``, ``expected_calibration_error``: calibration of probabilities.
+- ``precision_recall``: precision and recall of the positive class.
 
 Every random draw comes from ``np.random.default_rng(seed)``: same inputs, same interval.
 """
@@ -17,7 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import binomtest
+import pandas as pd
+from scipy.stats import binomtest, rankdata
 
 DEFAULT_RESAMPLES = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
@@ -122,3 +127,74 @@ def paired_bootstrap(values_a: np.ndarray, values_b: np.ndarray, groups: np.ndar
     low, high = hierarchical_bootstrap(diff, groups, resamples, seed, confidence)
     return PairedDifference(n=len(diff), difference=float(diff.mean()) if len(diff) else float("nan"),
                             low=low, high=high)
+
+
+def holm_adjust(p_values) -> np.ndarray:
+    """Holm's step-down adjusted p-values (family-wise error control), in input order.
+
+    Sorted ascending p_(1) <= ... <= p_(m): adjusted p_(i) = max_{j <= i} min(1, (m - j + 1)
+    p_(j)). Reject H_i at level alpha where the adjusted p-value is <= alpha.
+    """
+    p = np.asarray(p_values, dtype=np.float64)
+    m = len(p)
+    if m == 0:
+        return p
+    order = np.argsort(p, kind="stable")
+    scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])
+    adjusted = np.empty(m)
+    adjusted[order] = np.maximum.accumulate(scaled)
+    return adjusted
+
+
+def auc_score(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve: P(score of a positive > score of a negative), ties 1/2.
+
+    The Mann-Whitney U of the positives, U = R+ - n+ (n+ + 1) / 2 with R+ the sum of their
+    ranks among all scores (ties: average rank), divided by n+ n-. NaN when a class is absent.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    labels = np.asarray(labels, dtype=bool)
+    positives, negatives = scores[labels], scores[~labels]
+    if len(positives) == 0 or len(negatives) == 0:
+        return float("nan")
+    n_pos = len(positives)
+    rank_sum = rankdata(np.concatenate([positives, negatives]))[:n_pos].sum()
+    return float(rank_sum - n_pos * (n_pos + 1) / 2) / (n_pos * len(negatives))
+
+
+def reliability_bins(probs: np.ndarray, labels: np.ndarray, bins: int = 10) -> pd.DataFrame:
+    """Equal-width bins of predicted P(positive): count, mean prediction, observed rate.
+
+    Columns low, high, count, mean_prob, observed; one row per bin. A probability of
+    exactly 1 goes into the last bin. Empty bins have NaN means.
+    """
+    probs = np.asarray(probs, dtype=np.float64)
+    labels = np.asarray(labels, dtype=np.float64)
+    index = np.minimum((probs * bins).astype(np.int64), bins - 1)
+    count = np.bincount(index, minlength=bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        confidence = np.bincount(index, weights=probs, minlength=bins) / count
+        observed = np.bincount(index, weights=labels, minlength=bins) / count
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    return pd.DataFrame({"low": edges[:-1], "high": edges[1:], "count": count,
+                         "mean_prob": confidence, "observed": observed})
+
+
+def expected_calibration_error(probs: np.ndarray, labels: np.ndarray, bins: int = 10) -> float:
+    """ECE: sum over bins of (bin share) * |observed rate - mean prediction|; NaN if empty."""
+    table = reliability_bins(probs, labels, bins)
+    total = table["count"].sum()
+    if total == 0:
+        return float("nan")
+    used = table[table["count"] > 0]
+    return float((used["count"] / total * (used["observed"] - used["mean_prob"]).abs()).sum())
+
+
+def precision_recall(predicted: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """Precision and recall of the positive class; NaN where undefined (0 / 0)."""
+    predicted = np.asarray(predicted, dtype=bool)
+    labels = np.asarray(labels, dtype=bool)
+    true_positive = int((predicted & labels).sum())
+    precision = true_positive / int(predicted.sum()) if predicted.any() else float("nan")
+    recall = true_positive / int(labels.sum()) if labels.any() else float("nan")
+    return precision, recall

@@ -58,7 +58,8 @@ def train_command(
     data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
 ) -> None:
     """Train a policy (and DITA's judge) with batched A2C; keep the best by validation SR."""
-    from ditaeval.train.trainer import AGENTS, TrainOptions, train
+    from ditaeval.train.state import AGENTS, TrainOptions
+    from ditaeval.train.trainer import train
 
     if agent not in AGENTS:
         raise DitaevalError(f"unknown agent {agent!r} to train: use one of {', '.join(AGENTS)}")

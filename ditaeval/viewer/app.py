@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.run_folder import Run
 from ditaeval.viewer.draw import (
     EpisodeNodes,
     agent_pose,
@@ -26,7 +27,7 @@ from ditaeval.viewer.draw import (
     read_geometry,
     scene_camera,
 )
-from ditaeval.viewer.episode import EpisodeTrack, Run, episode_track, outcome_of
+from ditaeval.viewer.episode import EpisodeTrack, episode_track, outcome_of
 from ditaeval.viewer.frames import FrameSource, state_frame
 from ditaeval.world.scene import ACTIONS
 
@@ -80,7 +81,7 @@ def failure_categories(world, records: list[dict]) -> dict[int, str]:
     """Failure category of every failed episode (``ditaeval.evaluate.failures``)."""
     from ditaeval.evaluate.failures import categorize_records, goal_regions
 
-    failed = [r for r in records if not r.get("success")]
+    failed = [r for r in records if not r["success"]]
     table = categorize_records(failed, goal_regions(world, failed))
     return dict(zip(table["id"].tolist(), table["category"].tolist(), strict=True))
 
@@ -92,24 +93,24 @@ def step_markdown(track: EpisodeTrack, step: int) -> str:
     far = "unreachable" if distance < 0 else f"{distance} moves ({distance + 1} with Done)"
     if step == track.num_steps:
         return (f"**Final state** (after {track.num_steps} actions)  \n"
-                f"state `{record.get('final_state', '')}`  \n"
+                f"state `{record['final_state']}`  \n"
                 f"distance to the nearest goal: {far}  \n"
-                f"episode {'succeeded' if record.get('success') else 'failed'}, ended by "
-                f"{record.get('ended_by', '?')}")
+                f"episode {'succeeded' if record['success'] else 'failed'}, ended by "
+                f"{record['ended_by']}")
     info = record["steps"][step]
 
     def number(value):
         return "n/a" if value is None else f"{float(value):.4f}"
 
-    policy_action = info.get("policy_action", -1)
-    policy = ACTIONS[policy_action] if isinstance(policy_action, int) and 0 <= policy_action < len(ACTIONS) else "n/a"
+    policy_action = info["policy_action"]  # -1: no policy (oracle)
+    policy = ACTIONS[policy_action] if 0 <= policy_action < len(ACTIONS) else "n/a"
     return (f"**Step {step}** of {track.num_steps}: **{ACTIONS[int(info['action'])]}**  \n"
             f"state `{info['state']}`  \n"
-            f"p_lambda (policy Done): {number(info.get('p_lambda'))}  \n"
-            f"p_d (judge stop): {number(info.get('p_d'))}  \n"
-            f"control decision: {info.get('decision', 'n/a')} (policy alone: {policy})  \n"
-            f"target detected: {'yes' if info.get('detected') else 'no'}, "
-            f"visible: {'yes' if info.get('visible') else 'no'}  \n"
+            f"p_lambda (policy Done): {number(info['p_lambda'])}  \n"
+            f"p_d (judge stop): {number(info['p_d'])}  \n"
+            f"control decision: {info['decision']} (policy alone: {policy})  \n"
+            f"target detected: {'yes' if info['detected'] else 'no'}, "
+            f"visible: {'yes' if info['visible'] else 'no'}  \n"
             f"distance to the nearest goal: {far}")
 
 
@@ -118,10 +119,10 @@ def episode_markdown(track: EpisodeTrack, category: str | None) -> str:
     outcome = outcome_of(record)
     if category:
         outcome += f" ({category})"
-    lines = [f"**Episode {record['id']}** · {record['scene']} ({record.get('room', '')})",
-             f"target **{record['target']}** · agent {record.get('agent', '?')}",
-             f"{outcome} · {record.get('length', track.num_steps)} actions, optimal "
-             f"{record.get('optimal_length', '?')}, SPL {float(record.get('spl', 0.0)):.3f}",
+    lines = [f"**Episode {record['id']}** · {record['scene']} ({record['room']})",
+             f"target **{record['target']}** · agent {record['agent']}",
+             f"{outcome} · {record['length']} actions, optimal "
+             f"{record['optimal_length']}, SPL {record['spl']:.3f}",
              ""]
     lines += [f"- **{m.label}**: {m.text}" for m in track.markers]
     lines.append("- green: goal states (target visible) and the shortest path to the nearest one")
@@ -166,7 +167,7 @@ class EpisodeViewer:
     # -- GUI ---------------------------------------------------------------------------------
     def _build_gui(self) -> None:
         gui = self.server.gui
-        ids = sorted(self.run.records)
+        ids = self.run.ids
         with gui.add_folder("Playback"):
             self.slider = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0)
             self.playing = gui.add_checkbox("Play", initial_value=False)
@@ -218,13 +219,12 @@ class EpisodeViewer:
         """Episode ids that pass the outcome and category filters."""
         outcome, category = self.outcome.value, self.category.value
         ids = []
-        for episode_id in sorted(self.run.records):
-            record = self.run.records[episode_id]
+        for record in self.run.records:
             if outcome != ALL and outcome_of(record) != outcome:
                 continue
-            if category != ALL and self.categories.get(episode_id) != category:
+            if category != ALL and self.categories.get(record["id"]) != category:
                 continue
-            ids.append(episode_id)
+            ids.append(record["id"])
         return ids
 
     def _refilter(self) -> None:
@@ -244,7 +244,7 @@ class EpisodeViewer:
 
     def _advance(self, direction: int) -> None:
         with self._lock:
-            ids = self.filtered_ids() or sorted(self.run.records)
+            ids = self.filtered_ids() or self.run.ids
             current = int(self._shown.track.record["id"])
             later = [i for i in ids if (i - current) * direction > 0]
             if later:

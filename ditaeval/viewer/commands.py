@@ -29,11 +29,12 @@ def episode_command(
 
     R marks a run of at least 4 consecutive rotations (RotateLeft/RotateRight) at one position.
     """
-    from ditaeval.viewer.episode import data_matches_run, load_run, open_run_world
+    from ditaeval.evaluate.run_folder import latest_run, load_run
 
-    loaded = load_run(run)
+    loaded = load_run(run if run is not None else latest_run(), allow_unfinished=True)  # a run going on too
     loaded.record(episode_id)
-    world = open_run_world(loaded, data_dir, cache_dir)
+    # The scenes' hashes are checked after the page is up (that loads every scene of the run).
+    world = loaded.open_world(data_dir, cache_dir, check_scenes=False)
     if export_html is not None:
         from ditaeval.io import atomic_write_text
         from ditaeval.viewer.app import export_html as export
@@ -53,10 +54,10 @@ def episode_command(
         # The failure categories load every scene of the run: done after the page is up, in this
         # thread, so Ctrl-C never leaves a worker thread inside h5py while Python shuts down.
         try:
-            if not data_matches_run(loaded, world):
+            if not loaded.scenes_match(world):
                 typer.echo(f"warning: the scenes here differ from those {loaded.folder} was made on; "
                            f"what you see may not be what the agent saw", err=True)
-            viewer.set_categories(failure_categories(world, list(loaded.records.values())))
+            viewer.set_categories(failure_categories(world, list(loaded.records)))
         except DitaevalError as err:  # the filter stays at outcome only; the viewer keeps running
             typer.echo(f"warning: failure categories unavailable ({err}); filtering by outcome only", err=True)
         wait_forever()

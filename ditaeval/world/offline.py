@@ -84,19 +84,58 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
         raise DitaevalError(f"{folder}: no such scene folder")
     name = name or folder.name
     room = room_of(name)
-    graph_doc, graph_raw = _load_json(folder, "graph.json")
-    grid_doc, grid_raw = _load_json(folder, "grid.json")
-    visible_doc, visible_raw = _load_json(folder, "visible_object_map.json")
-    boxes_doc, boxes_raw = _load_json(folder, "objects_bb.json")
-    digest = sha256_bytes(
-        "\n".join(
-            f"{n}:{sha256_bytes(r)}"
-            for n, r in zip(REQUIRED_FILES, (graph_raw, grid_raw, visible_raw, boxes_raw), strict=True)
-        ).encode()
+    # All four files are read before any is validated, so a missing file is named first.
+    (graph_doc, grid_doc, visible_doc, boxes_doc), digest = _read_documents(folder)
+    graph_where = folder / "graph.json"
+    node_keys, edge_keys = _graph_lists(graph_doc, graph_where)
+    state_keys, parsed = _canonical_states(node_keys, graph_where)
+    key_to_id = {key: index for index, key in enumerate(state_keys)}
+    edges = _edge_ids(edge_keys, key_to_id, graph_where)
+    next_state = _transition_table(state_keys, parsed, key_to_id, edges, graph_where)
+    coords = np.array([parsed[k] for k in state_keys], dtype=np.float64)
+    grid_xyz, state_grid = _grid(grid_doc, coords, state_keys, folder / "grid.json")
+    object_ids, instance_class, instance_xyz, visible = _visibility(
+        visible_doc, key_to_id, folder / "visible_object_map.json")
+    box_offsets, box_class, box_xyxy = _boxes(boxes_doc, key_to_id, folder / "objects_bb.json")
+    scene = Scene(
+        name=name,
+        room=room,
+        state_keys=state_keys,
+        state_xz=coords[:, :2].astype(np.float32),
+        state_rotation=coords[:, 2].astype(np.int16),
+        state_horizon=coords[:, 3].astype(np.int16),
+        state_grid=state_grid,
+        grid_xyz=grid_xyz,
+        next_state=next_state,
+        object_ids=object_ids,
+        instance_class=instance_class,
+        instance_xyz=instance_xyz,
+        visible=visible,
+        box_offsets=box_offsets,
+        box_class=box_class,
+        box_xyxy=box_xyxy,
+        folder=folder,
+        source_hash=digest,
     )
+    attach_frame_features(scene)
+    return scene
 
-    # --- graph.json: networkx node-link ---------------------------------------------------
-    where = folder / "graph.json"
+
+def _read_documents(folder: Path) -> tuple[list, str]:
+    """The parsed REQUIRED_FILES documents, in that order, and their content hash."""
+    docs, raws = [], []
+    for filename in REQUIRED_FILES:
+        doc, raw = _load_json(folder, filename)
+        docs.append(doc)
+        raws.append(raw)
+    digest = sha256_bytes(
+        "\n".join(f"{n}:{sha256_bytes(r)}" for n, r in zip(REQUIRED_FILES, raws, strict=True)).encode()
+    )
+    return docs, digest
+
+
+def _graph_lists(graph_doc, where: Path) -> tuple[list, list[tuple]]:
+    """The node keys and the (source, target) key pairs of a networkx node-link graph."""
     if not isinstance(graph_doc, dict) or "nodes" not in graph_doc:
         raise DitaevalError(f"{where}: not a networkx node-link graph (no 'nodes')")
     links = graph_doc.get("links", graph_doc.get("edges"))
@@ -109,25 +148,40 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
         raise DitaevalError(f"{where}: a node lacks 'id' or a link lacks 'source'/'target'") from None
     if not node_keys:
         raise DitaevalError(f"{where}: the graph has no states")
+    return node_keys, edge_keys
+
+
+def _canonical_states(node_keys: list,
+                      where: Path) -> tuple[tuple[str, ...], dict[str, tuple[float, float, int, int]]]:
+    """The state keys in canonical order and each key's parsed (x, z, rotation, horizon)."""
     parsed = {key: parse_key(key, str(where)) for key in node_keys}
     if len(parsed) != len(node_keys):
         raise DitaevalError(f"{where}: a state appears twice among the nodes")
     # Canonical state order: by position, then rotation, then horizon.
     state_keys = tuple(sorted(parsed, key=lambda k: parsed[k]))
-    key_to_id = {key: index for index, key in enumerate(state_keys)}
-    coords = np.array([parsed[k] for k in state_keys], dtype=np.float64)
     for key in state_keys:  # keys must be in canonical format so lookups by rule match
         x, z, rotation, horizon = parsed[key]
         if state_key(x, z, rotation, horizon) != key:
             raise DitaevalError(f"{where}: state key {key!r} is not in the format x.xx|z.zz|rot|hor")
+    return state_keys, parsed
 
+
+def _edge_ids(edge_keys: list[tuple], key_to_id: dict[str, int], where: Path) -> set[tuple[int, int]]:
+    """The graph's links as (source, target) state ids."""
     edges = set()
     for source, target in edge_keys:
         if source not in key_to_id or target not in key_to_id:
             raise DitaevalError(f"{where}: link {source!r} -> {target!r} names a state that is not a node")
         edges.add((key_to_id[source], key_to_id[target]))
+    return edges
 
-    # Transition table from the move rules, checked against the graph's edges.
+
+def _transition_table(state_keys: tuple[str, ...], parsed: dict[str, tuple], key_to_id: dict[str, int],
+                      edges: set[tuple[int, int]], where: Path) -> np.ndarray:
+    """int32 [S, 6]: the state after each action, by the move rules where the graph has the link.
+
+    Every link of the graph must be one of these moves.
+    """
     num_states = len(state_keys)
     next_state = np.repeat(np.arange(num_states, dtype=np.int32)[:, None], 6, axis=1)
     explained = set()
@@ -144,9 +198,14 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
             f"{where}: link {state_keys[source]} -> {state_keys[target]} is not a move the "
             f"navigation rules allow ({len(unexplained)} such links)"
         )
+    return next_state
 
-    # --- grid.json -------------------------------------------------------------------------
-    where = folder / "grid.json"
+
+def _grid(grid_doc, coords: np.ndarray, state_keys: tuple[str, ...], where: Path) -> tuple[np.ndarray, np.ndarray]:
+    """grid_xyz float32 [G, 3] (metres) and state_grid int32 [S], the grid point of each state.
+
+    ``coords`` is float64 [S, 4]: x, z (metres), rotation, horizon (degrees) per state.
+    """
     try:
         grid_xyz = np.array([[p["x"], p["y"], p["z"]] for p in grid_doc], dtype=np.float32)
     except (TypeError, KeyError, ValueError):
@@ -154,21 +213,24 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
     if grid_xyz.ndim != 2 or len(grid_xyz) == 0:
         raise DitaevalError(f"{where}: the grid is empty")
     grid_index = {(round(float(x), 2), round(float(z), 2)): i for i, (x, _, z) in enumerate(grid_xyz)}
-    state_grid = np.empty(num_states, dtype=np.int32)
+    state_grid = np.empty(len(state_keys), dtype=np.int32)
     for sid, (x, z, _, _) in enumerate(coords):
         index = grid_index.get((round(x, 2), round(z, 2)))
         if index is None:
             raise DitaevalError(f"{where}: state {state_keys[sid]} stands on no grid point")
         state_grid[sid] = index
+    return grid_xyz, state_grid
 
-    # --- visible_object_map.json -------------------------------------------------------------
-    where = folder / "visible_object_map.json"
+
+def _visibility(visible_doc, key_to_id: dict[str, int],
+                where: Path) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+    """object_ids (sorted), instance_class int16 [I], instance_xyz float32 [I, 3] (metres), visible bool [S, I]."""
     if not isinstance(visible_doc, dict):
         raise DitaevalError(f"{where}: expected an object mapping objectId -> list of state keys")
     object_ids = tuple(sorted(visible_doc))
     instance_class = np.full(len(object_ids), -1, dtype=np.int16)
     instance_xyz = np.zeros((len(object_ids), 3), dtype=np.float32)
-    visible = np.zeros((num_states, len(object_ids)), dtype=bool)
+    visible = np.zeros((len(key_to_id), len(object_ids)), dtype=bool)
     for index, object_id in enumerate(object_ids):
         object_type, position = parse_object_id(object_id, str(where))
         instance_class[index] = CLASS_INDEX.get(object_type, -1)
@@ -181,60 +243,47 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
             if sid is None:
                 raise DitaevalError(f"{where}: {object_id} is visible in {key!r}, a state not in graph.json")
             visible[sid, index] = True
+    return object_ids, instance_class, instance_xyz, visible
 
-    # --- objects_bb.json ---------------------------------------------------------------------
-    where = folder / "objects_bb.json"
+
+def _boxes(boxes_doc, key_to_id: dict[str, int], where: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """box_offsets int64 [S + 1] (CSR by state), box_class int16 [B], box_xyxy int16 [B, 4] (pixels)."""
     if not isinstance(boxes_doc, dict):
         raise DitaevalError(f"{where}: expected an object mapping state key -> {{type: boxes}}")
-    per_state: list[list[tuple[int, int, int, int, int]]] = [[] for _ in range(num_states)]
+    per_state: list[list[tuple[int, int, int, int, int]]] = [[] for _ in range(len(key_to_id))]
     for key, by_type in boxes_doc.items():
         sid = key_to_id.get(key)
         if sid is None:
             raise DitaevalError(f"{where}: state {key!r} is not in graph.json")
-        if not isinstance(by_type, dict):
-            raise DitaevalError(f"{where}: state {key} must map to {{type: [x1,y1,x2,y2,...]}}")
-        for object_type, flat in by_type.items():
-            if (not isinstance(flat, list) or len(flat) % 4 or not flat
-                    or not all(isinstance(v, int | float) for v in flat)):
-                raise DitaevalError(
-                    f"{where}: {key} {object_type}: boxes must be a non-empty list of x1,y1,x2,y2 quadruples")
-            klass = CLASS_INDEX.get(object_type)
-            for q in range(0, len(flat), 4):
-                x1, y1, x2, y2 = (int(v) for v in flat[q:q + 4])
-                if x2 < x1 or y2 < y1:
-                    raise DitaevalError(
-                        f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} has x2 < x1 or y2 < y1")
-                if min(x1, y1) < 0 or max(x2, y2) > FRAME_SIZE:
-                    raise DitaevalError(
-                        f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} leaves the 300x300 frame")
-                if klass is not None:
-                    per_state[sid].append((klass, x1, y1, x2, y2))
+        per_state[sid].extend(_state_boxes(key, by_type, where))
     counts = np.array([len(b) for b in per_state], dtype=np.int64)
     box_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     flat_boxes = np.array([b for boxes in per_state for b in boxes], dtype=np.int16).reshape(-1, 5)
+    return box_offsets, flat_boxes[:, 0].copy(), flat_boxes[:, 1:].copy()
 
-    scene = Scene(
-        name=name,
-        room=room,
-        state_keys=state_keys,
-        state_xz=coords[:, :2].astype(np.float32),
-        state_rotation=coords[:, 2].astype(np.int16),
-        state_horizon=coords[:, 3].astype(np.int16),
-        state_grid=state_grid,
-        grid_xyz=grid_xyz,
-        next_state=next_state,
-        object_ids=object_ids,
-        instance_class=instance_class,
-        instance_xyz=instance_xyz,
-        visible=visible,
-        box_offsets=box_offsets,
-        box_class=flat_boxes[:, 0].copy(),
-        box_xyxy=flat_boxes[:, 1:].copy(),
-        folder=folder,
-        source_hash=digest,
-    )
-    attach_frame_features(scene)
-    return scene
+
+def _state_boxes(key: str, by_type, where: Path) -> list[tuple[int, int, int, int, int]]:
+    """The checked boxes of one state as (class, x1, y1, x2, y2) in pixels; unknown types dropped."""
+    if not isinstance(by_type, dict):
+        raise DitaevalError(f"{where}: state {key} must map to {{type: [x1,y1,x2,y2,...]}}")
+    out = []
+    for object_type, flat in by_type.items():
+        if (not isinstance(flat, list) or len(flat) % 4 or not flat
+                or not all(isinstance(v, int | float) for v in flat)):
+            raise DitaevalError(
+                f"{where}: {key} {object_type}: boxes must be a non-empty list of x1,y1,x2,y2 quadruples")
+        klass = CLASS_INDEX.get(object_type)
+        for q in range(0, len(flat), 4):
+            x1, y1, x2, y2 = (int(v) for v in flat[q:q + 4])
+            if x2 < x1 or y2 < y1:
+                raise DitaevalError(
+                    f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} has x2 < x1 or y2 < y1")
+            if min(x1, y1) < 0 or max(x2, y2) > FRAME_SIZE:
+                raise DitaevalError(
+                    f"{where}: {key} {object_type}: box {[x1, y1, x2, y2]} leaves the 300x300 frame")
+            if klass is not None:
+                out.append((klass, x1, y1, x2, y2))
+    return out
 
 
 def attach_frame_features(scene: Scene) -> None:

@@ -148,7 +148,6 @@ MOUNT_HEIGHT: dict[str, tuple[float, float]] = {
 # Panels on a parent's front face: height of the panel centre as a share of the parent height.
 FRONT_HEIGHT = {"Drawer": (0.55, 0.85), "Cabinet": (0.35, 0.4), "StoveKnob": (0.88, 0.92)}
 
-_C2P = "parents follow c2p_top3.json"
 ROOM_PROGRAM: dict[str, tuple[tuple, ...]] = {
     "Kitchen": (
         ("CounterTop", 1.0, 2, 3, "wall", ()),

@@ -92,10 +92,26 @@ def build_scene(name: str, world_seed: int) -> dict:
 
 
 def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.random.Generator) -> dict:
+    """Render every state of a layout: the offline files' contents plus frames and features."""
     palette = [PALETTE["wall"][int(rng.integers(5))], PALETTE["floor"][int(rng.integers(5))], (245, 245, 245)]
     mesh = SceneMesh(layout, *palette)
+    # The renderer copies the instance boxes now, so the id nudge below moves no rendered box.
     renderer = PointRenderer(layout, mesh)
-    instances = layout.instances
+    object_ids = _unique_object_ids(layout.instances)
+    types = [i.type for i in layout.instances]
+    boxes_doc, visible_doc, frames = _render_states(renderer, points, types, object_ids)
+    keys = sorted(boxes_doc)
+    targets_visible = sorted({types[object_ids.index(oid)] for oid, ks in visible_doc.items() if ks}
+                             & set(ROOM_TARGETS[layout.room]))
+    frame_stack = np.stack([frames[k] for k in keys])
+    features = frame_features(frame_stack)
+    return {"graph": _graph_doc(points, links, keys), "grid": _grid_doc(points), "visible": visible_doc,
+            "boxes": {k: boxes_doc[k] for k in keys}, "geometry": _geometry_doc(name, layout, object_ids),
+            "keys": keys, "frames": frame_stack, "features": features, "targets_visible": targets_visible}
+
+
+def _unique_object_ids(instances: list) -> list[str]:
+    """The instances' objectIds, made unique by raising (0.01 m steps) an instance whose id is taken."""
     object_ids = [i.object_id() for i in instances]
     if len(set(object_ids)) != len(object_ids):  # two instances rounding to one id: nudge
         seen: dict[str, int] = {}
@@ -104,8 +120,12 @@ def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.r
                 instances[index].center[1] += 0.01
                 object_ids[index] = instances[index].object_id()
             seen[object_ids[index]] = index
-    types = [i.type for i in instances]
+    return object_ids
 
+
+def _render_states(renderer: PointRenderer, points: np.ndarray, types: list[str], object_ids: list[str]):
+    """(objects_bb: key -> {type: flat boxes}, visible_object_map: objectId -> sorted keys,
+    frames: key -> uint8 [FRAME_PIXELS, FRAME_PIXELS, 3]) of every state on the points [G, 2]."""
     views = [(r, h) for r in ROTATIONS for h in HORIZONS]  # render.view_lookup order
     boxes_doc: dict[str, dict[str, list[int]]] = {}
     visible_doc: dict[str, list[str]] = {oid: [] for oid in object_ids}
@@ -124,8 +144,14 @@ def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.r
                     visible_doc[object_ids[index]].append(key)
             boxes_doc[key] = by_type
             frames[key] = frame_views[v]
+    for oid in visible_doc:
+        visible_doc[oid].sort()
+    return boxes_doc, visible_doc, frames
 
-    keys = sorted(boxes_doc)
+
+def _graph_doc(points: np.ndarray, links, keys: list[str]) -> dict:
+    """graph.json: node-link graph over the state keys, with every move the links [(a, b)] of
+    the points [G, 2] allow, plus both rotations and the look up/down of every state."""
     point_index = {(round(x, 2), round(z, 2)): g for g, (x, z) in enumerate(points.tolist())}
     heading_links = {}
     for a, b in links:
@@ -144,15 +170,19 @@ def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.r
                 edges.append((key, state_key(x, z, (rotation + 45) % 360, horizon)))
                 edges.append((key, state_key(x, z, rotation, 30 - horizon)))
     edges.sort()
-    graph = {"directed": True, "multigraph": False, "graph": {},
-             "nodes": [{"id": k} for k in keys],
-             "links": [{"source": s, "target": t} for s, t in edges]}
-    grid = [{"x": round(float(x), 2), "y": AGENT_Y, "z": round(float(z), 2)} for x, z in points.tolist()]
-    for oid in visible_doc:
-        visible_doc[oid].sort()
-    targets_visible = sorted({types[object_ids.index(oid)] for oid, ks in visible_doc.items() if ks}
-                             & set(ROOM_TARGETS[layout.room]))
-    geometry = {
+    return {"directed": True, "multigraph": False, "graph": {},
+            "nodes": [{"id": k} for k in keys],
+            "links": [{"source": s, "target": t} for s, t in edges]}
+
+
+def _grid_doc(points: np.ndarray) -> list[dict]:
+    """grid.json: one {x, y, z} position (metres) per point of points [G, 2]."""
+    return [{"x": round(float(x), 2), "y": AGENT_Y, "z": round(float(z), 2)} for x, z in points.tolist()]
+
+
+def _geometry_doc(name: str, layout: Layout, object_ids: list[str]) -> dict:
+    """geometry.json: what the viewer draws (see docs/ARCHITECTURE.md), metres."""
+    return {
         "scene": name, "room": layout.room,
         "outline": [[float(x), float(z)] for x, z in layout.outline],
         "wall_height": WALL_HEIGHT,
@@ -162,15 +192,10 @@ def render_scene(name: str, layout: Layout, points: np.ndarray, links, rng: np.r
                        "center": [round(float(c), 4) for c in inst.center],
                        "size": [round(float(s), 4) for s in inst.size], "yaw_deg": float(inst.yaw),
                        "color": [int(c) for c in inst.color]}
-                      for oid, inst in zip(object_ids, instances, strict=True)],
+                      for oid, inst in zip(object_ids, layout.instances, strict=True)],
         "camera": {"fov_deg": FOV_DEG, "height_m": CAMERA_HEIGHT, "frame_size": FRAME_SIZE,
                    "frame_pixels": FRAME_PIXELS},
     }
-    frame_stack = np.stack([frames[k] for k in keys])
-    features = frame_features(frame_stack)
-    return {"graph": graph, "grid": grid, "visible": visible_doc, "boxes": {k: boxes_doc[k] for k in keys},
-            "geometry": geometry, "keys": keys, "frames": frame_stack, "features": features,
-            "targets_visible": targets_visible}
 
 
 def _compact_json(obj) -> bytes:

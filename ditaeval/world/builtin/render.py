@@ -40,6 +40,8 @@ PANO_TOP_DEG = 46.8  # highest elevation a horizon-0 view sees is 45
 PANO_ROWS = 69  # down to -77.4 degrees (a horizon-30 view sees down to -75)
 ID_SAMPLES = 60  # id samples per frame side (one per 5x5 pixels)
 FRAME_PIXELS = 64  # side of the stored RGB frame
+SAMPLE_PIXELS = FRAME_SIZE // ID_SAMPLES  # side of the frame block one id sample stands for
+MIN_DEPTH = 0.02  # metres in front of the camera below which a point is not projected
 
 STRUCTURE = {"wall": -1, "floor": -2, "ceiling": -3}
 MISS = -4
@@ -196,11 +198,32 @@ class PointRenderer:
         [V, FRAME_PIXELS, FRAME_PIXELS, 3], horizontal distance float [I]).
         """
         eye = np.array([x, CAMERA_HEIGHT, z])
+        owner, frames = self._cast_panorama(eye)
+        counts, coarse = self._sampled_boxes(owner)
+        exact, in_front = self._projected_boxes(eye)
+        seen = counts > 0
+        boxes = np.full((*counts.shape, 4), -1, dtype=np.int32)
+        boxes[seen] = _tightened(exact, coarse)[seen].astype(np.int32)
+
+        # small instances missed by the samples: direct rays to their probe points
+        area = (exact[..., 2] - exact[..., 0]) * (exact[..., 3] - exact[..., 1])
+        small = in_front & ~seen & (area < 2 * SAMPLE_PIXELS * SAMPLE_PIXELS)
+        if small.any():
+            views, instances = self._probed(eye, small)
+            boxes[views, instances] = _round_out(*exact[views, instances].T).astype(np.int32)
+        return boxes, frames, self._footprint_distance(x, z)
+
+    def _cast_panorama(self, eye: np.ndarray):
+        """(owner int16 [PANO_ROWS * PANO_COLUMNS] first hit per panorama ray, MISS for none;
+        frames uint8 [V, FRAME_PIXELS, FRAME_PIXELS, 3]) seen from ``eye`` (metres)."""
         triangles = self.mesh.cast(np.broadcast_to(eye, self.directions.shape), self.directions)
-        owner = self.owner[triangles]
         rgba = self.packed_color[triangles][self.frame_lookup].astype("<u4")
         frames = np.ascontiguousarray(rgba.view(np.uint8).reshape(*rgba.shape, 4)[..., :3])
+        return self.owner[triangles], frames
 
+    def _sampled_boxes(self, owner: np.ndarray):
+        """(counts int64 [V, I] of id samples showing each instance; their bounding box int64
+        [V, I, 4], pixels, widened by one sample and clipped to the frame, valid where counts > 0)."""
         num_views, n = len(self.id_lookup), self.num_instances
         ids = owner[self.id_lookup]  # [V, S, S]
         samples = ID_SAMPLES
@@ -218,64 +241,70 @@ class PointRenderer:
         c1 = samples - 1 - col_seen[:, ::-1].argmax(1)
         r0 = row_seen.argmax(1)
         r1 = samples - 1 - row_seen[:, ::-1].argmax(1)
-        step = FRAME_SIZE // samples
+        step = SAMPLE_PIXELS
         coarse = np.stack([(c0 - 1) * step, (r0 - 1) * step, (c1 + 2) * step, (r1 + 2) * step], axis=1)
-        coarse = np.clip(coarse, 0, FRAME_SIZE).reshape(num_views, n, 4)
+        return counts, np.clip(coarse, 0, FRAME_SIZE).reshape(num_views, n, 4)
 
-        # exact projected boxes of every instance in every view
+    def _projected_boxes(self, eye: np.ndarray):
+        """(exact float64 [V, I, 4]: box of each instance's 8 projected corners, pixels clipped to
+        the frame, the whole frame where a corner is not in front; in_front bool [V, I])."""
         rel = self.corners - eye  # [I, 8, 3]
         cam = np.einsum("vab,icb->vica", self.bases, rel)  # [V, I, 8, (x, y, z)]
         depth = cam[..., 2]
-        in_front = (depth > 0.02).all(axis=2)  # [V, I]
-        safe = np.where(depth > 0.02, depth, 1.0)
-        half = FRAME_SIZE / 2
-        u = half + half * cam[..., 0] / safe
-        v = half - half * cam[..., 1] / safe
+        in_front = (depth > MIN_DEPTH).all(axis=2)  # [V, I]
+        safe = np.where(depth > MIN_DEPTH, depth, 1.0)
+        u, v = _to_pixels(cam, safe)
         exact = np.stack([u.min(2), v.min(2), u.max(2), v.max(2)], axis=-1)
         exact = np.where(in_front[..., None], exact, np.array([0, 0, FRAME_SIZE, FRAME_SIZE]))
-        exact = np.clip(exact, 0, FRAME_SIZE)
+        return np.clip(exact, 0, FRAME_SIZE), in_front
 
-        boxes = np.full((num_views, n, 4), -1, dtype=np.int32)
-        seen = counts > 0
-        x1 = np.maximum(exact[..., 0], coarse[..., 0])
-        y1 = np.maximum(exact[..., 1], coarse[..., 1])
-        x2 = np.minimum(exact[..., 2], coarse[..., 2])
-        y2 = np.minimum(exact[..., 3], coarse[..., 3])
-        refined = np.stack([np.floor(x1), np.floor(y1), np.ceil(x2), np.ceil(y2)], axis=-1)
-        ok = (refined[..., 2] >= refined[..., 0]) & (refined[..., 3] >= refined[..., 1])
-        chosen = np.where(ok[..., None], refined, coarse)
-        boxes[seen] = chosen[seen].astype(np.int32)
+    def _probed(self, eye: np.ndarray, small: np.ndarray):
+        """(views, instances) int64 [K]: the ``small`` [V, I] pairs where a direct ray from ``eye``
+        hits the instance's centre or top probe first and that probe lies in the view's frame."""
+        candidates = np.flatnonzero(small.any(axis=0))
+        targets = self.probes[candidates].reshape(-1, 3)
+        direction = targets - eye
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        hit = self.mesh.cast(np.broadcast_to(eye, direction.shape), direction)
+        hit_owner = np.where(hit >= 0, self.mesh.owner[np.maximum(hit, 0)], MISS).reshape(-1, 2)
+        probe_ok = hit_owner == candidates[:, None]  # [C, 2]
+        probe_rel = self.probes[candidates] - eye  # [C, 2, 3]
+        pcam = np.einsum("vab,cpb->vcpa", self.bases, probe_rel)
+        pdepth = np.where(pcam[..., 2] > MIN_DEPTH, pcam[..., 2], np.nan)
+        pu, pv = _to_pixels(pcam, pdepth)
+        in_frame = (pu >= 0) & (pu < FRAME_SIZE) & (pv >= 0) & (pv < FRAME_SIZE)
+        found = (in_frame & probe_ok[None]).any(axis=2) & small[:, candidates]  # [V, C]
+        views, which = np.nonzero(found)
+        return views, candidates[which]
 
-        # small instances missed by the samples: direct rays to their probe points
-        area = (exact[..., 2] - exact[..., 0]) * (exact[..., 3] - exact[..., 1])
-        small = in_front & ~seen & (area < 2 * step * step)
-        if small.any():
-            candidates = np.flatnonzero(small.any(axis=0))
-            targets = self.probes[candidates].reshape(-1, 3)
-            direction = targets - eye
-            direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-            hit = self.mesh.cast(np.broadcast_to(eye, direction.shape), direction)
-            hit_owner = np.where(hit >= 0, self.mesh.owner[np.maximum(hit, 0)], MISS).reshape(-1, 2)
-            probe_ok = hit_owner == candidates[:, None]  # [C, 2]
-            probe_rel = self.probes[candidates] - eye  # [C, 2, 3]
-            pcam = np.einsum("vab,cpb->vcpa", self.bases, probe_rel)
-            pdepth = np.where(pcam[..., 2] > 0.02, pcam[..., 2], np.nan)
-            pu = half + half * pcam[..., 0] / pdepth
-            pv = half - half * pcam[..., 1] / pdepth
-            in_frame = (pu >= 0) & (pu < FRAME_SIZE) & (pv >= 0) & (pv < FRAME_SIZE)
-            found = (in_frame & probe_ok[None]).any(axis=2) & small[:, candidates]  # [V, C]
-            views, which = np.nonzero(found)
-            chosen_ids = candidates[which]
-            e = exact[views, chosen_ids]
-            boxes[views, chosen_ids] = np.stack(
-                [np.floor(e[:, 0]), np.floor(e[:, 1]), np.ceil(e[:, 2]), np.ceil(e[:, 3])], axis=1
-            ).astype(np.int32)
-
-        # horizontal distance from the agent to the nearest point of each footprint
+    def _footprint_distance(self, x: float, z: float) -> np.ndarray:
+        """float64 [I]: horizontal distance (metres) from (x, z) to the nearest point of each footprint."""
         dx = np.maximum(np.maximum(self.low[:, 0] - x, x - self.high[:, 0]), 0.0)
         dz = np.maximum(np.maximum(self.low[:, 2] - z, z - self.high[:, 2]), 0.0)
-        distance = np.hypot(dx, dz)
-        return boxes, frames, distance
+        return np.hypot(dx, dz)
+
+
+def _to_pixels(cam: np.ndarray, depth: np.ndarray):
+    """(u, v) float pixels of camera-frame points ``cam`` [..., 3] at ``depth`` [...] (u right, v down)."""
+    half = FRAME_SIZE / 2
+    return half + half * cam[..., 0] / depth, half - half * cam[..., 1] / depth
+
+
+def _round_out(x1, y1, x2, y2) -> np.ndarray:
+    """float [..., 4]: the box (x1, y1, x2, y2) with its corners rounded outwards to whole pixels."""
+    return np.stack([np.floor(x1), np.floor(y1), np.ceil(x2), np.ceil(y2)], axis=-1)
+
+
+def _tightened(exact: np.ndarray, coarse: np.ndarray) -> np.ndarray:
+    """float64 [V, I, 4]: the exact box [V, I, 4] cut to the sampled box [V, I, 4], rounded
+    outwards (pixels); the sampled box where the cut is empty."""
+    x1 = np.maximum(exact[..., 0], coarse[..., 0])
+    y1 = np.maximum(exact[..., 1], coarse[..., 1])
+    x2 = np.minimum(exact[..., 2], coarse[..., 2])
+    y2 = np.minimum(exact[..., 3], coarse[..., 3])
+    refined = _round_out(x1, y1, x2, y2)
+    ok = (refined[..., 2] >= refined[..., 0]) & (refined[..., 3] >= refined[..., 1])
+    return np.where(ok[..., None], refined, coarse)
 
 
 FEATURE_BLOCK = 4  # frames are averaged over 4x4 pixel blocks before the statistics

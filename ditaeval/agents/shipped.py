@@ -1,0 +1,83 @@
+"""The agent names, the checkpoints each loads by default, and where shipped ones are found.
+
+Torch-free on purpose: commands check an agent name and resolve its checkpoint files
+before anything heavy is imported; ``make_agent`` loads the networks.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import ditaeval
+from ditaeval.errors import DitaevalError
+from ditaeval.world.source import World
+
+AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", "random", "oracle")
+# Checkpoints each agent loads by default, relative to the checkpoints folder.
+DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
+    "dita": {"policy": "dita/policy.safetensors", "judge": "dita/judge.safetensors"},
+    "mjolnir-o": {"policy": "mjolnir-o/policy.safetensors"},
+    "mjolnir-o+oracle-stop": {"policy": "mjolnir-o/policy.safetensors"},
+    "random": {},
+    "oracle": {},
+}
+FRAME_FEATURE_AGENTS = ("dita",)  # the judge reads the frame feature map
+TRAIN_HINT = {"dita": "ditaeval train --agent dita --preset reduced --out checkpoints/dita",
+              "mjolnir-o": "ditaeval train --agent mjolnir-o --preset reduced "
+                           "--out checkpoints/mjolnir-o"}
+
+
+def checkpoint_roots() -> list[Path]:
+    """Where shipped checkpoints are looked up: the repository's, then the CWD's."""
+    return [Path(ditaeval.__file__).resolve().parents[1] / "checkpoints", Path.cwd() / "checkpoints"]
+
+
+def resolve_checkpoints(agent: str, policy: Path | None = None,
+                        judge: Path | None = None) -> dict[str, Path]:
+    """The checkpoint files the agent needs: the given paths, else the shipped ones."""
+    if agent not in AGENT_NAMES:
+        raise DitaevalError(f"unknown agent {agent!r}: use one of {', '.join(AGENT_NAMES)}")
+    needed = DEFAULT_CHECKPOINTS[agent]
+    given = {"policy": policy, "judge": judge}
+    extra = [kind for kind, path in given.items() if path is not None and kind not in needed]
+    if extra:
+        raise DitaevalError(f"--{extra[0]} does not apply to agent {agent} "
+                            f"(it uses {', '.join(needed) or 'no checkpoint'})")
+    resolved = {}
+    for kind, relative in needed.items():
+        if given[kind] is not None:
+            path = Path(given[kind])
+            if not path.is_file():
+                raise DitaevalError(f"{path}: no such {kind} checkpoint")
+        else:
+            candidates = [root / relative for root in checkpoint_roots()]
+            path = next((c for c in candidates if c.is_file()), None)
+            if path is None:
+                folder = relative.split("/")[0]
+                raise DitaevalError(
+                    f"no {kind} checkpoint checkpoints/{relative} for agent {agent}; make it with "
+                    f"`{TRAIN_HINT[folder]}` or pass --{kind} PATH")
+        resolved[kind] = path
+    return resolved
+
+
+def make_agent(name: str, num_slots: int, checkpoints: dict[str, Path], threshold: float):
+    """The agent ``name`` for ``num_slots`` slots (``agents.agents.build_agent``; torch)."""
+    from ditaeval.agents.agents import build_agent
+
+    return build_agent(name, num_slots, policy=checkpoints.get("policy"),
+                       judge=checkpoints.get("judge"), threshold=threshold)
+
+
+def check_frame_features(agent: str, world: World, scene_names: list[str]) -> None:
+    """Refuse, in one line, an agent whose judge needs frame features the scenes lack."""
+    if agent not in FRAME_FEATURE_AGENTS:
+        return
+    lacking = [name for name in scene_names if world.load(name).frame_features is None]
+    if lacking:
+        others = ", ".join(a for a in AGENT_NAMES if a not in FRAME_FEATURE_AGENTS)
+        raise DitaevalError(
+            f"agent {agent} cannot run on {world.describe_short()}: its judge needs frame features "
+            f"(resnet18_featuremap.hdf5) and {lacking[0]}"
+            f"{f' (and {len(lacking) - 1} more)' if len(lacking) > 1 else ''} has none; "
+            f"agents that run there: {others}")

@@ -1,0 +1,183 @@
+"""What a training run holds: its options, the fixed setup, the learner (networks,
+optimizers, episodes, memory, draws) and its counters; how they are built, and how the
+resume state saves and restores them."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ditaeval.agents.embeddings import world_embeddings
+from ditaeval.agents.encoding import ObservationEncoder
+from ditaeval.agents.judge_training import JudgeBuffer
+from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.relations import RelationPrior
+from ditaeval.errors import DitaevalError
+from ditaeval.io import dumps_json
+from ditaeval.train.config import TrainConfig
+from ditaeval.train.forward import PolicyForward
+from ditaeval.train.resume import RESUME_FILE, load_resume
+from ditaeval.train.rewards import RewardConfig
+from ditaeval.train.training_episodes import TrainingEpisodes, limit_per_room, parent_table
+from ditaeval.world.classes import NUM_CLASSES
+from ditaeval.world.episodes import EpisodeSpec, sample_episodes
+from ditaeval.world.scene import Scene
+from ditaeval.world.source import World
+
+AGENTS = ("mjolnir-o", "dita")
+DEFAULT_BOX = {"dita": "largest", "mjolnir-o": "mean"}
+
+
+@dataclass
+class TrainOptions:
+    """One training run. ``command`` is recorded in the checkpoint metadata."""
+
+    agent: str
+    config: TrainConfig
+    out: Path
+    box_rule: str | None = None  # None: largest for dita, mean for mjolnir-o
+    seed: int = 0
+    resume: bool = False
+    device: str = "cpu"
+    command: str = ""
+    data_dir: Path | None = None
+    cache_dir: Path | None = None
+    world_seed: int = 0
+    train_scenes: list[str] | None = None  # None: the world's train split
+    val_scenes: list[str] | None = None  # None: the world's val split
+
+    @property
+    def box(self) -> str:
+        return self.box_rule or DEFAULT_BOX[self.agent]
+
+
+@dataclass
+class Setup:
+    """What stays fixed during a run: the world, the scenes, the val episodes, the encoder."""
+
+    world: World
+    train_names: list[str]
+    val_names: list[str]
+    train_scenes: list[Scene]
+    val_specs: list[EpisodeSpec]
+    embeddings: np.ndarray
+    encoder: ObservationEncoder
+    prior: RelationPrior
+    rewards: RewardConfig
+    device: torch.device
+
+
+@dataclass
+class Learner:
+    """What changes: the networks, their optimizers, the episodes, the memory, the draws."""
+
+    policy: MjolnirO
+    forward: PolicyForward
+    optimizer: torch.optim.Optimizer
+    envs: TrainingEpisodes
+    hidden: tuple[torch.Tensor, torch.Tensor]
+    prev_probs: torch.Tensor
+    rng: np.random.Generator
+    judge: Judge | None = None
+    judge_optimizer: torch.optim.Optimizer | None = None
+    buffer: JudgeBuffer | None = None
+
+
+@dataclass
+class Counters:
+    updates: int = 0
+    env_steps: int = 0
+    episodes: int = 0
+    judge_updates: int = 0
+    judge_samples: int = 0
+    next_val: int = 0
+    best_val_sr: float = -1.0
+    best_episodes: int = 0
+    wall_seconds: float = 0.0
+    cpu_seconds: float = 0.0
+
+
+def build_setup(options: TrainOptions) -> Setup:
+    """World, scenes and the fixed validation episodes (the val split, never test)."""
+    config = options.config
+    device = torch.device(options.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise DitaevalError("--device cuda: no CUDA device is available; use --device cpu")
+    world = World.open(options.data_dir, options.cache_dir, options.world_seed)
+    train_names = limit_per_room(world.scene_names("train", options.train_scenes),
+                                 config.scenes_per_room)
+    val_names = limit_per_room(world.scene_names("val", options.val_scenes), config.scenes_per_room)
+    embeddings = world_embeddings(world)
+    return Setup(world=world, train_names=train_names, val_names=val_names,
+                 train_scenes=[world.load(name) for name in train_names],
+                 val_specs=sample_episodes(world, val_names, config.val_per_scene, config.val_seed),
+                 embeddings=embeddings, encoder=ObservationEncoder(embeddings, options.box),
+                 prior=RelationPrior.for_world(world, train_names),
+                 rewards=RewardConfig(config.step_penalty, config.success_reward,
+                                      config.parent_shaping, config.dita_shaping),
+                 device=device)
+
+
+def build_learner(options: TrainOptions, setup: Setup) -> Learner:
+    """Seeded networks and optimizers, and B fresh memories (episodes start separately)."""
+    config, device, embeddings = options.config, setup.device, setup.embeddings
+    policy = MjolnirO(MjolnirConfig(num_classes=NUM_CLASSES, embed_dim=embeddings.shape[1]),
+                      embeddings, setup.prior.adjacency).to(device)
+    forward = PolicyForward(policy, config.train_gcn, device)
+    optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad],
+                                 lr=config.learning_rate, amsgrad=config.amsgrad)
+    learner = Learner(
+        policy=policy, forward=forward, optimizer=optimizer,
+        envs=TrainingEpisodes(setup.train_scenes, parent_table(setup.prior, setup.train_scenes),
+                              config.num_envs, config.max_episode_steps),
+        hidden=tuple(t.to(device) for t in policy.initial_state(config.num_envs)),
+        prev_probs=torch.zeros(config.num_envs, policy.config.num_actions, device=device),
+        rng=np.random.default_rng(np.random.SeedSequence([options.seed, 0x7A1])))
+    if options.agent == "dita":
+        frame_dim = setup.encoder.frame_dim(setup.train_scenes[0])
+        learner.judge = Judge(JudgeConfig(embed_dim=embeddings.shape[1], frame_dim=frame_dim)).to(device)
+        learner.judge_optimizer = torch.optim.Adam(learner.judge.parameters(),
+                                                   lr=config.judge_learning_rate)
+        learner.buffer = JudgeBuffer(config.judge_buffer, learner.judge.config.input_dim)
+    return learner
+
+
+def resume_payload(options: TrainOptions, learner: Learner, counters: Counters,
+                   validations: list[dict]) -> dict:
+    """Everything ``--resume`` needs to continue exactly where the run stopped."""
+    payload = {"policy": learner.policy.state_dict(), "optimizer": learner.optimizer.state_dict(),
+               "envs": learner.envs.state_dict(), "h": learner.hidden[0].cpu(),
+               "c": learner.hidden[1].cpu(), "prev_probs": learner.prev_probs.cpu(),
+               "rng": json.dumps(learner.rng.bit_generator.state),
+               "counters": json.dumps(asdict(counters)), "validations": json.dumps(validations),
+               "config": dumps_json(options.config.to_json()), "agent": options.agent,
+               "box_rule": options.box, "seed": options.seed}
+    if learner.judge is not None:
+        payload.update(judge=learner.judge.state_dict(),
+                       judge_optimizer=learner.judge_optimizer.state_dict(),
+                       judge_buffer=learner.buffer.state())
+    return payload
+
+
+def restore(options: TrainOptions, learner: Learner, device: torch.device) -> tuple[Counters, list[dict]]:
+    """Load the resume state into ``learner``; refuse one made with other settings."""
+    state = load_resume(Path(options.out) / RESUME_FILE)
+    if state["config"] != dumps_json(options.config.to_json()) or state["agent"] != options.agent \
+            or state["box_rule"] != options.box or int(state["seed"]) != options.seed:
+        raise DitaevalError(f"{options.out}: was trained with other settings (agent, preset, box, "
+                            f"seed); resume with the same ones, or use a new --out")
+    learner.policy.load_state_dict(state["policy"])
+    learner.optimizer.load_state_dict(state["optimizer"])
+    if learner.judge is not None:
+        learner.judge.load_state_dict(state["judge"])
+        learner.judge_optimizer.load_state_dict(state["judge_optimizer"])
+        learner.buffer.load_state(state["judge_buffer"])
+    learner.envs.load_state_dict(state["envs"])
+    learner.hidden = (state["h"].to(device), state["c"].to(device))
+    learner.prev_probs = state["prev_probs"].to(device)
+    learner.rng.bit_generator.state = json.loads(state["rng"])
+    return Counters(**json.loads(state["counters"])), json.loads(state["validations"])

@@ -117,10 +117,10 @@ def reference_loop(world: World, scene_name: str, seconds: float, warmup: int = 
 
 
 def batched(data_dir: Path | None, cache: Path, scene_name: str, episodes: int,
-            train_gcn: bool) -> float:
+            **overrides) -> float:
     """env-steps/s of the trainer between its first and last update (no validation)."""
     config = REDUCED.with_overrides(total_episodes=episodes, val_interval_episodes=10**9,
-                                    val_per_scene=1, train_gcn=train_gcn)
+                                    val_per_scene=1, **overrides)
     marks: list[tuple[float, int]] = []
 
     def progress(event: dict) -> None:
@@ -147,12 +147,14 @@ def main() -> None:
     print(f"scene {scene_name}, {NUM_CLASSES} classes, torch threads {torch.get_num_threads()}")
     reference = reference_loop(world, scene_name, args.seconds)
     print(f"reference batch-1 A3C worker loop:       {reference:9.1f} env-steps/s")
-    fast = batched(data_dir, cache, scene_name, args.episodes, train_gcn=False)
-    print(f"batched trainer, reduced preset:         {fast:9.1f} env-steps/s   "
-          f"ratio {fast / reference:6.1f}x")
-    full = batched(data_dir, cache, scene_name, max(args.episodes // 4, 200), train_gcn=True)
-    print(f"batched trainer, all weights trained:    {full:9.1f} env-steps/s   "
-          f"ratio {full / reference:6.1f}x")
+    runs = [("batched trainer, reduced preset as set:", args.episodes, {}),
+            ("batched, all weights trained, float32:  ", args.episodes // 4,
+             {"train_gcn": True, "gcn_precision": "float32"}),
+            ("batched, all weights trained, auto:     ", args.episodes // 4,
+             {"train_gcn": True, "gcn_precision": "auto"})]
+    for label, episodes, overrides in runs:
+        speed = batched(data_dir, cache, scene_name, max(episodes, 200), **overrides)
+        print(f"{label}  {speed:9.1f} env-steps/s   ratio {speed / reference:6.1f}x", flush=True)
 
 
 if __name__ == "__main__":

@@ -138,3 +138,31 @@ def test_focal_loss_hand_values_and_cross_entropy_at_gamma_zero():
     assert focal_loss(probs, labels, 0.0).item() == pytest.approx(cross_entropy.item(), rel=1e-6)
     # Focusing: a well-classified row loses more (relatively) than a hard one.
     assert focal_loss(probs[:1], labels[:1], 2.0) < focal_loss(probs[:1], labels[:1], 0.0) / 50
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(torch.float32, 1e-5), (torch.bfloat16, 2e-2)])
+def test_training_detection_part_equals_detection_part(dtype, tolerance):
+    """The trainer's node-major GCN (float32 or bfloat16 GEMMs) agrees with the plain one,
+    values and gradients."""
+    policy = make_policy(num_classes=23, embed_dim=17)
+    patterns = make_inputs(9, num_classes=23)[0]
+    weights = torch.randn(9, 23)
+
+    def run(function):
+        policy.zero_grad()
+        out = function(patterns)
+        (out * weights).sum().backward()
+        return out.detach(), {name: p.grad.clone() for name, p in policy.named_parameters()
+                              if p.grad is not None}
+
+    plain, plain_grads = run(policy.detection_part)
+    fast, fast_grads = run(lambda p: policy.training_detection_part(p, dtype))
+    assert fast.dtype == torch.float32
+    scale = plain.abs().max()
+    torch.testing.assert_close(fast / scale, plain / scale, atol=tolerance, rtol=0)
+    assert set(fast_grads) == set(plain_grads) == {"A", "W0.weight", "W1.weight", "W2.weight",
+                                                   "W3.weight"}
+    for name, grad in plain_grads.items():
+        grad_scale = grad.abs().max()
+        torch.testing.assert_close(fast_grads[name] / grad_scale, grad / grad_scale,
+                                   atol=10 * tolerance, rtol=0, msg=name)

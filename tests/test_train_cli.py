@@ -27,8 +27,12 @@ def _real_args(reference_data: Path, cache_dir: Path) -> list[str]:
             "--cache-dir", str(cache_dir), "--train-scenes", SCENE, "--val-scenes", SCENE]
 
 
-def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False):
-    return TrainOptions(agent="mjolnir-o", config=SMOKE, out=out, seed=3, resume=resume,
+# The original A2C update, and PPO's epochs with every weight trained in bfloat16 GEMMs.
+CONFIGS = {"a2c": SMOKE, "ppo": SMOKE.with_overrides(algorithm="ppo", train_gcn=True, gcn_precision="auto")}
+
+
+def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False, config=SMOKE):
+    return TrainOptions(agent="mjolnir-o", config=config, out=out, seed=3, resume=resume,
                         command="test", data_dir=reference_data, cache_dir=cache_dir,
                         train_scenes=[SCENE], val_scenes=[SCENE])
 
@@ -75,18 +79,21 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
     assert len(read_jsonl(run_out / "episodes.jsonl")) == 2
 
 
-def test_same_seed_gives_identical_checkpoint_bytes(reference_data, cache_dir, tmp_path):
+@pytest.mark.parametrize("algorithm", CONFIGS)
+def test_same_seed_gives_identical_checkpoint_bytes(reference_data, cache_dir, tmp_path, algorithm):
     out = tmp_path / "run"
-    train(_options(reference_data, cache_dir, out))
+    train(_options(reference_data, cache_dir, out, config=CONFIGS[algorithm]))
     first = _files(out)
     shutil.rmtree(out)
-    train(_options(reference_data, cache_dir, out))
+    train(_options(reference_data, cache_dir, out, config=CONFIGS[algorithm]))
     assert _files(out) == first
 
 
-def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_dir, tmp_path):
+@pytest.mark.parametrize("algorithm", CONFIGS)
+def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_dir, tmp_path, algorithm):
+    config = CONFIGS[algorithm]
     straight = tmp_path / "straight"
-    train(_options(reference_data, cache_dir, straight))
+    train(_options(reference_data, cache_dir, straight, config=config))
 
     interrupted = tmp_path / "interrupted"
 
@@ -95,7 +102,7 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train(_options(reference_data, cache_dir, interrupted), stop_after_first_validation)
+        train(_options(reference_data, cache_dir, interrupted, config=config), stop_after_first_validation)
     partial = read_jsonl(interrupted / "logs" / "val.jsonl")
     assert len(partial) == 1 and (interrupted / "resume.pt").is_file()
     # A damaged training state is refused with one line (torch.load alone would load it).
@@ -110,7 +117,7 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
     # Work done after the checkpoint is dropped on resume: append a line a kill would leave.
     with open(interrupted / "logs" / "train.jsonl", "a") as handle:
         handle.write('{"update": 999')
-    result = train(_options(reference_data, cache_dir, interrupted, resume=True))
+    result = train(_options(reference_data, cache_dir, interrupted, resume=True, config=config))
     assert result.episodes >= SMOKE.total_episodes
     assert _files(interrupted) == _files(straight)
     assert not (interrupted / "resume.pt").exists()  # a finished training has nothing to resume

@@ -181,10 +181,82 @@ def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir
     context = torch.from_numpy(encoder.context(scene, states, targets))
     prev = torch.softmax(torch.randn(len(states), 6), dim=1)
     hidden = (torch.randn(len(states), 512), torch.randn(len(states), 512))
-    logits, value, (h, c) = forward([(scene, np.arange(len(states)))], states, detection, context,
+    logits, value, (h, c) = forward.step([(scene, np.arange(len(states)))], states, detection, context,
                                     prev, hidden)
     expected_logits, expected_value, (eh, ec) = policy(detection, context, prev, hidden)
     torch.testing.assert_close(logits, expected_logits, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(value, expected_value, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(h, eh, rtol=1e-5, atol=1e-5)
     assert logits.requires_grad
+
+
+def test_generalized_advantages_hand_values():
+    from ditaeval.train.trainer import generalized_advantages
+
+    rewards = torch.tensor([[1.0], [0.0], [2.0]])
+    values = torch.tensor([[0.5], [0.2], [0.1]])
+    nonterminal = torch.tensor([[1.0], [0.0], [1.0]])  # the episode ends after step 1
+    gamma, lam, bootstrap = 0.9, 0.5, torch.tensor([3.0])
+    advantages = generalized_advantages(rewards, nonterminal, values, bootstrap, gamma, lam)
+    delta2 = 2.0 + gamma * 3.0 - 0.1
+    delta1 = 0.0 - 0.2  # terminal: no bootstrap past step 1
+    delta0 = 1.0 + gamma * 0.2 - 0.5
+    expected = [delta0 + gamma * lam * delta1, delta1, delta2]
+    torch.testing.assert_close(advantages[:, 0], torch.tensor(expected))
+
+
+@pytest.mark.parametrize("train_gcn", [False, True])
+def test_replay_reproduces_the_collected_rollout(reference_data, cache_dir, tmp_path, train_gcn):
+    """Replaying a rollout with the collecting weights gives its log-probabilities and
+    values again (memory carried and reset where episodes ended, previous action
+    distributions as recorded), so PPO's first ratio is 1 and A2C's gradient is the one
+    of the collected steps."""
+    from ditaeval.train.config import SMOKE
+    from ditaeval.train.state import Counters, TrainOptions, build_learner, build_setup
+    from ditaeval.train.trainer import collect_rollout, replay
+
+    config = SMOKE.with_overrides(train_gcn=train_gcn, rollout_steps=12)
+    options = TrainOptions(agent="mjolnir-o", config=config, out=tmp_path, data_dir=reference_data,
+                           cache_dir=cache_dir, train_scenes=["FloorPlan227"], val_scenes=["FloorPlan227"])
+    torch.manual_seed(0)
+    setup = build_setup(options)
+    learner = build_learner(options, setup)
+    learner.envs.start(learner.envs.rows, learner.rng)
+    rollout = collect_rollout(setup, learner, Counters(), config, judge_active=False)
+    assert np.stack(rollout.dones).any()  # some episode ended inside the rollout
+    columns = np.array([5, 0, 2])
+    log_probs_all, values = replay(learner, rollout, columns)
+    actions = torch.from_numpy(np.stack(rollout.actions)[:, columns])
+    replayed = log_probs_all.gather(2, actions[..., None]).squeeze(2)
+    torch.testing.assert_close(replayed, torch.stack(rollout.log_probs)[:, columns], atol=1e-4, rtol=0)
+    torch.testing.assert_close(values, torch.stack(rollout.values)[:, columns], atol=1e-4, rtol=0)
+    assert values.requires_grad
+
+
+def test_truncation_bootstrap_adds_the_discounted_value_where_the_step_limit_cut(
+        reference_data, cache_dir, tmp_path):
+    from ditaeval.train.config import SMOKE
+    from ditaeval.train.state import Counters, TrainOptions, build_learner, build_setup
+    from ditaeval.train.trainer import collect_rollout
+
+    def rollout_of(bootstrap: bool):
+        config = SMOKE.with_overrides(max_episode_steps=4, rollout_steps=9, bootstrap_truncated=bootstrap)
+        options = TrainOptions(agent="mjolnir-o", config=config, out=tmp_path, data_dir=reference_data,
+                               cache_dir=cache_dir, train_scenes=["FloorPlan227"],
+                               val_scenes=["FloorPlan227"])
+        torch.manual_seed(0)
+        setup = build_setup(options)
+        learner = build_learner(options, setup)
+        learner.envs.start(learner.envs.rows, learner.rng)
+        return collect_rollout(setup, learner, Counters(), config, judge_active=False), config
+
+    plain, _ = rollout_of(False)
+    booted, config = rollout_of(True)
+    actions = np.stack(plain.actions)
+    assert (actions == np.stack(booted.actions)).all()  # the same draws and weights
+    cut = np.stack(plain.dones) & (actions != DONE)
+    assert cut.any() and (~cut).any()
+    difference = np.stack(booted.rewards) - np.stack(plain.rewards)
+    assert (difference[~cut] == 0).all()
+    assert (difference[cut] != 0).all()
+    assert np.abs(difference[cut]).max() < config.gamma * 100  # a value, not garbage

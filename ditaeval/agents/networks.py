@@ -193,6 +193,32 @@ class MjolnirO(nn.Module):
         w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
         return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)[:count]
 
+    def training_detection_part(self, patterns: torch.Tensor,
+                                dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """``detection_part`` for training: [U, N] -> [U, N], differentiable, its GEMMs in
+        ``dtype`` (bfloat16 runs them about 3x faster on CPUs with bf16 units; the
+        parameters and the result stay float32).
+
+        Node-major layout [N, U, D] (an A-propagation is one [N, N] x [N, U*D] GEMM with
+        no transposed copy), and ``W (A H) = A (W H)`` applied to W2 so the second
+        propagation is 5 wide instead of N+E. Equal to ``detection_part`` up to rounding.
+        """
+        n = self.config.num_classes
+        adjacency = self.A.to(dtype)
+        w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
+        constant = (self.A @ (self.all_glove @ w0_embedding.T)).to(dtype)  # [N, D], once per call
+        signal = (patterns.to(torch.float32) @ w0_detection.T).to(dtype)  # [U, D]
+        count, width = signal.shape
+        ones_term = self.A.sum(dim=1).to(dtype)  # A 1, [N]
+        h1 = F.relu(ones_term[:, None, None] * signal[None] + constant[:, None, :])  # [N, U, D]
+        z1 = h1 @ self.W1.weight.to(dtype).T
+        h2 = F.relu((adjacency @ z1.reshape(n, count * width)).reshape(n, count, width))
+        z2 = h2 @ self.W2.weight.to(dtype).T  # [N, U, 5]
+        k = z2.shape[-1]
+        h3 = F.relu((adjacency @ z2.reshape(n, count * k)).reshape(n, count, k)).to(torch.float32)
+        w3_nodes = self.W3.weight[0, :self.config.gcn_node_out]
+        return (self.A @ (h3 @ w3_nodes)).T
+
     def _weights_key(self) -> tuple:
         return tuple((id(p), p._version) for p in self.parameters())
 

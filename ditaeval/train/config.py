@@ -39,6 +39,13 @@ class TrainConfig:
     learning_rate: float = 1e-4
     amsgrad: bool = True  # the original's shared Adam uses amsgrad
     train_gcn: bool = True  # False: the GCN (A, W0-W3) stays at its seeded init (trainer doc)
+    algorithm: str = "a2c"  # a2c: one step per rollout (the original); ppo: clipped epochs
+    ppo_epochs: int = 4  # ppo: passes over each rollout
+    ppo_minibatches: int = 4  # ppo: minibatches of whole episode columns per pass
+    clip_range: float = 0.2  # ppo: the ratio clip
+    lr_schedule: str = "constant"  # or linear: to 0 over total_episodes
+    bootstrap_truncated: bool = False  # True: an episode cut by the step limit bootstraps V(s')
+    gcn_precision: str = "float32"  # the trained GCN's GEMMs: float32, bfloat16, or auto (bf16 if native)
     # -- rewards (ORIGINAL_SYSTEM.md section 3) -----------------------------------------
     step_penalty: float = -0.01
     success_reward: float = 5.0
@@ -56,6 +63,16 @@ class TrainConfig:
     val_seed: int = 12345
     val_batch_size: int = 128
     threshold: float = 1.5  # DITA's fusion threshold at validation (paper eq. 2)
+
+    def __post_init__(self):
+        if self.algorithm not in ("a2c", "ppo"):
+            raise DitaevalError(f"unknown algorithm {self.algorithm!r}: use a2c or ppo")
+        if self.lr_schedule not in ("constant", "linear"):
+            raise DitaevalError(f"unknown lr_schedule {self.lr_schedule!r}: use constant or linear")
+        if self.gcn_precision not in ("float32", "bfloat16", "auto"):
+            raise DitaevalError(f"unknown gcn_precision {self.gcn_precision!r}: use float32, bfloat16 or auto")
+        if self.num_envs < self.ppo_minibatches and self.algorithm == "ppo":
+            raise DitaevalError(f"ppo needs at least {self.ppo_minibatches} envs (one per minibatch)")
 
     def to_json(self) -> dict:
         return asdict(self)

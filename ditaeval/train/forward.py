@@ -18,21 +18,26 @@ Groups = list[tuple[Scene, np.ndarray]]  # (scene, rows in it) for the rows of a
 
 
 class PolicyForward:
-    """The policy's forward for B rows, fast for training.
+    """The policy's forward for R rows, fast for training.
 
-    With ``train_gcn`` it is ``MjolnirO.forward`` (unique detection rows computed once).
-    Without, the frozen GCN's detection part is read from a per-scene table computed once
-    (each scene's sorted unique patterns, in fixed chunks: the values do not depend on
-    the order scenes are visited, so a resumed run computes the same numbers).
+    ``gcn_part`` is the GCN's detection-only term [R, N]: with ``train_gcn`` computed by
+    ``MjolnirO.detection_part`` once per unique detection row (the gradient of a repeated
+    row is the sum over its rows, as autograd's indexing gives); without, read from a
+    per-scene table computed once (each scene's sorted unique patterns, in fixed chunks:
+    the values do not depend on the order scenes are visited, so a resumed run computes
+    the same numbers). ``step`` then runs ``MjolnirO.head``.
     """
 
     CHUNK = 256
 
-    def __init__(self, policy: MjolnirO, train_gcn: bool, device: torch.device):
+    def __init__(self, policy: MjolnirO, train_gcn: bool, device: torch.device,
+                 gcn_dtype: torch.dtype = torch.float32):
         self.policy = policy
         self.train_gcn = train_gcn
         self.device = device
+        self.gcn_dtype = gcn_dtype
         self._tables: dict[str, tuple[np.ndarray, torch.Tensor]] = {}
+        self._collected: dict[bytes, torch.Tensor] = {}  # this rollout's patterns (no gradient)
         if not train_gcn:
             for parameter in (policy.A, policy.W0.weight, policy.W1.weight, policy.W2.weight,
                               policy.W3.weight):
@@ -50,7 +55,14 @@ class PolicyForward:
                                         torch.cat(parts))
         return self._tables[scene.name]
 
-    def detection_part(self, groups: Groups, states: np.ndarray) -> torch.Tensor:
+    def gcn_part(self, groups: Groups, states: np.ndarray, detection: torch.Tensor) -> torch.Tensor:
+        """float32 [R, N] for R rows: ``groups`` (scene, rows) and ``states`` [R] name the
+        rows' states (frozen table), ``detection`` [R, N] their detection vectors."""
+        if self.train_gcn and torch.is_grad_enabled():
+            patterns, inverse = torch.unique(detection.detach(), dim=0, return_inverse=True)
+            return self.policy.training_detection_part(patterns, self.gcn_dtype)[inverse]
+        if self.train_gcn:
+            return self._collected_part(detection)
         out = torch.empty(len(states), self.policy.config.num_classes, device=self.device)
         for scene, rows in groups:
             pattern_of_state, table = self._table(scene)
@@ -58,10 +70,26 @@ class PolicyForward:
             out[torch.from_numpy(rows).to(self.device)] = table[index]
         return out
 
-    def __call__(self, groups: Groups, states, detection, context, prev_probs, hidden):
-        if self.train_gcn:
-            return self.policy(detection, context, prev_probs, hidden)
-        return self.policy.head(self.detection_part(groups, states), context, prev_probs, hidden)
+    def new_weights(self) -> None:
+        """Forget the patterns computed with the previous weights (call after an update)."""
+        self._collected = {}
+
+    def _collected_part(self, detection: torch.Tensor) -> torch.Tensor:
+        """Without gradients, while the weights stay fixed (a rollout's collection): each
+        detection pattern is computed once and reused across the rollout's steps."""
+        keys = [row.tobytes() for row in detection.cpu().numpy()]
+        missing = list(dict.fromkeys(k for k in keys if k not in self._collected))
+        if missing:
+            rows = torch.from_numpy(np.frombuffer(b"".join(missing), dtype=np.float32)
+                                    .reshape(len(missing), -1).copy()).to(self.device)
+            for key, part in zip(missing, self.policy.training_detection_part(rows, self.gcn_dtype),
+                                 strict=True):
+                self._collected[key] = part
+        return torch.stack([self._collected[k] for k in keys])
+
+    def step(self, groups: Groups, states, detection, context, prev_probs, hidden):
+        """logits [R, 6], value [R, 1], (h, c) of one step of R rows (``MjolnirO.head``)."""
+        return self.policy.head(self.gcn_part(groups, states, detection), context, prev_probs, hidden)
 
 
 def encode(encoder: ObservationEncoder, groups: Groups, states: np.ndarray, targets: np.ndarray):

@@ -101,6 +101,15 @@ class Counters:
     cpu_seconds: float = 0.0
 
 
+def gcn_dtype(precision: str) -> torch.dtype:
+    """The dtype of the trained GCN's GEMMs; ``auto``: bfloat16 where the CPU has native
+    bf16 units (oneDNN says so), else float32."""
+    if precision == "auto":
+        native = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        precision = "bfloat16" if native else "float32"
+    return torch.bfloat16 if precision == "bfloat16" else torch.float32
+
+
 def build_setup(options: TrainOptions) -> Setup:
     """World, scenes and the fixed validation episodes (the val split, never test)."""
     config = options.config
@@ -127,7 +136,7 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
     config, device, embeddings = options.config, setup.device, setup.embeddings
     policy = MjolnirO(MjolnirConfig(num_classes=NUM_CLASSES, embed_dim=embeddings.shape[1]),
                       embeddings, setup.prior.adjacency).to(device)
-    forward = PolicyForward(policy, config.train_gcn, device)
+    forward = PolicyForward(policy, config.train_gcn, device, gcn_dtype(config.gcn_precision))
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad],
                                  lr=config.learning_rate, amsgrad=config.amsgrad)
     learner = Learner(

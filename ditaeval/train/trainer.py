@@ -1,31 +1,37 @@
-"""Batched synchronous n-step advantage actor-critic with GAE, plus DITA's judge.
+"""Batched actor-critic with GAE (A2C, the original A3C's synchronous form, or PPO), plus
+DITA's judge.
 
-This is A3C (the original trainer) in its synchronous form, A2C. ``num_envs`` training
-episodes advance together through the scenes' transition tables; every ``rollout_steps``
-steps one gradient of all of them updates the shared weights. Why it is the same
-algorithm in expectation: each A3C worker computes the n-step actor-critic gradient of
-its own rollout and applies it to the shared weights. Here the B rollouts are taken with
-the same (current) weights and their gradients are averaged before one update, so the
-update is an unbiased estimate of the same expected policy gradient, with B times less
-variance and without A3C's staleness (a worker's gradient computed on weights that other
-workers have already moved). Per-step losses are summed over the rollout and averaged
-over the episodes, so ``paper`` (8 envs, rollout 50, lr 1e-4) takes steps of the size of
-one A3C worker's; the original's episodes end within 30 steps, so its 50-step rollouts
-are whole episodes, which GAE with the done masks reproduces here.
+``num_envs`` training episodes advance together through a ``VectorEnv``; every
+``rollout_steps`` steps the rollout, collected without gradients, is replayed with
+gradients (``replay``: the GCN's detection part of all its rows at once, each unique
+detection row once; then the LSTM step by step from the rollout's memory) and updates
+the weights:
+
+- ``a2c``: one step on the whole rollout. Why it is A3C in expectation: each A3C worker
+  computes the n-step actor-critic gradient of its own rollout and applies it to the
+  shared weights; here the B rollouts are taken with the same weights and their gradients
+  averaged before one update: an unbiased estimate of the same expected gradient with B
+  times less variance and no staleness. Per-step losses are summed over the rollout and
+  averaged over the episodes, so ``paper`` (8 envs, rollout 50, lr 1e-4) takes steps of
+  the size of one A3C worker's; the original's episodes end within 30 steps, so its
+  50-step rollouts are whole episodes, which GAE with the done masks reproduces.
+- ``ppo``: ``ppo_epochs`` passes of clipped-surrogate steps over ``ppo_minibatches``
+  minibatches of whole episode columns (Schulman et al. 2017; recurrent, as CleanRL's
+  ppo_atari_lstm), advantages normalised per minibatch.
 
 Training episodes are sampled as the original: a random training scene, a random
 horizon-0 start from which the target is reachable and not yet visible, a random target
 among the room's targets present in the scene, at most 30 actions. The policy's action
 is sampled from its full distribution P_con (the judge never acts in training). The
-judge learns in parallel from the same rollouts (``judge_training``) during the first
-``judge_joint_fraction`` of the episodes, then stays frozen.
+judge learns in parallel from the same rollouts (``agents.judge_training``) during the
+first ``judge_joint_fraction`` of the episodes, then stays frozen. With
+``bootstrap_truncated`` an episode cut by the step limit bootstraps its last value
+instead of counting as ended there.
 
-``train_gcn = False`` (the ``reduced`` and ``smoke`` presets) keeps the GCN's weights
-(A, W0-W3) at their seeded initial values: its detection-only part then depends on the
-detection pattern alone, and is computed once per scene for all its patterns. What
-learns is the rest of the network (final_mapping, the action embedding, the LSTM, actor
-and critic), which sees the full context matrix directly; the step then costs about the
-LSTM's, several times faster on a CPU. ``paper`` trains everything.
+``train_gcn = False`` keeps the GCN's weights (A, W0-W3) at their seeded initial values:
+its detection-only part then depends on the detection pattern alone and is read from a
+per-scene table (``forward.PolicyForward``). With ``train_gcn`` every weight learns; its
+GEMMs run in ``gcn_precision`` (bfloat16 is about 3x faster on CPUs with bf16 units).
 """
 
 from __future__ import annotations
@@ -65,7 +71,9 @@ from ditaeval.train.state import (
     restore,
     resume_payload,
 )
+from ditaeval.world.scene import DONE
 from ditaeval.world.source import World
+from ditaeval.world.vector_env import Transition, group_rows
 
 TRAIN_THREADS = 1  # a fixed thread count: results must not depend on the machine's cores
 
@@ -85,14 +93,25 @@ class TrainResult:
 # -- the rollout --------------------------------------------------------------------------------
 @dataclass
 class Rollout:
-    """T steps of B episodes: per-step tensors [B] (lists of length T) and what finished.
+    """T steps of B episodes, collected without gradients: what the update replays.
 
+    Per step t (arrays [T, B, ...]): the observation (scene index, state, detection
+    [N], context [N, 5], the previous action distribution [6]), the action, its
+    log-probability and value under the collecting weights, the reward and whether the
+    episode ended there. ``h0, c0`` [B, H]: the memory at the rollout's start.
     ``judge_samples``: (judge inputs, labels, episodes finished when they were seen) of
     the effective Done states, in the order they occurred.
     """
 
+    h0: torch.Tensor
+    c0: torch.Tensor
+    scene_index: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    detection: list[torch.Tensor] = field(default_factory=list)
+    context: list[torch.Tensor] = field(default_factory=list)
+    prev_probs: list[torch.Tensor] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
     log_probs: list[torch.Tensor] = field(default_factory=list)
-    entropies: list[torch.Tensor] = field(default_factory=list)
     values: list[torch.Tensor] = field(default_factory=list)
     rewards: list[np.ndarray] = field(default_factory=list)
     dones: list[np.ndarray] = field(default_factory=list)
@@ -102,6 +121,7 @@ class Rollout:
     judge_samples: list[tuple[np.ndarray, np.ndarray, int]] = field(default_factory=list)
 
 
+@torch.no_grad()
 def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: TrainConfig,
                     judge_active: bool) -> Rollout:
     """``config.rollout_steps`` steps of every episode with the current weights.
@@ -109,22 +129,28 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
     The action is sampled from P_con; finished episodes (Done or the step limit) restart
     at once with fresh memory, so every row runs at every step.
     """
-    rollout = Rollout()
+    learner.forward.new_weights()
+    rollout = Rollout(h0=learner.hidden[0], c0=learner.hidden[1])
     envs, env, device = learner.envs, learner.envs.env, setup.device
     rows = envs.rows
     for _ in range(config.rollout_steps):
         groups = env.groups(rows)
         states, targets = env.state.copy(), env.target.copy()
         detection, context, target_detected = encode(setup.encoder, groups, states, targets)
-        logits, value, learner.hidden = learner.forward(
-            groups, states, torch.from_numpy(detection).to(device),
-            torch.from_numpy(context).to(device), learner.prev_probs, learner.hidden)
+        detection_t, context_t = torch.from_numpy(detection).to(device), torch.from_numpy(context).to(device)
+        logits, value, learner.hidden = learner.forward.step(groups, states, detection_t, context_t,
+                                                             learner.prev_probs, learner.hidden)
         log_prob_all = F.log_softmax(logits, dim=1)
         probs = log_prob_all.exp()
-        actions = sample_categorical(probs.detach().cpu().numpy(), learner.rng.random(len(rows)))
+        actions = sample_categorical(probs.cpu().numpy(), learner.rng.random(len(rows)))
+        rollout.scene_index.append(env.scene_index.copy())
+        rollout.states.append(states)
+        rollout.detection.append(detection_t)
+        rollout.context.append(context_t)
+        rollout.prev_probs.append(learner.prev_probs)
+        rollout.actions.append(actions)
         rollout.log_probs.append(log_prob_all.gather(1, torch.from_numpy(actions).to(device)[:, None])
                                  .squeeze(1))
-        rollout.entropies.append(-(probs * log_prob_all).sum(dim=1))
         rollout.values.append(value.squeeze(1))
 
         transition = env.step(rows, actions)
@@ -140,10 +166,11 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
                                    reward, learner.judge.config.input_dim, counters, config)
 
         envs.returns += reward
-        rollout.rewards.append(reward)
+        rollout.rewards.append(reward + _truncation_bootstrap(setup, learner, transition, targets, probs,
+                                                               config))
         rollout.dones.append(transition.done)
         counters.env_steps += len(rows)
-        learner.prev_probs = probs.detach()
+        learner.prev_probs = probs
         finished = np.flatnonzero(transition.done)
         if len(finished):
             rollout.finished_returns.extend(envs.returns[finished].tolist())
@@ -155,6 +182,31 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
             learner.hidden = (learner.hidden[0] * keep, learner.hidden[1] * keep)
             learner.prev_probs = learner.prev_probs * keep
     return rollout
+
+
+def _truncation_bootstrap(setup: Setup, learner: Learner, transition: Transition, targets: np.ndarray,
+                          probs: torch.Tensor, config: TrainConfig) -> np.ndarray:
+    """float32 [B]: gamma V(s') where the step limit cut an episode, else 0.
+
+    With ``bootstrap_truncated`` a cut episode is not treated as ended at its last state:
+    its value there stands in for the return it would have had (Pardo et al. 2018, time
+    limits in RL), so the 30-step training horizon does not teach the policy to gamble on
+    Done before it runs out. Without it (the original), a cut is terminal.
+    """
+    extra = np.zeros(len(transition.done), dtype=np.float32)
+    cut = np.flatnonzero(transition.done & (transition.action != DONE))
+    if not config.bootstrap_truncated or not len(cut):
+        return extra
+    env, device = learner.envs.env, setup.device
+    groups = env.groups(cut)
+    states = transition.next_state[cut]
+    detection, context, _ = encode(setup.encoder, groups, states, targets[cut])
+    index = torch.from_numpy(cut).to(device)
+    _, value, _ = learner.forward.step(groups, states, torch.from_numpy(detection).to(device),
+                                       torch.from_numpy(context).to(device), probs[index],
+                                       (learner.hidden[0][index], learner.hidden[1][index]))
+    extra[cut] = config.gamma * value.squeeze(1).cpu().numpy()
+    return extra
 
 
 def _collect_judge_samples(setup: Setup, rollout: Rollout, groups: Groups, states: np.ndarray,
@@ -176,7 +228,19 @@ def _collect_judge_samples(setup: Setup, rollout: Rollout, groups: Groups, state
                                   counters.episodes))
 
 
-# -- returns, losses and the updates ------------------------------------------------------------
+@torch.no_grad()
+def bootstrap_value(setup: Setup, learner: Learner) -> torch.Tensor:
+    """The critic's value [B] of the states after the rollout."""
+    env, rows = learner.envs.env, learner.envs.rows
+    groups = env.groups(rows)
+    detection, context, _ = encode(setup.encoder, groups, env.state, env.target)
+    _, value, _ = learner.forward.step(groups, env.state, torch.from_numpy(detection).to(setup.device),
+                                       torch.from_numpy(context).to(setup.device),
+                                       learner.prev_probs, learner.hidden)
+    return value.squeeze(1)
+
+
+# -- advantages, the replay and the losses ------------------------------------------------------
 def generalized_advantages(rewards: torch.Tensor, nonterminal: torch.Tensor, values: torch.Tensor,
                            next_value: torch.Tensor, gamma: float, gae_lambda: float) -> torch.Tensor:
     """GAE advantages [T, B] from rewards, nonterminal masks and values [T, B] (no
@@ -192,44 +256,121 @@ def generalized_advantages(rewards: torch.Tensor, nonterminal: torch.Tensor, val
     return advantages
 
 
-def bootstrap_value(setup: Setup, learner: Learner) -> torch.Tensor:
-    """The critic's value [B] of the states after the rollout (no gradient)."""
-    env, rows = learner.envs.env, learner.envs.rows
-    with torch.no_grad():
-        groups = env.groups(rows)
-        detection, context, _ = encode(setup.encoder, groups, env.state, env.target)
-        _, value, _ = learner.forward(groups, env.state, torch.from_numpy(detection).to(setup.device),
-                                      torch.from_numpy(context).to(setup.device),
-                                      learner.prev_probs, learner.hidden)
-    return value.squeeze(1)
+def replay(learner: Learner, rollout: Rollout, columns: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rollout's steps for the episodes ``columns`` (int [b]) under the current weights,
+    with gradients: log-probabilities [T, b, 6] and values [T, b].
+
+    The GCN's detection part of all T x b rows is computed at once (each unique
+    detection row once); the LSTM then runs step by step from the rollout's memory,
+    reset where an episode ended, on the recorded previous action distributions.
+    """
+    steps, width = len(rollout.actions), len(columns)
+    index = torch.from_numpy(columns).to(rollout.h0.device)
+    scene_index = np.stack(rollout.scene_index)[:, columns].reshape(-1)
+    states = np.stack(rollout.states)[:, columns].reshape(-1)
+    detection = torch.stack(rollout.detection)[:, index].reshape(steps * width, -1)
+    groups = [(learner.envs.env.scenes[key], rows) for key, rows in group_rows(scene_index)]
+    gcn_part = learner.forward.gcn_part(groups, states, detection).reshape(steps, width, -1)
+    keep = torch.from_numpy(~np.stack(rollout.dones)[:, columns]).to(rollout.h0.device, torch.float32)
+    hidden = (rollout.h0[index], rollout.c0[index])
+    log_probs, values = [], []
+    for t in range(steps):
+        logits, value, hidden = learner.policy.head(gcn_part[t], rollout.context[t][index],
+                                                    rollout.prev_probs[t][index], hidden)
+        log_probs.append(F.log_softmax(logits, dim=1))
+        values.append(value.squeeze(1))
+        hidden = (hidden[0] * keep[t][:, None], hidden[1] * keep[t][:, None])
+    return torch.stack(log_probs), torch.stack(values)
 
 
-def a2c_losses(rollout: Rollout, next_value: torch.Tensor, config: TrainConfig,
-               device: torch.device) -> dict[str, torch.Tensor]:
-    """The original A3C worker's losses: summed over the rollout's steps, averaged over
-    the episodes; ``loss`` is what the optimizer minimises."""
+def advantages_and_returns(rollout: Rollout, next_value: torch.Tensor, config: TrainConfig,
+                           device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE advantages and the value targets (advantage + collected value), both [T, B]."""
     rewards = torch.from_numpy(np.stack(rollout.rewards)).to(device)
     nonterminal = torch.from_numpy(~np.stack(rollout.dones)).to(device=device, dtype=torch.float32)
     values = torch.stack(rollout.values)
-    advantages = generalized_advantages(rewards, nonterminal, values.detach(), next_value,
-                                        config.gamma, config.gae_lambda)
-    returns = advantages + values.detach()
-    policy_loss = -(torch.stack(rollout.log_probs) * advantages).sum(0).mean()
-    entropy = torch.stack(rollout.entropies).sum(0).mean()
+    advantages = generalized_advantages(rewards, nonterminal, values, next_value, config.gamma,
+                                        config.gae_lambda)
+    return advantages, advantages + values
+
+
+def a2c_losses(log_probs_all: torch.Tensor, values: torch.Tensor, actions: torch.Tensor,
+               advantages: torch.Tensor, returns: torch.Tensor, config: TrainConfig) -> dict:
+    """The original A3C worker's losses on replayed steps [T, B]: summed over the steps,
+    averaged over the episodes; ``loss`` is what the optimizer minimises."""
+    log_probs = log_probs_all.gather(2, actions[..., None]).squeeze(2)
+    policy_loss = -(log_probs * advantages).sum(0).mean()
+    entropy = -(log_probs_all.exp() * log_probs_all).sum(2).sum(0).mean() / len(values)
     value_loss = (0.5 * (returns - values) ** 2).sum(0).mean()
-    loss = policy_loss - config.entropy_coef * entropy + config.value_coef * value_loss
+    loss = policy_loss - config.entropy_coef * entropy * len(values) + config.value_coef * value_loss
     return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy}
 
 
-def update_policy(learner: Learner, loss: torch.Tensor, config: TrainConfig) -> float:
-    """One clipped gradient step; the memory is cut from the graph. Returns the grad norm."""
-    learner.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(
-        [p for p in learner.policy.parameters() if p.requires_grad], config.max_grad_norm)
-    learner.optimizer.step()
+def ppo_losses(log_probs_all: torch.Tensor, values: torch.Tensor, actions: torch.Tensor,
+               old_log_probs: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor,
+               config: TrainConfig) -> dict:
+    """PPO's clipped surrogate (Schulman et al. 2017) on replayed steps [T, b], means over
+    the samples; advantages normalised over the minibatch."""
+    log_probs = log_probs_all.gather(2, actions[..., None]).squeeze(2)
+    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    ratio = torch.exp(log_probs - old_log_probs)
+    clipped = torch.clamp(ratio, 1.0 - config.clip_range, 1.0 + config.clip_range)
+    policy_loss = torch.max(-advantages * ratio, -advantages * clipped).mean()
+    entropy = -(log_probs_all.exp() * log_probs_all).sum(2).mean()
+    value_loss = (0.5 * (returns - values) ** 2).mean()
+    loss = policy_loss - config.entropy_coef * entropy + config.value_coef * value_loss
+    clip_fraction = ((ratio - 1.0).abs() > config.clip_range).float().mean()
+    return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
+            "clip_fraction": clip_fraction}
+
+
+def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
+                  config: TrainConfig, device: torch.device) -> dict[str, float]:
+    """The gradient steps of one rollout; returns the mean of each loss and the grad norm.
+
+    ``a2c``: one step on the whole rollout (the original's update). ``ppo``:
+    ``ppo_epochs`` passes, each over ``ppo_minibatches`` minibatches of whole episode
+    columns (the LSTM needs its steps in order), of clipped-surrogate steps.
+    """
+    advantages, returns = advantages_and_returns(rollout, next_value, config, device)
+    actions = torch.from_numpy(np.stack(rollout.actions)).to(device)
+    old_log_probs = torch.stack(rollout.log_probs)
+    num_envs = actions.shape[1]
+    if config.algorithm == "a2c":
+        schedule = [[np.arange(num_envs)]]
+    else:
+        schedule = [np.array_split(learner.rng.permutation(num_envs), config.ppo_minibatches)
+                    for _ in range(config.ppo_epochs)]
+    totals: dict[str, float] = {}
+    parameters = [p for p in learner.policy.parameters() if p.requires_grad]
+    for epoch in schedule:
+        for columns in epoch:
+            log_probs_all, values = replay(learner, rollout, columns)
+            index = torch.from_numpy(columns).to(device)
+            if config.algorithm == "a2c":
+                losses = a2c_losses(log_probs_all, values, actions[:, index], advantages[:, index],
+                                    returns[:, index], config)
+            else:
+                losses = ppo_losses(log_probs_all, values, actions[:, index], old_log_probs[:, index],
+                                    advantages[:, index], returns[:, index], config)
+            learner.optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            learner.optimizer.step()
+            for name, value in losses.items():
+                totals[name] = totals.get(name, 0.0) + float(value.detach())
     learner.hidden = (learner.hidden[0].detach(), learner.hidden[1].detach())
-    return float(grad_norm)
+    steps = sum(len(epoch) for epoch in schedule)
+    return {name: total / steps for name, total in totals.items()}
+
+
+def _set_learning_rate(learner: Learner, config: TrainConfig, counters: Counters) -> None:
+    """``constant``, or ``linear``: falling from the configured rate to 0 over the episodes."""
+    rate = config.learning_rate
+    if config.lr_schedule == "linear":
+        rate *= max(0.0, 1.0 - counters.episodes / config.total_episodes)
+    for group in learner.optimizer.param_groups:
+        group["lr"] = rate
 
 
 def update_judge(learner: Learner, rollout: Rollout, counters: Counters, config: TrainConfig,
@@ -244,17 +385,17 @@ def update_judge(learner: Learner, rollout: Rollout, counters: Counters, config:
                                   "episodes": episodes, **metrics})
 
 
-def update_line(counters: Counters, rollout: Rollout, losses: dict, grad_norm: float,
-                config: TrainConfig, judge_active: bool) -> dict:
-    """The update's line of ``logs/train.jsonl``."""
+def update_line(counters: Counters, rollout: Rollout, losses: dict[str, float],
+                judge_active: bool) -> dict:
+    """The update's line of ``logs/train.jsonl`` (losses: means over the update's steps)."""
     def mean(values):
         return float(np.mean(values)) if values else None
 
     return {"update": counters.updates, "env_steps": counters.env_steps,
-            "episodes": counters.episodes, "policy_loss": float(losses["policy_loss"].detach()),
-            "value_loss": float(losses["value_loss"].detach()),
-            "entropy": float(losses["entropy"].detach()) / config.rollout_steps,
-            "grad_norm": grad_norm, "finished": len(rollout.finished_returns),
+            "episodes": counters.episodes, "policy_loss": losses["policy_loss"],
+            "value_loss": losses["value_loss"], "entropy": losses["entropy"],
+            "grad_norm": losses["grad_norm"], "clip_fraction": losses.get("clip_fraction"),
+            "finished": len(rollout.finished_returns),
             "train_sr": mean(rollout.finished_success), "mean_return": mean(rollout.finished_returns),
             "mean_length": mean(rollout.finished_lengths), "judge_active": bool(judge_active)}
 
@@ -379,11 +520,12 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> Tr
         if judge_active:
             update_judge(learner, rollout, counters, config, out, device)
 
-        # 2. Advantages (GAE, bootstrapped after the rollout), losses, one policy update.
-        losses = a2c_losses(rollout, bootstrap_value(setup, learner), config, device)
-        grad_norm = update_policy(learner, losses["loss"], config)
+        # 2. Advantages (GAE, bootstrapped after the rollout); the rollout replayed with
+        #    gradients: one A2C step, or PPO's clipped epochs.
+        _set_learning_rate(learner, config, counters)
+        losses = update_policy(learner, rollout, bootstrap_value(setup, learner), config, device)
         counters.updates += 1
-        line = update_line(counters, rollout, losses, grad_norm, config, judge_active)
+        line = update_line(counters, rollout, losses, judge_active)
         logs.train_line(out, line)
         if progress is not None:
             progress({**line, "total_episodes": config.total_episodes})
@@ -417,7 +559,8 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> Tr
         **checkpoint_metadata(options, setup, counters, validations),
         "wall_seconds": round(counters.wall_seconds, 1), "cpu_seconds": round(counters.cpu_seconds, 1),
         "best_val_sr": counters.best_val_sr, "best_episodes": counters.best_episodes,
-        "device": str(device), "threads": TRAIN_THREADS})
+        "device": str(device), "threads": TRAIN_THREADS,
+        "gcn_dtype": str(learner.forward.gcn_dtype).removeprefix("torch.")})
     (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing to resume (and ~60 MB less)
     return TrainResult(out=out, updates=counters.updates, env_steps=counters.env_steps,
                        episodes=counters.episodes, wall_seconds=counters.wall_seconds,

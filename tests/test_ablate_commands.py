@@ -189,6 +189,11 @@ def test_gamma_ablation_refuses_too_few_effective_states(tmp_path, tiny_data, ch
     assert result.exit_code == 2 and "--judge-batch" in result.output
 
 
+def test_gamma_ablation_refuses_an_unknown_area_scale(tmp_path):
+    result = CliRunner().invoke(app, ["ablate", "gamma", "--area-scale", "cubic", "--out", str(tmp_path / "g")])
+    assert result.exit_code == 2 and "--area-scale" in result.stderr and not (tmp_path / "g").exists()
+
+
 @pytest.mark.parametrize("values", ["1:inf:1", "1,,2"])
 def test_threshold_sweep_bad_values_are_one_line(tmp_path, reference_data, values):
     out = tmp_path / "sweep"
@@ -200,3 +205,19 @@ def test_threshold_sweep_bad_values_are_one_line(tmp_path, reference_data, value
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: --values '{values}'"), result.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("area_scale", ["linear", "log"])
+def test_gamma_judges_are_trained_with_the_area_scale_asked_for(area_scale):
+    import numpy as np
+
+    from ditaeval.evaluate.ablate_gamma import JudgeTraining, train_judge
+
+    rng = np.random.default_rng(0)
+    inputs = rng.random((8, 5 + 3 + 4 + 1)).astype(np.float32)
+    labels = np.array([0, 1] * 4)
+    training = JudgeTraining(epochs=1, batch=4, area_scale=area_scale)
+    judge, losses = train_judge(inputs, labels, embed_dim=3, frame_dim=4, gamma=0.7, training=training)
+    assert judge.config.area_scale == area_scale and len(losses) == 2
+    assert training.judge_key() != JudgeTraining(epochs=1, batch=4, area_scale="log" if area_scale == "linear"
+                                                 else "linear").judge_key()

@@ -166,3 +166,21 @@ def test_training_detection_part_equals_detection_part(dtype, tolerance):
         grad_scale = grad.abs().max()
         torch.testing.assert_close(fast_grads[name] / grad_scale, grad / grad_scale,
                                    atol=10 * tolerance, rtol=0, msg=name)
+
+
+def test_judge_log_area_scale_changes_only_how_the_area_is_read():
+    torch.manual_seed(0)
+    linear = Judge(JudgeConfig(embed_dim=8, frame_dim=4))
+    log = Judge(JudgeConfig(embed_dim=8, frame_dim=4, area_scale="log"))
+    log.load_state_dict(linear.state_dict())
+    x = torch.rand(6, linear.config.input_dim)
+    x[:, 3] = torch.tensor([1e-6, 1e-4, 1e-3, 1e-2, 0.1, 0.5])
+    with torch.no_grad():
+        assert not torch.allclose(linear(x), log(x))
+        moved = x.clone()
+        moved[:, 3] = (torch.log(x[:, 3].clamp_min(1.0 / 300 ** 2)) + 6.0) / 2.5
+        torch.testing.assert_close(log(x), linear(moved))
+    assert JudgeConfig.from_dict({"embed_dim": 8, "frame_dim": 4}).area_scale == "linear"  # older files
+    assert JudgeConfig.from_dict(log.config.to_dict()) == log.config
+    with pytest.raises(ValueError, match="area_scale"):
+        JudgeConfig(area_scale="cubic")

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ditaeval.world.scene import NUM_ACTIONS
+from ditaeval.world.scene import FRAME_SIZE, NUM_ACTIONS
 
 CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]
 # CPU GEMM kernels give a row bitwise the same result whatever the other rows are once a
@@ -290,6 +290,11 @@ class MjolnirO(nn.Module):
                 (torch.cat(h_all), torch.cat(c_all)))
 
 
+AREA_SCALES = ("linear", "log")
+# Standardising log(area share): log(1 / 300^2) = -11.4 (one pixel) .. 0 (the whole frame).
+LOG_AREA_CENTRE, LOG_AREA_SPREAD, ONE_PIXEL_AREA = -6.0, 2.5, 1.0 / FRAME_SIZE ** 2
+
+
 @dataclass(frozen=True)
 class JudgeConfig:
     """Sizes of the judge (JudgeModelCM). ``frame_dim`` comes from the data."""
@@ -297,6 +302,13 @@ class JudgeConfig:
     embed_dim: int = 300
     frame_dim: int = 25088
     context_width: int = CONTEXT_WIDTH
+    # How the context branch sees the box area (input column 3, a share of the frame):
+    # "linear" as the original; "log": standardised log area (see ``Judge.logits``).
+    area_scale: str = "linear"
+
+    def __post_init__(self):
+        if self.area_scale not in AREA_SCALES:
+            raise ValueError(f"area_scale must be one of {AREA_SCALES}, got {self.area_scale!r}")
 
     @property
     def input_dim(self) -> int:
@@ -307,7 +319,8 @@ class JudgeConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> JudgeConfig:
-        return cls(**{key: int(values[key]) for key in cls.__dataclass_fields__ if key in values})
+        sizes = {key: int(values[key]) for key in ("embed_dim", "frame_dim", "context_width") if key in values}
+        return cls(**sizes, area_scale=str(values.get("area_scale", "linear")))  # older files: linear
 
 
 def _mlp(widths: list[int]) -> nn.Sequential:
@@ -341,6 +354,11 @@ class Judge(nn.Module):
         x = judge_input.to(torch.float32)
         split = [cfg.context_width, cfg.embed_dim, cfg.frame_dim, 1]
         context, embedding, frame, count = torch.split(x, split, dim=1)
+        if cfg.area_scale == "log":
+            # A raw area share is mostly far below 0.1 and the branch barely uses it; its log
+            # spreads the near-far range evenly (reports/training/judge_probe.md: AUC +0.06).
+            area = (torch.log(context[:, 3:4].clamp_min(ONE_PIXEL_AREA)) - LOG_AREA_CENTRE) / LOG_AREA_SPREAD
+            context = torch.cat([context[:, :3], area, context[:, 4:]], dim=1)
         joined = torch.cat([self.context_branch(context), self.embedding_branch(embedding),
                             self.frame_branch(frame), self.count_branch(count)], dim=1)
         return self.final(joined)

@@ -97,6 +97,9 @@ def gamma_command(
     epochs: Annotated[int, typer.Option("--epochs", help="Passes over the effective states per judge.")] = 20,
     judge_batch: Annotated[int, typer.Option("--judge-batch", help="Samples per update (paper: 64).")] = 64,
     learning_rate: Annotated[float, typer.Option("--learning-rate", help="Adam learning rate.")] = 1e-4,
+    area_scale: Annotated[str, typer.Option(
+        "--area-scale", help="How the retrained judges read the box area: linear (the original) or "
+                             "log (as judges trained with judge_area_scale=log).")] = "linear",
     collect_per_scene: Annotated[int, typer.Option(
         "--collect-per-scene", help="Training episodes per scene run with the frozen policy.")] = 50,
     per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
@@ -107,16 +110,19 @@ def gamma_command(
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Retrain only the judge for each focal gamma on cached effective states; evaluate each."""
+    from ditaeval.agents.networks import AREA_SCALES
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
     from ditaeval.evaluate.sweep import parse_values
 
+    if area_scale not in AREA_SCALES:
+        raise DitaevalError(f"--area-scale must be one of {', '.join(AREA_SCALES)} (got {area_scale!r})")
     for name, value in (("--epochs", epochs), ("--judge-batch", judge_batch),
                         ("--collect-per-scene", collect_per_scene)):
         if value < 1:
             raise DitaevalError(f"{name} must be at least 1 (got {value})")
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes)
     training = JudgeTraining(epochs=epochs, batch=judge_batch, learning_rate=learning_rate, seed=seed,
-                             collect_per_scene=collect_per_scene)
+                             area_scale=area_scale, collect_per_scene=collect_per_scene)
     out = out or Path("runs") / f"ablate-gamma-s{seed}"
     gamma_ablation(parse_values(values), setup, out, training, policy, cache_dir)
     typer.echo((Path(out) / "gamma.md").read_text(encoding="utf-8"))

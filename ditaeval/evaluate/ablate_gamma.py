@@ -67,6 +67,7 @@ class JudgeTraining:
     seed: int = 0
     collect_per_scene: int = 50  # episodes per scene collected with the frozen policy
     collect_max_steps: int = 30  # the original training episode length
+    area_scale: str = "linear"  # how the judges read the box area (JudgeConfig.area_scale)
 
     def collect_settings(self) -> dict:
         """What the cached effective states depend on."""
@@ -75,7 +76,7 @@ class JudgeTraining:
     def judge_settings(self) -> dict:
         """What a trained judge depends on besides gamma and the states."""
         return {"epochs": self.epochs, "batch": self.batch, "learning_rate": self.learning_rate,
-                "seed": self.seed}
+                "seed": self.seed, "area_scale": self.area_scale}
 
     def judge_key(self) -> str:
         """8 hex digits naming the judge settings: other settings, other judges and cells."""
@@ -124,7 +125,7 @@ def train_judge(inputs: np.ndarray, labels: np.ndarray, embed_dim: int, frame_di
                 training: JudgeTraining) -> tuple[Judge, list[float]]:
     """A judge trained from scratch on (inputs, labels) with focal gamma; (judge, losses)."""
     torch.manual_seed(training.seed)
-    judge = Judge(JudgeConfig(embed_dim=embed_dim, frame_dim=frame_dim))
+    judge = Judge(JudgeConfig(embed_dim=embed_dim, frame_dim=frame_dim, area_scale=training.area_scale))
     optimizer = torch.optim.Adam(judge.parameters(), lr=training.learning_rate)
     rng = np.random.default_rng(training.seed)
     losses = []

@@ -57,6 +57,7 @@ class TrainConfig:
     judge_positive_reward: float = 4.0  # a Done step with reward >= this is "stop"
     judge_joint_fraction: float = PAPER_JOINT_FRACTION  # then the judge is frozen
     focal_gamma: float = 0.7
+    judge_area_scale: str = "linear"  # log: the judge sees standardised log box area (networks.py)
     # -- validation and checkpoints --------------------------------------------------------
     val_interval_episodes: int = 100_000  # validate and checkpoint this often
     val_per_scene: int = 4  # fixed val episodes per val scene
@@ -97,16 +98,21 @@ PAPER = TrainConfig(
 
 REDUCED = TrainConfig(
     preset="reduced",
-    total_episodes=60_000,
-    num_envs=128,
-    rollout_steps=10,
+    total_episodes=40_000,
+    num_envs=64,
+    rollout_steps=32,
     gae_lambda=0.95,
-    learning_rate=7e-4,
+    learning_rate=3e-4,
     amsgrad=False,
-    max_grad_norm=10.0,
-    train_gcn=False,
-    val_interval_episodes=6_000,
-    val_per_scene=4,
+    max_grad_norm=0.5,
+    algorithm="ppo",
+    ppo_epochs=4,
+    ppo_minibatches=4,
+    train_gcn=True,
+    gcn_precision="auto",
+    judge_area_scale="log",
+    val_interval_episodes=4_000,
+    val_per_scene=20,
 )
 
 SMOKE = TrainConfig(

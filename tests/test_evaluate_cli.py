@@ -54,8 +54,37 @@ def test_run_writes_the_run_folder(runs):
     assert manifest["command"].startswith("ditaeval run --split test --agent random")
     assert manifest["config"]["episodes"] == PER_SCENE and manifest["world"]["kind"] == "offline"
     assert set(manifest["versions"]) == {"python", "torch", "numpy", "ditaeval"}
-    assert "Table 1" in (folder / "tables.md").read_text()
-    assert (folder / "tables.csv").read_text().startswith("table,agent,group,metric,value")
+    tables = (folder / "tables.md").read_text()
+    assert "Table 1" in tables and tables.index("## Table 2") < tables.index("## Termination")
+    csv = (folder / "tables.csv").read_text()
+    assert csv.startswith("table,agent,group,metric,value")
+    assert "\ntermination,random,all,ever_visible," in csv
+
+
+def test_termination_section_recomputed_from_the_episode_log(runs):
+    """The oracle walks a shortest path and takes Done at the first visible state; the random
+    agent's own draw is its action, so its policy Done calls are its Done actions."""
+    oracle = json.loads((runs / "oracle" / "summary.json").read_text())
+    everything = oracle["termination"]["all"]
+    assert everything["categories"]["stopped_at_target"] == everything["n"] == PER_SCENE
+    assert everything["ever_visible"] == {"episodes": PER_SCENE, "share": 1.0, "sr": 1.0}
+    assert everything["after_first_visible"]["mean_steps_to_end"] == 1.0
+    assert everything["done_calls"]["policy_done_per_episode"] is None  # no policy
+    assert everything["judge_vetoes"]["steps"] == everything["fused_done"]["episodes"] == 0
+
+    random_summary = json.loads((runs / "random" / "summary.json").read_text())
+    records = [json.loads(line) for line in (runs / "random" / "episodes.jsonl").read_text().splitlines()]
+    for room, m in random_summary["termination"]["per_room"].items():
+        rows = [r for r in records if r["room"] == room]
+        calls = m["done_calls"]
+        assert calls["policy_done_per_episode"] == calls["done_taken_per_episode"] == pytest.approx(
+            random_summary["per_room"][room]["done_share"], abs=1e-6)
+        seen = [r for r in rows if any(s["visible"] for s in r["steps"])]
+        assert m["ever_visible"]["episodes"] == len(seen)
+        dumb = [r for r in rows if r["ended_by"] == "done" and not r["success"]  # visible: success
+                and not r["steps"][-1]["detected"]]  # (FloorPlan227 has visible, undetected states)
+        assert m["done_on_nothing"]["episodes"] == len(dumb)
+        assert sum(m["categories"].values()) == len(rows)
 
 
 def test_oracle_run_has_sr_and_spl_one(runs):
@@ -172,6 +201,7 @@ def test_report_writes_markdown_and_figures(runs, tmp_path):
     assert result.exit_code == 0, result.output
     text = (out / "report.md").read_text()
     assert "## Table 1" in text and "## Table 2" in text and "(sr_spl_by_room.png)" in text
+    assert "## Termination" in text and "| ran_out_never_detected |" in text
     for name in ("sr_spl_by_room.png", "length_by_outcome.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     first = {p.name: p.read_bytes() for p in out.iterdir()}

@@ -217,8 +217,11 @@ def test_group_metrics_and_spl():
 
 def test_summarize_groups_and_room_average():
     def record(i, room, scene, target, success, optimal):
+        steps = [{"t": t, "action": 5 if success and t == optimal else 0, "policy_action": 0,
+                  "decision": "policy", "detected": success and t == optimal,
+                  "visible": success and t == optimal} for t in range(optimal + 1)]
         return {"id": i, "key": f"{scene}/{i}", "scene": scene, "room": room, "target": target,
-                "optimal_length": optimal, "success": success, "length": optimal + 1,
+                "optimal_length": optimal, "success": success, "length": optimal + 1, "steps": steps,
                 "spl": round(success * optimal / (optimal + 1), 6),
                 "ended_by": "done" if success else "max_steps", "agent": "x"}
 
@@ -235,3 +238,6 @@ def test_summarize_groups_and_room_average():
     assert summary["room_average"] == {"rooms": 2, "sr": 0.75, "spl": round(
         (summary["per_room"]["Kitchen"]["spl"] + summary["per_room"]["Bedroom"]["spl"]) / 2, 6)}
     assert summary["all"]["done_share"] == 0.75
+    termination = summary["termination"]  # the successes see the target only at their Done step
+    assert termination["all"]["ever_visible"] == {"episodes": 3, "share": 0.75, "sr": 1.0}
+    assert termination["per_room"]["Kitchen"]["categories"]["ran_out_never_detected"] == 1

@@ -148,6 +148,12 @@ def test_viewer_state_follows_slider_picker_and_filters(loaded):
     try:
         assert url.startswith("http://127.0.0.1:")
         track = viewer._shown.track
+        from ditaeval.viewer.app import termination_lines
+
+        first_sight = next((s["t"] for s in track.record["steps"] if s["detected"]), None)
+        assert f"first sight (target detected): {'never' if first_sight is None else f'step {first_sight}'}" \
+            in viewer.summary.content  # the episode panel's termination lines
+        assert all(line in viewer.summary.content for line in termination_lines(track.record))
         assert viewer.slider.max == track.num_steps
         viewer.slider.value = 3  # as a browser would: the callback moves the agent
         assert "**Step 3**" in viewer.step_panel.content

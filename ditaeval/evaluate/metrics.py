@@ -20,6 +20,12 @@ from ditaeval.evaluate.stats import (
     hierarchical_bootstrap,
     wilson_interval,
 )
+from ditaeval.evaluate.termination import (
+    TERMINATION_CATEGORIES,
+    TERMINATION_LABELS,
+    flat_metrics,
+    termination_summary,
+)
 from ditaeval.world.classes import ROOM_LABELS
 
 LONG_EPISODE = 5  # the paper's "L >= 5" columns
@@ -70,7 +76,8 @@ def group_metrics(success: np.ndarray, spl: np.ndarray, length: np.ndarray, by_d
 
 def summarize(records: list[dict], resamples: int = DEFAULT_RESAMPLES,
               seed: int = DEFAULT_BOOTSTRAP_SEED, confidence: float = CONFIDENCE) -> dict:
-    """The figures of ``summary.json``: all episodes, L >= 5, per room, target and scene."""
+    """The figures of ``summary.json``: all episodes, L >= 5, per room, target and scene;
+    ``termination`` holds the same groups' termination figures (``evaluate/termination.py``)."""
     frame = outcome_frame(records)
 
     def metrics_of(rows: pd.DataFrame) -> dict:
@@ -97,6 +104,7 @@ def summarize(records: list[dict], resamples: int = DEFAULT_RESAMPLES,
         },
         "intervals": {"sr": "wilson", "spl": "bootstrap: scenes, then episodes within scenes",
                       "resamples": resamples, "seed": seed, "confidence": confidence},
+        "termination": termination_summary(records, LONG_EPISODE),
     }
 
 
@@ -154,19 +162,94 @@ def table2_markdown(summaries: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _termination_groups(summary: dict) -> list[tuple[str, dict]]:
+    """(label, termination figures): all episodes, then the rooms in Table 2's order."""
+    termination = summary["termination"]
+    return [("All", termination["all"])] + [(ROOM_LABELS[room], termination["per_room"][room])
+                                            for room in TABLE2_ROOMS if room in termination["per_room"]]
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{_pct(value)}%"
+
+
+def _count_share(section: dict) -> str:
+    return "-" if section["share"] is None else f"{section['episodes']} ({_percent(section['share'])})"
+
+
+def _steps_share(after: dict) -> str:
+    if after["episodes"] == 0:
+        return "-"
+    return f"{after['mean_steps_to_end']:.1f} ({_percent(after['mean_share_of_length'])})"
+
+
+def _number(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def termination_markdown(summaries: list[dict]) -> str:
+    """Termination: rows = (agent, all episodes or a room); counts with percent of episodes."""
+    lines = [_md_row(["Agent", "Group", "n", "ever detected", "ever visible", "SR if visible",
+                      "after first sight", "after first visible", "policy Done / ep.",
+                      "Done / ep.", "Done on nothing", "Done too far", "judge vetoes",
+                      "fused Done"]), _md_row(["---", "---"] + ["---:"] * 12)]
+    for summary in summaries:
+        for label, m in _termination_groups(summary):
+            vetoes, calls = m["judge_vetoes"], m["done_calls"]
+            lines.append(_md_row([
+                str(summary["agent"]), label, str(m["n"]), _count_share(m["ever_detected"]),
+                _count_share(m["ever_visible"]), _percent(m["ever_visible"]["sr"]),
+                _steps_share(m["after_first_detected"]), _steps_share(m["after_first_visible"]),
+                _number(calls["policy_done_per_episode"]), _number(calls["done_taken_per_episode"]),
+                _count_share(m["done_on_nothing"]), _count_share(m["done_too_far"]),
+                "-" if vetoes["share"] is None else
+                f"{vetoes['steps']} in {vetoes['episodes']} ({_percent(vetoes['share'])})",
+                _count_share(m["fused_done"])]))
+    return "\n".join(lines) + "\n"
+
+
+TERMINATION_NOTE = (
+    "Episodes (percent of the row's n episodes) unless noted, read from the steps (a step's "
+    "state is the one before its action). Ever detected / visible: at some step. First sight = "
+    "the first step with the target detected; \"after\" = the mean number of steps from that "
+    "step to the end, Done included (mean share of the episode length), over the episodes where "
+    "it happened. Policy Done = steps where the policy's own draw was Done (- without a "
+    "policy); Done on nothing = Done with the target neither detected nor visible; Done too far = Done with the "
+    "target detected but not visible; judge vetoes = steps where the policy drew Done and the "
+    "judge said go on (steps in episodes); fused Done = Done by p_d + p_lambda >= threshold.")
+
+
+def termination_categories_markdown(summary: dict) -> str:
+    """Episodes per termination category (count and percent), all episodes and per room."""
+    groups = _termination_groups(summary)
+    lines = [_md_row(["category", "meaning"] + [label for label, _ in groups]),
+             _md_row(["---", "---"] + ["---:"] * len(groups))]
+    for category in TERMINATION_CATEGORIES:
+        cells = [f"{m['categories'][category]} ({_percent(m['categories'][category] / m['n'])})"
+                 if m["n"] else "-" for _, m in groups]
+        lines.append(_md_row([category, TERMINATION_LABELS[category]] + cells))
+    return "\n".join(lines) + "\n"
+
+
 def tables_markdown(summaries: list[dict], title: str) -> str:
-    """``tables.md``: both tables, percentages with 95% intervals and episode counts."""
+    """``tables.md``: both tables, percentages with 95% intervals and episode counts, then
+    the termination table."""
     return (f"# {title}\n\n"
             "Percent. SR intervals: Wilson 95%; SPL intervals: 95% bootstrap over scenes, then "
             "episodes within scenes; n = episodes.\n\n"
             "## Table 1: all episodes and episodes with optimal length L >= 5\n\n"
             f"{table1_markdown(summaries)}\n"
             "## Table 2: by room type (Avg. = mean of the room figures)\n\n"
-            f"{table2_markdown(summaries)}")
+            f"{table2_markdown(summaries)}\n"
+            "## Termination\n\n"
+            f"{TERMINATION_NOTE}\n\n"
+            f"{termination_markdown(summaries)}")
 
 
 def tables_frame(summaries: list[dict]) -> pd.DataFrame:
-    """``tables.csv``: long form, one row per (agent, group, metric), fractions."""
+    """``tables.csv``: long form, one row per (agent, group, metric), fractions; the rows of
+    table ``termination`` (after Tables 1 and 2) have no interval, n = the episodes the
+    figure is over."""
     rows = []
     for summary in summaries:
         groups = [("table1", "all", summary["all"]),
@@ -183,6 +266,14 @@ def tables_frame(summaries: list[dict]) -> pd.DataFrame:
             rows.append({"table": "table2", "agent": str(summary["agent"]), "group": "Avg.",
                          "metric": metric, "value": average[metric], "ci_low": None,
                          "ci_high": None, "n": summary["episodes"]})
+        termination = summary["termination"]
+        groups = [("all", termination["all"]), (f"L>={LONG_EPISODE}", termination[f"L>={LONG_EPISODE}"])]
+        groups += [(room, termination["per_room"][room]) for room in TABLE2_ROOMS
+                   if room in termination["per_room"]]
+        for group, m in groups:
+            rows += [{"table": "termination", "agent": str(summary["agent"]), "group": group,
+                      "metric": metric, "value": value, "ci_low": None, "ci_high": None, "n": n}
+                     for metric, value, n in flat_metrics(m)]
     return pd.DataFrame(rows, columns=["table", "agent", "group", "metric", "value", "ci_low",
                                        "ci_high", "n"])
 

@@ -16,10 +16,13 @@ from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.metrics import (
     LONG_EPISODE,
     TABLE2_ROOMS,
+    TERMINATION_NOTE,
     outcome_frame,
     summarize,
     table1_markdown,
     table2_markdown,
+    termination_categories_markdown,
+    termination_markdown,
 )
 from ditaeval.evaluate.run_folder import Run, load_run
 from ditaeval.evaluate.stats import mcnemar_exact, paired_bootstrap
@@ -202,5 +205,8 @@ def write_report(run_dir: Path, out: Path) -> Path:
                      f"{100 * m['sr_ci'][1]:.1f}] | {100 * m['spl']:.1f} "
                      f"[{100 * m['spl_ci'][0]:.1f}, {100 * m['spl_ci'][1]:.1f}] "
                      f"| {m['mean_length']:.1f} |")
-    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    lines += ["", "## Termination", "", TERMINATION_NOTE, "", termination_markdown([summary]),
+              "Each episode in one category (the first that applies, in this order):", "",
+              termination_categories_markdown(summary)]
+    atomic_write_text(out / "report.md", "\n".join(lines))
     return out

@@ -17,6 +17,7 @@ import numpy as np
 
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.run_folder import Run
+from ditaeval.evaluate.termination import TERMINATION_LABELS, episode_termination
 from ditaeval.viewer.draw import (
     EpisodeNodes,
     agent_pose,
@@ -114,6 +115,22 @@ def step_markdown(track: EpisodeTrack, step: int) -> str:
             f"distance to the nearest goal: {far}")
 
 
+def termination_lines(record: dict) -> list[str]:
+    """The episode's termination figures (``evaluate/termination.py``), one panel line each."""
+    figures = episode_termination(record)
+
+    def at(step: int) -> str:
+        return "never" if step < 0 else f"step {step}"
+
+    policy_done = str(figures["policy_done"]) if figures["has_policy"] else "n/a (no policy)"
+    return [f"termination: **{figures['category']}** ({TERMINATION_LABELS[figures['category']]})",
+            f"first sight (target detected): {at(figures['first_detected'])} · first visible: "
+            f"{at(figures['first_visible'])}",
+            f"policy Done calls: {policy_done} · Done taken: {figures['done_taken']} · "
+            f"fused Done: {figures['fused']}",
+            f"judge vetoes: {figures['vetoes']} ({figures['vetoes_visible']} with the target visible)"]
+
+
 def episode_markdown(track: EpisodeTrack, category: str | None) -> str:
     record = track.record
     outcome = outcome_of(record)
@@ -126,7 +143,8 @@ def episode_markdown(track: EpisodeTrack, category: str | None) -> str:
              ""]
     lines += [f"- **{m.label}**: {m.text}" for m in track.markers]
     lines.append("- green: goal states (target visible) and the shortest path to the nearest one")
-    return "  \n".join(lines[:3]) + "\n\n" + "\n".join(lines[4:])
+    return ("  \n".join(lines[:3]) + "\n\n" + "  \n".join(termination_lines(record)) + "\n\n"
+            + "\n".join(lines[4:]))
 
 
 # -- the viewer ----------------------------------------------------------------------------------

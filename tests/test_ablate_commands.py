@@ -1,10 +1,5 @@
-"""`ditaeval ablate threshold|box|gamma` end to end on a tiny world of real scenes.
-
-The world: the real FloorPlan227 (test split) and a copy of it named FloorPlan231 (val
-split), each with seeded random frame features. The checkpoints: randomly initialised
-small networks saved through the agents' checkpoint API; the judge's output bias leans to
-"stop", so the fusion threshold changes behaviour (p_d + p_lambda is about 1.1-1.2).
-"""
+"""`ditaeval ablate threshold|box|gamma` end to end on the tiny world of conftest.py
+(``tiny_data``, ``tiny_checkpoints``)."""
 
 from __future__ import annotations
 
@@ -13,57 +8,15 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
 
-EMBED, FRAME, HIDDEN = 16, 8, 32
-FILES = ("graph.json", "grid.json", "objects_bb.json", "visible_object_map.json")
-
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory, reference_data):
-    import h5py
-
-    from ditaeval.world.offline import parse_scene
-
-    root = tmp_path_factory.mktemp("data")
-    keys = parse_scene(reference_data / "FloorPlan227").state_keys
-    for number, name in enumerate(("FloorPlan227", "FloorPlan231")):
-        folder = root / name
-        folder.mkdir()
-        for file in FILES:
-            (folder / file).symlink_to(reference_data / "FloorPlan227" / file)
-        rng = np.random.default_rng(number)
-        with h5py.File(folder / "frame_features.hdf5", "w") as handle:
-            for key in keys:
-                handle[key] = rng.random(FRAME, dtype=np.float32)
-    return root
-
-
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    from ditaeval.agents.checkpoints import save_judge, save_policy
-    from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
-    from ditaeval.agents.relations import RelationPrior
-    from ditaeval.world.classes import NUM_CLASSES
-
-    folder = tmp_path_factory.mktemp("checkpoints")
-    torch.manual_seed(0)
-    embeddings = np.random.default_rng(0).standard_normal((NUM_CLASSES, EMBED)).astype(np.float32)
-    prior = RelationPrior(adjacency=np.eye(NUM_CLASSES, dtype=np.float32), c2p={}, source={"rule": "test"})
-    config = MjolnirConfig(embed_dim=EMBED, hidden_size=HIDDEN, gcn_out=HIDDEN)
-    paths = {}
-    for rule in ("largest", "mean"):
-        paths[f"policy-{rule}"] = folder / f"policy-{rule}.safetensors"
-        save_policy(paths[f"policy-{rule}"], MjolnirO(config, embeddings, prior.adjacency), rule, prior)
-    judge = Judge(JudgeConfig(embed_dim=EMBED, frame_dim=FRAME))
-    with torch.no_grad():
-        judge.final.bias.copy_(torch.tensor([1.0, -1.0]))
-    paths["judge"] = folder / "judge.safetensors"
-    save_judge(paths["judge"], judge, embeddings, "largest")
-    return paths
+def checkpoints(tiny_checkpoints):
+    """The tiny world's checkpoints (conftest.py): policy-largest, policy-mean, judge."""
+    return tiny_checkpoints
 
 
 def invoke(*args):
@@ -209,7 +162,6 @@ def test_threshold_sweep_bad_values_are_one_line(tmp_path, reference_data, value
 
 @pytest.mark.parametrize("area_scale", ["linear", "log"])
 def test_gamma_judges_are_trained_with_the_area_scale_asked_for(area_scale):
-    import numpy as np
 
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, train_judge
 

@@ -148,6 +148,77 @@ def test_dita_consults_the_judge_only_when_the_target_is_detected(scene, episode
     assert {"undetected"} < seen  # the judge was consulted at some step
 
 
+def _box_rule_at(scene, threshold: float):
+    """A box judge whose every (class, horizon) threshold is ``threshold``."""
+    from ditaeval.agents.stop_rules import BoxAreaRule, BoxCalibration
+    from ditaeval.world.scene import HORIZONS
+
+    shape = (101, len(HORIZONS))
+    return BoxAreaRule(BoxCalibration("largest", np.full(shape, threshold), np.full(shape, "global"),
+                                      np.zeros(shape, int), np.zeros(shape, int), threshold))
+
+
+@pytest.mark.parametrize("rule_name", ["gate", "oracle-judge", "box-judge"])
+def test_stop_rules_give_p_d_on_constructed_states(scene, rule_name):
+    """gate: 1 where detected; oracle: visible; box: the target's box area >= the threshold."""
+    from ditaeval.agents.encoding import scene_box_features
+    from ditaeval.agents.stop_rules import GateRule, OracleRule
+
+    detected_pairs = np.argwhere(scene.detected)
+    picked = detected_pairs[np.random.default_rng(0).choice(len(detected_pairs), 40, replace=False)]
+    states, targets = picked[:, 0], picked[:, 1]
+    visible = scene.visible_class[states, targets]
+    area = scene_box_features(scene, "largest").features(states, targets)[:, 3]
+    assert visible.any() and not visible.all()
+    threshold = float(np.median(area))
+    rule = {"gate": GateRule(), "oracle-judge": OracleRule(),
+            "box-judge": _box_rule_at(scene, threshold)}[rule_name]
+    expected = {"gate": np.ones(40), "oracle-judge": visible.astype(float),
+                "box-judge": (area >= threshold).astype(float)}[rule_name]
+    order = np.arange(40)[::-1]  # positions need not be in order
+    p_d = rule.stop_probability([(scene, order[:25], states[:25], targets[:25]),
+                                 (scene, order[25:], states[25:], targets[25:])], 40)
+    np.testing.assert_array_equal(p_d[order], expected)
+
+
+@pytest.mark.parametrize("rule_name", ["gate", "oracle-judge", "box-judge", "judge-argmax"])
+def test_dita_with_another_stop_rule_keeps_eq2_and_reports_its_p_d(scene, episodes, networks, rule_name):
+    from ditaeval.agents.agents import DitaAgent
+    from ditaeval.agents.encoding import ObservationEncoder
+    from ditaeval.agents.stop_rules import GateRule, OracleRule
+
+    policy, judge = networks
+    encoder = ObservationEncoder(policy.all_glove.numpy(), "largest")
+    if rule_name == "judge-argmax":
+        agent = DitaAgent(6, policy, encoder, judge, judge_draw="argmax", name="dita+judge-argmax")
+    else:
+        rule = {"gate": GateRule(), "oracle-judge": OracleRule(), "box-judge": _box_rule_at(scene, 0.02)}
+        agent = DitaAgent(6, policy, encoder, rule[rule_name], name=f"dita+{rule_name}")
+    assert agent.name == ("dita+judge-argmax" if rule_name == "judge-argmax" else f"dita+{rule_name}")
+    consulted = 0
+    for states, result in run(agent, scene, episodes, 12):
+        targets = agent.targets[np.arange(6)]
+        detected = scene.detected[states, targets]
+        consulted += int(detected.sum())
+        assert np.isnan(result.p_d[~detected]).all() and np.isfinite(result.p_d[detected]).all()
+        if rule_name == "gate":
+            assert (result.p_d[detected] == 1).all()
+        if rule_name == "oracle-judge":
+            assert (result.p_d[detected] == scene.visible_class[states, targets][detected]).all()
+        if rule_name == "box-judge":
+            assert set(result.p_d[detected].tolist()) <= {0.0, 1.0}
+        names = np.array([DECISIONS[d] for d in result.decision])
+        fused = result.p_d + result.p_lambda >= 1.5
+        assert ((names == "fused") == (detected & fused)).all()
+        if rule_name != "judge-argmax":  # p_d in {0, 1}: stop iff p_d = 1
+            stop = detected & ~fused & (result.p_d == 1)
+        else:
+            stop = detected & ~fused & (result.p_d >= 0.5)
+        assert ((names == "judge_stop") == stop).all()
+        assert (result.action[names == "judge_go"] != DONE).all()
+    assert consulted > 0  # the rule was asked at some step
+
+
 def test_oracle_stop_takes_done_exactly_when_visible(scene, episodes, networks):
     policy, _ = networks
     agent = build_agent("mjolnir-o+oracle-stop", 6, policy=policy)

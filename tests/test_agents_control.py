@@ -65,6 +65,25 @@ def test_threshold_boundary_is_inclusive():
     assert names(result) == ["fused"]
 
 
+def test_argmax_judge_stops_iff_p_d_reaches_one_half_whatever_u0():
+    p_d = [0.49, 0.5, 0.9, 0.2]
+    for u0 in (0.0, 0.3, 0.99):
+        u = [[u0, 0.99, 0.0]] * 4
+        result = fused_control(np.tile(P_CON, (4, 1)), np.array(p_d), np.ones(4, dtype=bool),
+                               np.array(u), threshold=1.5, judge_draw="argmax")
+        assert names(result) == ["judge_go", "judge_stop", "judge_stop", "judge_go"]
+        assert result.action.tolist() == [0, DONE, DONE, 0]  # judge_stop samples P_con (u1 = 0.99)
+    # sampled: the same p_d give a decision that follows u0; the fusion rule applies to both
+    sampled = decide([0.49, 0.49], [True, True], [[0.1, 0.0, 0.0], [0.9, 0.0, 0.0]])
+    assert names(sampled) == ["judge_stop", "judge_go"]
+    fused = fused_control(np.tile(P_CON, (1, 1)), np.array([1.0]), np.array([True]),
+                          np.array([[0.0, 0.0, 0.0]]), judge_draw="argmax")
+    assert names(fused) == ["fused"]
+    with pytest.raises(ValueError, match="judge_draw"):
+        fused_control(np.tile(P_CON, (1, 1)), np.array([1.0]), np.array([True]),
+                      np.array([[0.0, 0.0, 0.0]]), judge_draw="median")
+
+
 # -- relation prior ----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def scene(reference_data, cache_dir):

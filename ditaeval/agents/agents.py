@@ -3,7 +3,9 @@
 - ``random``: uniform over the six actions (base.py);
 - ``oracle``: shortest path, then Done (base.py);
 - ``mjolnir-o``: the policy alone, sampling P_con (decision ``policy``);
-- ``dita``: policy + judge + action control (paper eq. 2, ``control.py``);
+- ``dita``: policy + judge + action control (paper eq. 2, ``control.py``); the judge may
+  be swapped for another stop rule (``stop_rules.py``: gate, box, oracle) and its
+  decision taken by argmax (the judge ablation);
 - ``mjolnir-o+oracle-stop``: the policy's moves sampled from P_sub, and Done exactly when
   the target is visible (decision ``oracle`` on that Done): the upper bound of any judge.
 
@@ -29,7 +31,7 @@ from ditaeval.agents.base import (
     sample_categorical,
     without_done,
 )
-from ditaeval.agents.control import DEFAULT_THRESHOLD, fused_control
+from ditaeval.agents.control import DEFAULT_THRESHOLD, JUDGE_DRAWS, fused_control
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import Judge, MjolnirO
 from ditaeval.agents.shipped import AGENT_NAMES
@@ -148,31 +150,69 @@ class OracleStopAgent(PolicyAgent):
                           decision=decision, policy_action=sample_categorical(probs, uniforms[:, 1]))
 
 
-class DitaAgent(PolicyAgent):
-    """Policy + judge fused by paper eq. 2; the judge runs only where the target is detected.
+class NetworkJudge:
+    """The stop rule of DITA (``agents/stop_rules.py``): the trained judge's P(stop), one
+    forward pass for every detected row of the step.
 
-    ``judge_encoder`` may use another box rule than the policy's encoder (each network
-    sees its inputs the way it was trained).
+    ``encoder`` may use another box rule than the policy's (each network sees its inputs
+    the way it was trained).
+    """
+
+    name = "judge"
+
+    def __init__(self, judge: Judge, encoder: ObservationEncoder):
+        if encoder.embed_dim != judge.config.embed_dim:
+            raise DitaevalError(f"the judge expects {judge.config.embed_dim}-wide class embeddings, "
+                                f"the encoder gives {encoder.embed_dim}")
+        self.judge = judge.eval()
+        self.encoder = encoder
+
+    def check(self, scene: Scene) -> None:
+        width = self.encoder.frame_dim(scene)
+        if width != self.judge.config.frame_dim:
+            raise DitaevalError(f"{scene.name} has {width}-wide frame features, the judge was "
+                                f"trained on {self.judge.config.frame_dim}; use a matching judge")
+
+    def stop_probability(self, groups, count: int) -> np.ndarray:
+        inputs = np.empty((count, self.judge.config.input_dim), dtype=np.float32)
+        for scene, positions, states, targets in groups:
+            inputs[positions] = self.encoder.judge_input(scene, states, targets)
+        device = next(self.judge.parameters()).device
+        with torch.no_grad(), one_thread():
+            stop = self.judge(torch.from_numpy(inputs).to(device))[:, 0]
+        return stop.double().cpu().numpy()
+
+
+class DitaAgent(PolicyAgent):
+    """Policy + a stop rule fused by paper eq. 2; the rule runs only where the target is detected.
+
+    judge: a ``Judge`` network (read through ``judge_encoder``, default the policy's
+    encoder: DITA) or any stop rule of ``agents/stop_rules.py`` (gate, box, oracle), which
+    changes only p_d. judge_draw: how eq. 2 reads the judge's stop / go-on decision
+    (``sample``, the paper; ``argmax``, the original code). name: the records' agent name.
     """
 
     name = "dita"
 
-    def __init__(self, num_slots: int, policy: MjolnirO, encoder: ObservationEncoder, judge: Judge,
-                 judge_encoder: ObservationEncoder | None = None, threshold: float = DEFAULT_THRESHOLD):
+    def __init__(self, num_slots: int, policy: MjolnirO, encoder: ObservationEncoder, judge,
+                 judge_encoder: ObservationEncoder | None = None, threshold: float = DEFAULT_THRESHOLD,
+                 judge_draw: str = "sample", name: str | None = None):
         super().__init__(num_slots, policy, encoder)
-        self.judge = judge.eval()
-        self.judge_encoder = judge_encoder or encoder
-        if self.judge_encoder.embed_dim != judge.config.embed_dim:
-            raise DitaevalError(f"the judge expects {judge.config.embed_dim}-wide class embeddings, "
-                                f"the encoder gives {self.judge_encoder.embed_dim}")
+        if isinstance(judge, Judge):
+            self.stop_rule = NetworkJudge(judge, judge_encoder or encoder)
+            self.judge, self.judge_encoder = self.stop_rule.judge, self.stop_rule.encoder
+        else:
+            self.stop_rule, self.judge, self.judge_encoder = judge, None, None
+        if judge_draw not in JUDGE_DRAWS:
+            raise DitaevalError(f"judge draw must be one of {', '.join(JUDGE_DRAWS)} (got {judge_draw!r})")
         self.threshold = float(threshold)
+        self.judge_draw = judge_draw
+        if name is not None:
+            self.name = name
 
     def reset(self, slots, episodes, scenes) -> None:
         for scene in {id(s): s for s in scenes}.values():
-            width = self.judge_encoder.frame_dim(scene)
-            if width != self.judge.config.frame_dim:
-                raise DitaevalError(f"{scene.name} has {width}-wide frame features, the judge was "
-                                    f"trained on {self.judge.config.frame_dim}; use a matching judge")
+            self.stop_rule.check(scene)
         super().reset(slots, episodes, scenes)
 
     def act(self, slots, states, uniforms) -> StepResult:
@@ -183,15 +223,10 @@ class DitaAgent(PolicyAgent):
         p_d = np.full(len(slots), np.nan)
         rows_detected = np.flatnonzero(detected)
         if len(rows_detected):
-            inputs = np.empty((len(rows_detected), self.judge.config.input_dim), dtype=np.float32)
-            for scene, rows in self._groups(slots[rows_detected]):
-                picked = rows_detected[rows]
-                inputs[rows] = self.judge_encoder.judge_input(scene, states[picked],
-                                                              self.targets[slots[picked]])
-            with torch.no_grad(), one_thread():
-                stop = self.judge(torch.from_numpy(inputs).to(self.device))[:, 0]
-            p_d[rows_detected] = stop.double().cpu().numpy()
-        control = fused_control(probs, p_d, detected, uniforms, self.threshold)
+            groups = [(scene, rows, states[rows_detected[rows]], self.targets[slots[rows_detected[rows]]])
+                      for scene, rows in self._groups(slots[rows_detected])]
+            p_d[rows_detected] = self.stop_rule.stop_probability(groups, len(rows_detected))
+        control = fused_control(probs, p_d, detected, uniforms, self.threshold, self.judge_draw)
         return StepResult(action=control.action, p_lambda=probs[:, DONE].copy(), p_d=p_d,
                           decision=control.decision, policy_action=control.policy_action)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from ditaeval.agents.agents import DitaAgent, PolicyAgent
@@ -20,11 +19,10 @@ from ditaeval.evaluate.sweep import (
     CellStore,
     SweepEpisodes,
     SweepSetup,
+    bars_figure,
     checkpoint_hashes,
     json_number,
     paired_table,
-    percent_with_errors,
-    pyplot,
     run_cells,
     table_markdown,
     write_table_csv,
@@ -124,19 +122,3 @@ def box_markdown(table: pd.DataFrame, agent: str) -> str:
         "", table_markdown(table.assign(setting=[f"{s} ({u})" for s, u in zip(
             table["setting"], table["use"], strict=True)]), "trained / evaluated",
             f"{REFERENCE} (as trained)"), "![box ablation](box.png)", ""])
-
-
-def bars_figure(table: pd.DataFrame, xlabel: str, title: str):
-    """SR and SPL per setting as bars with 95% intervals."""
-    plt = pyplot()
-    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    x = np.arange(len(table))
-    for axis, metric, name in ((axes[0], "sr", "success rate"), (axes[1], "spl", "SPL")):
-        y, error = percent_with_errors(table, metric)
-        axis.bar(x, y, yerr=error, capsize=4, color="tab:blue")
-        axis.set_xticks(x, table["setting"].tolist(), rotation=15, fontsize=8)
-        axis.set_xlabel(xlabel)
-        axis.set_ylabel(f"{name} (%)")
-        axis.set_title(f"{title}: {name}", fontsize=10)
-    figure.tight_layout()
-    return figure

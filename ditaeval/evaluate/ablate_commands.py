@@ -1,4 +1,4 @@
-"""``ditaeval ablate threshold|box|gamma``."""
+"""``ditaeval ablate threshold|box|gamma|judge``."""
 
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ ValScenes = Annotated[list[str] | None, typer.Option(
     "--val-scenes", help="Scenes to choose on (default: the val split).")]
 TestScenes = Annotated[list[str] | None, typer.Option(
     "--test-scenes", help="Scenes to report on (default: the test split).")]
+TrainScenes = Annotated[list[str] | None, typer.Option(
+    "--train-scenes", help="Scenes to collect training states in (default: the train split).")]
 
 
 def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, test_scenes,
@@ -41,7 +43,7 @@ def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, tes
 @user_errors
 def threshold_command(
     values: Annotated[str, typer.Option(
-        "--values", help="START:STOP:STEP (inclusive) or a comma list; 1.5 is always added.")] = "1.0:2.0:0.1",
+        "--values", help="START:STOP:STEP (inclusive) or a comma list; 1.5 is always added.")] = "0.5:2.0:0.1",
     policy: Annotated[Path | None, typer.Option("--policy", help="Policy checkpoint (default: shipped dita).")] = None,
     judge: Annotated[Path | None, typer.Option("--judge", help="Judge checkpoint (default: shipped dita).")] = None,
     per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
@@ -105,8 +107,7 @@ def gamma_command(
     per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
     cache_dir: CacheDir = None,
     world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
-    train_scenes: Annotated[list[str] | None, typer.Option(
-        "--train-scenes", help="Scenes to collect training states in (default: the train split).")] = None,
+    train_scenes: TrainScenes = None,
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Retrain only the judge for each focal gamma on cached effective states; evaluate each."""
@@ -127,3 +128,31 @@ def gamma_command(
     gamma_ablation(parse_values(values), setup, out, training, policy, cache_dir)
     typer.echo((Path(out) / "gamma.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/gamma.md, gamma.csv, gamma_reliability.csv, gamma.png")
+
+
+@ablate_app.command("judge")
+@user_errors
+def judge_command(
+    policy: Annotated[Path | None, typer.Option("--policy", help="Policy checkpoint (default: shipped dita).")] = None,
+    judge: Annotated[Path | None, typer.Option("--judge", help="Judge checkpoint (default: shipped dita).")] = None,
+    split: Annotated[str, typer.Option("--split", help="test or val: the episodes of every arm.")] = "test",
+    per_scene: PerScene = 25, seed: Seed = 0, out: Out = None,
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="Finish an interrupted ablation in --out (or reuse a finished one).")] = False,
+    data_dir: DataDir = None, cache_dir: CacheDir = None,
+    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    train_scenes: Annotated[list[str] | None, typer.Option(
+        "--train-scenes", help="Scenes the box judge is calibrated on (default: the train split).")] = None,
+    val_scenes: Annotated[list[str] | None, typer.Option(
+        "--val-scenes", help="Scenes of --split val (default: the val split).")] = None,
+    test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+) -> None:
+    """Termination arms on DITA's policy (policy, gate, judge, judge-argmax, box-judge,
+    oracle-judge, oracle-stop), paired against judge, and the decomposition they imply."""
+    from ditaeval.evaluate.ablate_judge import judge_ablation
+
+    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes)
+    out = out or Path("runs") / f"ablate-judge-{split}-s{seed}"
+    judge_ablation(setup, out, split, policy, judge, cache_dir, resume)
+    typer.echo((Path(out) / "judge.md").read_text(encoding="utf-8"))
+    typer.echo(f"-> {out}/judge.md, judge.csv, judge_decomposition.csv, judge.png, box_judge.json")

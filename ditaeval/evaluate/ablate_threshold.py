@@ -14,12 +14,14 @@ from ditaeval.evaluate.sweep import (
     CellStore,
     SweepEpisodes,
     SweepSetup,
+    add_decision_rates,
     checkpoint_hashes,
     interval,
     json_number,
     none_to_nan,
     paired_table,
     pct,
+    per_thousand,
     percent_with_errors,
     pyplot,
     run_cells,
@@ -32,6 +34,8 @@ from ditaeval.io import atomic_write_json, atomic_write_text
 
 REFERENCE_THRESHOLD = DEFAULT_THRESHOLD  # the paper's 1.5: the reference of the paired tests
 SPLITS = ("val", "test")
+FUSION_COLUMNS = (("fused / 1000 steps", lambda row: per_thousand(row["fused_per_1000_steps"])),
+                  ("ended by fusion (%)", lambda row: pct(row["fused_per_episode"])))
 
 
 def choose_best(rows: pd.DataFrame, reference: float = REFERENCE_THRESHOLD) -> float:
@@ -69,8 +73,9 @@ def threshold_ablation(values: list[float], setup: SweepSetup, out: Path, policy
     tables = {}
     for split in SPLITS:
         by_value = {value_label(v): results[f"{split}-threshold={value_label(v)}"] for v in values}
-        table = paired_table(by_value, value_label(REFERENCE_THRESHOLD), setup.bootstrap_resamples,
-                             setup.bootstrap_seed)
+        table = add_decision_rates(paired_table(by_value, value_label(REFERENCE_THRESHOLD),
+                                                setup.bootstrap_resamples, setup.bootstrap_seed),
+                                   by_value, "fused")
         table.insert(0, "split", split)
         table.insert(1, "threshold", values)
         tables[split] = table
@@ -111,7 +116,9 @@ def threshold_markdown(tables: dict[str, pd.DataFrame], report: dict) -> str:
              "Every threshold runs the same episodes with the same random streams, so the "
              "comparisons with 1.5 are paired: McNemar's exact test on success (Holm-corrected "
              "over the thresholds), paired scene-then-episode bootstrap for the differences. "
-             "Percent, 95% intervals (SR: Wilson; SPL: bootstrap over scenes, then episodes).", "",
+             "Percent, 95% intervals (SR: Wilson; SPL: bootstrap over scenes, then episodes). "
+             "`fused / 1000 steps`: how often the fusion rule fired (decision `fused`); "
+             "`ended by fusion`: the share of episodes it ended (it takes Done).", "",
              f"**Chosen on val: threshold {best:g}.** On test it gives SR {pct(at_best['sr'])} "
              f"{interval(none_to_nan(at_best['sr_low']), none_to_nan(at_best['sr_high']))}, "
              f"SPL {pct(at_best['spl'])} "
@@ -119,7 +126,7 @@ def threshold_markdown(tables: dict[str, pd.DataFrame], report: dict) -> str:
              f" (n={at_best['n']}); at 1.5: SR {pct(at_ref['sr'])}, SPL {pct(at_ref['spl'])}.", ""]
     for split, table in tables.items():
         lines += [f"## {split}", "", table_markdown(table.assign(setting=table["threshold"].map(
-            value_label)), "threshold", value_label(REFERENCE_THRESHOLD)), ""]
+            value_label)), "threshold", value_label(REFERENCE_THRESHOLD), FUSION_COLUMNS), ""]
     lines += ["![SR and SPL against the threshold](threshold.png)", ""]
     return "\n".join(lines)
 

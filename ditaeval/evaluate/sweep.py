@@ -8,8 +8,9 @@ sweep resumes where it stopped. ``sweep.json`` pins what the cells were made fro
 checkpoints' hashes, the episodes, the settings); a folder made for another sweep is refused.
 
 Here: value parsing and labels, ``Cell``, ``CellStore``, ``run_cells``, the paired table
-against a reference setting and its markdown / CSV, ``SweepSetup`` and ``SweepEpisodes``
-(the world and episodes of a sweep), checkpoint hashes and the figure helpers.
+against a reference setting and its markdown / CSV, how often a decision was taken
+(``decision_rates``), ``SweepSetup`` and ``SweepEpisodes`` (the world and episodes of a
+sweep), checkpoint hashes and the figure helpers.
 """
 
 from __future__ import annotations
@@ -256,10 +257,15 @@ def _p(value: float) -> str:
     return "-" if np.isnan(value) else f"{value:.3g}"
 
 
-def table_markdown(table: pd.DataFrame, setting_name: str, reference: str) -> str:
-    """A paired table as markdown: percentages with 95% intervals, n, tests vs reference."""
+def table_markdown(table: pd.DataFrame, setting_name: str, reference: str,
+                   extra: tuple[tuple[str, Callable[[dict], str]], ...] = ()) -> str:
+    """A paired table as markdown: percentages with 95% intervals, n, tests vs reference.
+
+    extra: (header, cell of a row) columns appended at the right.
+    """
     header = [setting_name, "n", "SR", "SPL", "n (L>=5)", "SR (L>=5)", "SPL (L>=5)",
-              f"ΔSR vs {reference}", f"ΔSPL vs {reference}", "McNemar p", "Holm p"]
+              f"ΔSR vs {reference}", f"ΔSPL vs {reference}", "McNemar p", "Holm p",
+              *(name for name, _ in extra)]
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     for row in table.to_dict("records"):
         mark = " (ref)" if row["setting"] == reference else ""
@@ -271,9 +277,36 @@ def table_markdown(table: pd.DataFrame, setting_name: str, reference: str) -> st
                  f"{pct(row['spl_long'])} {interval(row['spl_long_low'], row['spl_long_high'])}",
                  f"{pct(row['d_sr'])} {interval(row['d_sr_low'], row['d_sr_high'])}",
                  f"{pct(row['d_spl'])} {interval(row['d_spl_low'], row['d_spl_high'])}",
-                 _p(row["mcnemar_p"]), _p(row["holm_p"])]
+                 _p(row["mcnemar_p"]), _p(row["holm_p"]), *(cell(row) for _, cell in extra)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def decision_rates(records: list[dict], decision: str = "fused") -> dict:
+    """How often the steps of ``records`` took ``decision`` (``agents.base.DECISIONS``).
+
+    steps: steps in all; ``<decision>``: steps that took it; ``<decision>_per_1000_steps``;
+    ``<decision>_per_episode`` (for ``fused``, which ends the episode with Done: the share of
+    episodes the fusion rule ended). NaN where there is nothing to count.
+    """
+    steps = sum(len(record["steps"]) for record in records)
+    count = sum(step["decision"] == decision for record in records for step in record["steps"])
+    return {"steps": steps, decision: count,
+            f"{decision}_per_1000_steps": 1000.0 * count / steps if steps else float("nan"),
+            f"{decision}_per_episode": count / len(records) if records else float("nan")}
+
+
+def add_decision_rates(table: pd.DataFrame, results: dict[str, list[dict]],
+                       decision: str = "fused") -> pd.DataFrame:
+    """``table`` (a row per setting) with the ``decision_rates`` columns of each setting."""
+    rates = pd.DataFrame([decision_rates(results[label], decision) for label in table["setting"]],
+                         index=table.index)
+    return pd.concat([table, rates], axis=1)
+
+
+def per_thousand(value: float) -> str:
+    """A rate per 1000 steps with one decimal; '-' for NaN."""
+    return "-" if np.isnan(value) else f"{value:.1f}"
 
 
 def write_table_csv(path: Path, table: pd.DataFrame) -> None:
@@ -370,6 +403,22 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def bars_figure(table: pd.DataFrame, xlabel: str, title: str):
+    """SR and SPL per setting as bars with 95% intervals."""
+    plt = pyplot()
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    x = np.arange(len(table))
+    for axis, metric, name in ((axes[0], "sr", "success rate"), (axes[1], "spl", "SPL")):
+        y, error = percent_with_errors(table, metric)
+        axis.bar(x, y, yerr=error, capsize=4, color="tab:blue")
+        axis.set_xticks(x, table["setting"].tolist(), rotation=15, fontsize=8)
+        axis.set_xlabel(xlabel)
+        axis.set_ylabel(f"{name} (%)")
+        axis.set_title(f"{title}: {name}", fontsize=10)
+    figure.tight_layout()
+    return figure
 
 
 def percent_with_errors(table: pd.DataFrame, metric: str) -> tuple[np.ndarray, list[np.ndarray]]:

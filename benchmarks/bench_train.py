@@ -4,11 +4,12 @@ Prints env-steps/s of
 - ``reference``: one episode at a time, as one original A3C worker: the literal network
   forward (``MjolnirO.forward_reference``) at batch 1 each step, the whole network
   trained, one backward + Adam step per episode (its rollout of <= 30 steps);
-- ``batched (reduced)``: ``ditaeval.train.trainer.train`` with the ``reduced`` preset
-  (its envs, rollout, frozen GCN);
-- ``batched (all weights trained)``: the same with ``train_gcn=True`` (the paper's
-  trainable GCN, batched fast path);
-and the ratios against the reference, all in this one run, one thread.
+- ``batched, reduced preset as set``: ``ditaeval.train.trainer.train`` with the ``reduced``
+  preset as it stands (its algorithm, envs, rollout, epochs and GCN setting);
+- ``batched, all weights trained``: the same with ``train_gcn=True``, the GCN's GEMMs in
+  float32 and in ``auto`` precision (bfloat16 where the CPU has bf16 units);
+and the ratios against the reference, all in this one run, one thread. With PPO's epochs
+an env step costs several gradient passes, so env-steps/s fall by about that factor.
 
 Usage: ``python benchmarks/bench_train.py [--seconds 30]``. Uses the real FloorPlan227
 beside the repo when present, else built-in FloorPlan1.

@@ -19,8 +19,12 @@ done
 ditaeval ablate threshold --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-threshold
 ditaeval ablate box --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box
 ditaeval ablate box --agent dita --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box-dita
-ditaeval ablate gamma --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-gamma
-for name in threshold box box-dita gamma; do
+# The retrained judges read the box area as the shipped judge does (its config's area_scale).
+area_scale=$(python -c "from ditaeval.agents.checkpoints import load_judge; \
+print(load_judge('checkpoints/dita/judge.safetensors').model.config.area_scale)")
+ditaeval ablate gamma --area-scale "$area_scale" --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-gamma
+ditaeval ablate judge --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-judge --resume
+for name in threshold box box-dita gamma judge; do
   mkdir -p "reports/ablations/$name"
   find "runs/ablate-$name" -maxdepth 1 -type f \( -name '*.md' -o -name '*.csv' -o -name '*.png' \) \
     -exec cp {} "reports/ablations/$name/" \;

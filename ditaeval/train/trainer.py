@@ -37,7 +37,6 @@ GEMMs run in ``gcn_precision`` (bfloat16 is about 3x faster on CPUs with bf16 un
 from __future__ import annotations
 
 import contextlib
-import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,13 +46,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ditaeval.agents.agents import build_agent
 from ditaeval.agents.base import sample_categorical
 from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update
-from ditaeval.agents.networks import Judge, MjolnirO
-from ditaeval.agents.relations import RelationPrior
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.rollout import evaluate_episodes
 from ditaeval.io import atomic_write_json
 from ditaeval.train import logs
 from ditaeval.train.config import TrainConfig
@@ -71,8 +66,8 @@ from ditaeval.train.state import (
     restore,
     resume_payload,
 )
+from ditaeval.train.validation import checkpoint_metadata, save_checkpoint, validate
 from ditaeval.world.scene import DONE
-from ditaeval.world.source import World
 from ditaeval.world.vector_env import Transition, group_rows
 
 TRAIN_THREADS = 1  # a fixed thread count: results must not depend on the machine's cores
@@ -398,63 +393,6 @@ def update_line(counters: Counters, rollout: Rollout, losses: dict[str, float],
             "finished": len(rollout.finished_returns),
             "train_sr": mean(rollout.finished_success), "mean_return": mean(rollout.finished_returns),
             "mean_length": mean(rollout.finished_lengths), "judge_active": bool(judge_active)}
-
-
-# -- validation ---------------------------------------------------------------------------------
-def validate(world: World, specs, agent_name: str, policy: MjolnirO, judge: Judge | None,
-             box_rule: str, config: TrainConfig) -> dict:
-    """SR / SPL of the current weights on the fixed val episodes (evaluation runner)."""
-    was_training = policy.training
-    if next(policy.parameters()).device.type != "cpu":  # the agents run on the CPU
-        policy = copy.deepcopy(policy).cpu()
-        judge = copy.deepcopy(judge).cpu() if judge is not None else None
-    policy.eval()
-    if judge is not None:
-        judge.eval()
-    slots = min(config.val_batch_size, len(specs))
-    agent = build_agent(agent_name, slots, policy=policy, judge=judge,
-                        threshold=config.threshold, box_rule=box_rule)
-    with torch.no_grad():
-        records = evaluate_episodes(world, specs, agent, slots)
-    policy.train(was_training)
-    if judge is not None:
-        judge.train()
-    success = np.array([r["success"] for r in records], dtype=float)
-    spl = np.array([r["spl"] for r in records], dtype=float)
-    long = np.array([r["optimal_length"] >= 5 for r in records])
-    return {"episodes": len(records), "sr": float(success.mean()), "spl": float(spl.mean()),
-            "sr_l5": float(success[long].mean()) if long.any() else None,
-            "spl_l5": float(spl[long].mean()) if long.any() else None,
-            "done_share": float(np.mean([r["ended_by"] == "done" for r in records]))}
-
-
-# -- checkpoints and the resume state -----------------------------------------------------------
-def checkpoint_metadata(options: TrainOptions, setup: Setup, counters: Counters,
-                        validations: list[dict], val: dict | None = None) -> dict:
-    """The checkpoint's caller sections (no wall time: that is in training.json)."""
-    config = options.config
-    return {"training": {"command": options.command, "agent": options.agent,
-                         "seed": options.seed, "preset": config.preset,
-                         "config": config.to_json(), "box_rule": options.box,
-                         "world": setup.world.describe(setup.train_names),
-                         "train_scenes": setup.train_names, "val_scenes": setup.val_names,
-                         "val_episodes": len(setup.val_specs), "validations": validations},
-            "steps": {name: getattr(counters, name)
-                      for name in ("updates", "env_steps", "episodes", "judge_updates", "judge_samples")},
-            "validation": val or {}}
-
-
-def save_checkpoint(out: Path, policy: MjolnirO, judge: Judge | None, box_rule: str,
-                    prior: RelationPrior, embeddings: np.ndarray, metadata: dict) -> None:
-    """policy.safetensors (+ judge.safetensors for dita) in ``out``, via agents.checkpoints.
-
-    ``metadata`` holds only deterministic facts, so the same command gives the same bytes.
-    """
-    from ditaeval.agents import checkpoints
-
-    checkpoints.save_policy(out / "policy.safetensors", policy, box_rule, prior, metadata)
-    if judge is not None:
-        checkpoints.save_judge(out / "judge.safetensors", judge, embeddings, box_rule, metadata)
 
 
 @contextlib.contextmanager

@@ -3,14 +3,16 @@
 # Runs go to runs/ (not committed); the markdown, CSV and figures are copied to reports/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita; do
+for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita servo; do
   ditaeval run --split test --agent "$agent" --out "runs/$agent-test-s0" --resume
 done
 ditaeval report runs/dita-test-s0 --out reports/dita-test
 ditaeval report runs/mjolnir-o-test-s0 --out reports/mjolnir-o-test
 ditaeval report runs/mjolnir-o+oracle-stop-test-s0 --out reports/mjolnir-o+oracle-stop-test
 ditaeval report runs/random-test-s0 --out reports/random-test
+ditaeval report runs/servo-test-s0 --out reports/servo-test
 ditaeval compare runs/mjolnir-o-test-s0 runs/dita-test-s0 --out reports/compare-dita-vs-mjolnir-o.md
+ditaeval compare runs/dita-test-s0 runs/servo-test-s0 --out reports/compare-servo-vs-dita.md
 for agent in dita mjolnir-o; do
   ditaeval failures "runs/$agent-test-s0"
   mkdir -p "reports/failures/$agent"

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import Json, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, Json, WorldSeed, user_errors
 
 checkpoints_app = typer.Typer(no_args_is_help=True,
                               help="Inspect checkpoints; import the original .dat weights.")
@@ -38,6 +38,8 @@ def inspect_command(path: Annotated[Path, typer.Argument(help="A .safetensors ch
         if key == "relation_prior":
             value = {k: v for k, v in value.items() if k != "c2p"} | {
                 "c2p_children": sum(len(children) for children in value.get("c2p", {}).values())}
+        if key == "calibration":  # per class and horizon: summarised, `--json` has it all
+            value = {k: v for k, v in value.items() if k != "classes"} | {"classes": len(value["classes"])}
         table.add_row(key, value if isinstance(value, str) else json.dumps(value, sort_keys=True))
     table.add_row("tensors", f"{len(info['tensors'])} "
                   f"({sum(_numel(shape) for _, shape in info['tensors'].values()):,} values)")
@@ -77,3 +79,44 @@ def import_command(
                "box_rule": header["box_rule"], "tensors_sha256": header["tensors_sha256"]}
     typer.echo(json.dumps(summary, sort_keys=True) if as_json
                else f"wrote {out} ({header['kind']}, box rule {header['box_rule']})")
+
+
+@checkpoints_app.command("calibrate-servo")
+@user_errors
+def calibrate_servo_command(
+    out: Annotated[Path, typer.Option("--out", help="The servo checkpoint to write "
+                                                   "(shipped: checkpoints/servo/stop.safetensors).")],
+    data_dir: DataDir = None,
+    cache_dir: CacheDir = None,
+    world_seed: WorldSeed = 0,
+    as_json: Json = False,
+) -> None:
+    """Fit the hand-coded servo agent's stop thresholds on the train split (no other split is
+    read): per target class and camera horizon, the box area that maximises TP + TN - 5 FP
+    for "the target is visible" over every state where it is detected."""
+    from rich.progress import track
+
+    from ditaeval.agents.servo import fit_servo
+    from ditaeval.world.source import World
+
+    world = World.open(data_dir, cache_dir, world_seed)
+    names = world.scene_names("train")
+    scenes = [world.load(name) for name in track(names, description="train scenes",
+                                                 console=_stderr_console())]
+    command = " ".join(["ditaeval checkpoints calibrate-servo", "--out", str(out)]
+                       + (["--data-dir", str(data_dir)] if data_dir is not None else [])
+                       + (["--world-seed", str(world_seed)] if world_seed else []))
+    header = fit_servo(scenes, out, metadata={"training": {
+        "command": command, "split": "train", "train_scenes": names, "world": world.describe_short()}})
+    calibration = header["calibration"]
+    summary = {"out": str(out), "pairs": calibration["samples"], "classes": len(calibration["classes"]),
+               "tensors_sha256": header["tensors_sha256"]}
+    typer.echo(json.dumps(summary, sort_keys=True) if as_json
+               else f"wrote {out}: stop thresholds of {summary['classes']} classes from "
+                    f"{summary['pairs']} (state, target) pairs of {len(names)} train scenes")
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)

@@ -12,19 +12,21 @@ import ditaeval
 from ditaeval.errors import DitaevalError
 from ditaeval.world.source import World
 
-AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", "random", "oracle")
+AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", "servo", "random", "oracle")
 # Checkpoints each agent loads by default, relative to the checkpoints folder.
 DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
     "dita": {"policy": "dita/policy.safetensors", "judge": "dita/judge.safetensors"},
     "mjolnir-o": {"policy": "mjolnir-o/policy.safetensors"},
     "mjolnir-o+oracle-stop": {"policy": "mjolnir-o/policy.safetensors"},
+    "servo": {"judge": "servo/stop.safetensors"},  # its calibrated stop thresholds
     "random": {},
     "oracle": {},
 }
 FRAME_FEATURE_AGENTS = ("dita",)  # the judge reads the frame feature map
 TRAIN_HINT = {"dita": "ditaeval train --agent dita --preset reduced --out checkpoints/dita",
               "mjolnir-o": "ditaeval train --agent mjolnir-o --preset reduced "
-                           "--out checkpoints/mjolnir-o"}
+                           "--out checkpoints/mjolnir-o",
+              "servo": "ditaeval checkpoints calibrate-servo --out checkpoints/servo/stop.safetensors"}
 
 
 def checkpoint_roots() -> list[Path]:

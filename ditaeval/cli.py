@@ -10,6 +10,7 @@ from __future__ import annotations
 import typer
 
 from ditaeval.agents.commands import checkpoints_app
+from ditaeval.cliutil import OneLineUsageErrors
 from ditaeval.evaluate.ablate_commands import ablate_app
 from ditaeval.evaluate.commands import compare_command, report_command, run_command
 from ditaeval.evaluate.failure_commands import failures_command
@@ -17,7 +18,8 @@ from ditaeval.train.commands import train_command
 from ditaeval.viewer.commands import view_app
 from ditaeval.world.commands import episodes_command, world_app
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+app = typer.Typer(cls=OneLineUsageErrors, no_args_is_help=True, add_completion=False,
+                  pretty_exceptions_enable=False,
                   help="Train, evaluate and explain object-navigation agents that learn when to stop.")
 
 app.command("run")(run_command)

@@ -1,4 +1,9 @@
-"""Shared pieces of the command line: error handling and common options."""
+"""Shared pieces of the command line: error handling and common options.
+
+Every numeric option of every command is declared here (``count``, ``number``, ``Seed``...):
+its range and finiteness are checked while the arguments are parsed, before any heavy
+import, so a wrong value is one line and exit code 2 within a fraction of a second.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from typer.core import TyperGroup
 
 from ditaeval.errors import DitaevalError
 
@@ -40,9 +46,69 @@ def user_errors(function):
     return wrapper
 
 
+class OneLineUsageErrors(TyperGroup):
+    """The top command group: an argument-parse error (unknown option, bad value, missing
+    argument) is one line on stderr and exit code 2, like a ``DitaevalError``, instead of
+    typer's multi-line box. Help output keeps typer's formatting."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except typer.TyperException as err:  # click's exceptions (typer vendors click)
+            if type(err).__name__ == "NoArgsIsHelpError":  # the help is printed already (as typer)
+                sys.exit(err.exit_code)
+            ctx = getattr(err, "ctx", None)
+            where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+            print(f"error: {' '.join(err.format_message().split())}{where}", file=sys.stderr)
+            sys.exit(err.exit_code)
+        except typer.Abort:
+            print("aborted", file=sys.stderr)
+            sys.exit(1)
+        # Not standalone, click returns a command's typer.Exit code instead of exiting.
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+# -- numeric options: range and finiteness, checked while parsing ------------------------------
+SEED_MAX = 2**32 - 1
+"""Seeds are one 32-bit word of a numpy SeedSequence: a larger one would alias a smaller one."""
+
+
+def check_seed(seed: int, name: str) -> int:
+    """``seed`` if it is a 32-bit seed (0 .. SEED_MAX), else a one-line error naming ``name``.
+
+    For code paths that do not come through an option (a configuration, a manifest)."""
+    if not 0 <= int(seed) <= SEED_MAX:
+        raise DitaevalError(f"{name} {seed} does not fit in 32 bits: use 0 .. {SEED_MAX}")
+    return int(seed)
+
+
+def number(*decls: str, help: str, low: float, high: float):
+    """A float option in [low, high]. Both bounds are required: the range check refuses NaN
+    (it fails every comparison) and +-inf, so what passes is finite."""
+    return typer.Option(*decls, help=help, min=low, max=high)
+
+
+def count(*decls: str, help: str, low: int = 1, high: int | None = None):
+    """An integer option in [low, high] (high optional)."""
+    return typer.Option(*decls, help=help, min=low, max=high)
+
+
+Seed = Annotated[int, count("--seed", help="Episode seed (0 .. 2^32 - 1).", low=0, high=SEED_MAX)]
+WorldSeed = Annotated[int, count("--world-seed", help="Seed of the built-in world (0 .. 2^32 - 1).",
+                                 low=0, high=SEED_MAX)]
+MAX_PER_SCENE = 10_000
+PerScene = Annotated[int, count("--per-scene", help=f"Episodes per scene (1 .. {MAX_PER_SCENE}).",
+                                high=MAX_PER_SCENE)]
+BatchSize = Annotated[int, count("--batch-size", help="Episodes stepped together (results do not "
+                                                      "depend on it).", high=65_536)]
+Threshold = Annotated[float, number("--threshold", help="dita: Done when detected and p_d + p_lambda "
+                                                        ">= this (0 .. 2).", low=0.0, high=2.0)]
+
+
 DataDir = Annotated[Path | None, typer.Option(
     "--data-dir", help="A thor_v1_offline_data folder; default: the built-in world.")]
 CacheDir = Annotated[Path | None, typer.Option(
     "--cache-dir", help="Cache folder (default $DITAEVAL_CACHE, else the user cache dir).")]
-WorldSeed = Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")]
 Json = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]

@@ -314,7 +314,7 @@ def test_run_files_of_the_wrong_shape_are_one_line(runs, reference_data, tmp_pat
 def test_bad_batch_size_split_and_out_path_are_one_line(reference_data, tmp_path):
     out = tmp_path / "run"
     assert_one_line_error(invoke(*run_args(reference_data, out, "random", "--batch-size", 0)),
-                          "--batch-size must be at least 1")
+                          "--batch-size", "greater than or equal to 1")
     assert_one_line_error(invoke("run", "--split", "nope", "--scenes", "FloorPlan227", "--data-dir",
                                  reference_data, "--per-scene", 2, "--out", out), "unknown split 'nope'")
     assert not out.exists()

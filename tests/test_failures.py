@@ -246,5 +246,6 @@ def test_failures_command_refuses_a_negative_example_count(tmp_path, reference_d
     result = CliRunner().invoke(app, ["failures", str(out), "--examples", "-1",
                                       "--cache-dir", str(cache_dir)])
     assert result.exit_code == 2, result.output
-    assert result.stderr.strip() == "error: --examples must be >= 0 (got -1)"
+    assert result.stderr.strip().startswith("error: Invalid value for '--examples': Input should be "
+                                            "greater than or equal to 0")
     assert sorted(p.name for p in out.iterdir()) == before

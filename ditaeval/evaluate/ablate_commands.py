@@ -7,17 +7,25 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, user_errors
+from ditaeval.cliutil import (
+    MAX_PER_SCENE,
+    BatchSize,
+    CacheDir,
+    DataDir,
+    PerScene,
+    Seed,
+    WorldSeed,
+    count,
+    number,
+    user_errors,
+)
 from ditaeval.errors import DitaevalError
 
 ablate_app = typer.Typer(no_args_is_help=True, help="Ablations on any checkpoints (paired, resumable).")
 
 
 # -- ablate ---------------------------------------------------------------------------------------
-PerScene = Annotated[int, typer.Option("--per-scene", help="Episodes per scene (same for every cell).")]
-Seed = Annotated[int, typer.Option("--seed", help="Episode seed.")]
 Out = Annotated[Path | None, typer.Option("--out", help="Ablation folder (cells, tables, figures).")]
-BatchSize = Annotated[int, typer.Option("--batch-size", help="Episodes stepped together.")]
 ValScenes = Annotated[list[str] | None, typer.Option(
     "--val-scenes", help="Scenes to choose on (default: the val split).")]
 TestScenes = Annotated[list[str] | None, typer.Option(
@@ -30,8 +38,6 @@ def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, tes
            batch_size: int, train_scenes=None):
     from ditaeval.evaluate.sweep import SweepSetup
 
-    if batch_size < 1:
-        raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
     return SweepSetup(per_scene=per_scene, seed=seed,
                       data_dir=str(data_dir) if data_dir is not None else None, world_seed=world_seed,
                       val_scenes=tuple(val_scenes) if val_scenes else None,
@@ -48,7 +54,7 @@ def threshold_command(
     judge: Annotated[Path | None, typer.Option("--judge", help="Judge checkpoint (default: shipped dita).")] = None,
     per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
     cache_dir: CacheDir = None,
-    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    world_seed: WorldSeed = 0,
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Sweep DITA's fusion threshold on the same episodes; choose on val, report on test."""
@@ -75,7 +81,7 @@ def box_command(
     judge: Annotated[Path | None, typer.Option("--judge", help="Judge for --agent dita.")] = None,
     per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
     cache_dir: CacheDir = None,
-    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    world_seed: WorldSeed = 0,
     test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
     """Largest vs mean box: each policy as trained and with the other rule, same episodes."""
@@ -96,17 +102,21 @@ def gamma_command(
     ] = "0,0.5,0.7,1,2",
     policy: Annotated[Path | None, typer.Option(
         "--policy", help="The frozen policy (default: the shipped dita policy).")] = None,
-    epochs: Annotated[int, typer.Option("--epochs", help="Passes over the effective states per judge.")] = 20,
-    judge_batch: Annotated[int, typer.Option("--judge-batch", help="Samples per update (paper: 64).")] = 64,
-    learning_rate: Annotated[float, typer.Option("--learning-rate", help="Adam learning rate.")] = 1e-4,
+    epochs: Annotated[int, count("--epochs", help="Passes over the effective states per judge.",
+                                 high=10_000)] = 20,
+    judge_batch: Annotated[int, count("--judge-batch", help="Samples per update (paper: 64).",
+                                      high=65_536)] = 64,
+    learning_rate: Annotated[float, number("--learning-rate", help="Adam learning rate (0 .. 1).",
+                                           low=0.0, high=1.0)] = 1e-4,
     area_scale: Annotated[str, typer.Option(
         "--area-scale", help="How the retrained judges read the box area: linear (the original) or "
                              "log (as judges trained with judge_area_scale=log).")] = "linear",
-    collect_per_scene: Annotated[int, typer.Option(
-        "--collect-per-scene", help="Training episodes per scene run with the frozen policy.")] = 50,
+    collect_per_scene: Annotated[int, count(
+        "--collect-per-scene", help="Training episodes per scene run with the frozen policy.",
+        high=MAX_PER_SCENE)] = 50,
     per_scene: PerScene = 25, seed: Seed = 0, out: Out = None, data_dir: DataDir = None,
     cache_dir: CacheDir = None,
-    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    world_seed: WorldSeed = 0,
     train_scenes: TrainScenes = None,
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
 ) -> None:
@@ -117,10 +127,6 @@ def gamma_command(
 
     if area_scale not in AREA_SCALES:
         raise DitaevalError(f"--area-scale must be one of {', '.join(AREA_SCALES)} (got {area_scale!r})")
-    for name, value in (("--epochs", epochs), ("--judge-batch", judge_batch),
-                        ("--collect-per-scene", collect_per_scene)):
-        if value < 1:
-            raise DitaevalError(f"{name} must be at least 1 (got {value})")
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes)
     training = JudgeTraining(epochs=epochs, batch=judge_batch, learning_rate=learning_rate, seed=seed,
                              area_scale=area_scale, collect_per_scene=collect_per_scene)
@@ -140,7 +146,7 @@ def judge_command(
     resume: Annotated[bool, typer.Option(
         "--resume", help="Finish an interrupted ablation in --out (or reuse a finished one).")] = False,
     data_dir: DataDir = None, cache_dir: CacheDir = None,
-    world_seed: Annotated[int, typer.Option("--world-seed", help="Seed of the built-in world.")] = 0,
+    world_seed: WorldSeed = 0,
     train_scenes: Annotated[list[str] | None, typer.Option(
         "--train-scenes", help="Scenes the box judge is calibrated on (default: the train split).")] = None,
     val_scenes: Annotated[list[str] | None, typer.Option(

@@ -8,9 +8,8 @@ from typing import Annotated
 import typer
 
 from ditaeval.agents.shipped import AGENT_NAMES
-from ditaeval.cliutil import CacheDir, DataDir, WorldSeed, user_errors
+from ditaeval.cliutil import BatchSize, CacheDir, DataDir, PerScene, Seed, Threshold, WorldSeed, user_errors
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.runner import RunConfig, run
 from ditaeval.world.episodes import DEFAULT_PER_SCENE
 
 
@@ -22,22 +21,22 @@ def run_command(
         "--policy", help="Policy checkpoint (default: the shipped one in checkpoints/).")] = None,
     judge: Annotated[Path | None, typer.Option(
         "--judge", help="Judge checkpoint of dita (default: checkpoints/dita/judge.safetensors).")] = None,
-    threshold: Annotated[float, typer.Option(
-        "--threshold", help="dita: Done when detected and p_d + p_lambda >= this.")] = 1.5,
+    threshold: Threshold = 1.5,
     data_dir: DataDir = None,
     scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
-    per_scene: Annotated[int, typer.Option("--per-scene", help="Episodes per scene.")] = DEFAULT_PER_SCENE,
-    seed: Annotated[int, typer.Option("--seed", help="Episode seed.")] = 0,
+    per_scene: PerScene = DEFAULT_PER_SCENE,
+    seed: Seed = 0,
     out: Annotated[Path | None, typer.Option(
         "--out", help="Run folder (default runs/<agent>-<split>-s<seed>).")] = None,
     resume: Annotated[bool, typer.Option(
         "--resume", help="Finish an interrupted run in --out (or check a finished one).")] = False,
-    batch_size: Annotated[int, typer.Option(
-        "--batch-size", help="Episodes stepped together (results do not depend on it).")] = 256,
+    batch_size: BatchSize = 256,
     cache_dir: CacheDir = None,
     world_seed: WorldSeed = 0,
 ) -> None:
     """Evaluate an agent on a split: episodes.jsonl, summary.json, the paper's tables."""
+    from ditaeval.evaluate.runner import RunConfig, run  # numpy, the world: after the options' checks
+
     config = RunConfig(split=split, agent=agent, threshold=threshold, scenes=scenes or None,
                        per_scene=per_scene, seed=seed,
                        data_dir=str(data_dir) if data_dir is not None else None,

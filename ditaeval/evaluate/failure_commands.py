@@ -8,18 +8,18 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Json, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, Json, count, user_errors
 from ditaeval.errors import DitaevalError
 
 
 @user_errors
 def failures_command(
     run: Annotated[Path, typer.Argument(help="A run folder made by `ditaeval run`.")],
-    narrow_goal_positions: Annotated[int | None, typer.Option(
-        "--narrow-goal-positions",
+    narrow_goal_positions: Annotated[int | None, count(
+        "--narrow-goal-positions", low=0,
         help="A goal region covering at most this many grid positions counts as narrow "
              "(needs_precise_path); default 20 (1.25 m^2).")] = None,
-    examples_per_category: Annotated[int, typer.Option("--examples", help="Example ids per category.")] = 5,
+    examples_per_category: Annotated[int, count("--examples", help="Example ids per category.", low=0)] = 5,
     data_dir: DataDir = None, cache_dir: CacheDir = None, as_json: Json = False,
 ) -> None:
     """Give every failed episode of RUN one failure category; counts per room and agent.
@@ -42,10 +42,6 @@ def failures_command(
 
     if narrow_goal_positions is None:
         narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
-    if narrow_goal_positions < 0:
-        raise DitaevalError(f"--narrow-goal-positions must be >= 0 (got {narrow_goal_positions})")
-    if examples_per_category < 0:
-        raise DitaevalError(f"--examples must be >= 0 (got {examples_per_category})")
     loaded = load_run(run)
     records = list(loaded.records)
     world = loaded.open_world(data_dir, cache_dir)  # the same scenes as the run's, or refused

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, WorldSeed, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, Seed, WorldSeed, number, user_errors
 from ditaeval.errors import DitaevalError
 from ditaeval.train.config import PRESETS, preset
 
@@ -42,9 +42,9 @@ def train_command(
     preset_name: Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRESETS)}.")] = "reduced",
     box: Annotated[str | None, typer.Option(
         "--box", help="Box rule: largest or mean (default: largest for dita, mean for mjolnir-o).")] = None,
-    focal_gamma: Annotated[float | None, typer.Option(
-        "--focal-gamma", help="Focal loss gamma of the judge (default 0.7).")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of every random draw.")] = 0,
+    focal_gamma: Annotated[float | None, number(
+        "--focal-gamma", help="Focal loss gamma of the judge (0 .. 10, default 0.7).", low=0.0, high=10.0)] = None,
+    seed: Seed = 0,
     out: Annotated[Path | None, typer.Option(
         "--out", help="Output folder (default: a new folder under runs/).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the training in --out.")] = False,
@@ -69,8 +69,6 @@ def train_command(
         raise DitaevalError(f"unknown device {device!r}: use cpu or cuda")
     overrides = {}
     if focal_gamma is not None:
-        if focal_gamma < 0:
-            raise DitaevalError(f"--focal-gamma must be >= 0 (got {focal_gamma})")
         overrides["focal_gamma"] = focal_gamma
     if dita_shaping:
         overrides["dita_shaping"] = True

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import ipaddress
 import socket
 import threading
 import time
@@ -48,10 +49,20 @@ def port_is_free(host: str, port: int) -> bool:
     return True
 
 
-def start_server(host: str, port: int, label: str):
-    """A viser server on ``host``; a busy ``port`` moves to the next free one (viser does that).
+def is_loopback(host: str) -> bool:
+    """Whether every address ``host`` names is a loopback one (reachable from this machine only)."""
+    try:
+        addresses = {info[4][0] for info in socket.getaddrinfo(host, None)}
+    except socket.gaierror:
+        return False
+    return all(ipaddress.ip_address(address.split("%")[0]).is_loopback for address in addresses)
 
-    Returns (server, requested port was busy).
+
+def start_server(host: str, port: int, label: str):
+    """A viser server on ``host``; a busy ``port`` moves to the next free one.
+
+    Returns (server, requested port was busy). The free port is looked for here: viser's
+    own search runs past 65535 in a thread and then hangs without a server.
     """
     import viser
 
@@ -64,6 +75,10 @@ def start_server(host: str, port: int, label: str):
     if not 0 <= port <= 65535:
         raise DitaevalError(f"--port must be between 0 and 65535 (got {port})")
     busy = port != 0 and not port_is_free(host, port)
+    if busy:
+        port = next((free for free in range(port + 1, 65536) if port_is_free(host, free)), None)
+        if port is None:
+            raise DitaevalError(f"no free port from --port up to 65535 on {host}; pick a lower --port")
     with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; the command prints the URL
         server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
     # No shadows and no environment map: both cost much (in software WebGL above all: the map's

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, count, user_errors
 from ditaeval.errors import DitaevalError
 
 view_app = typer.Typer(no_args_is_help=True, help="Look at logged episodes in a 3D viewer (viser, in the browser).")
@@ -19,7 +19,8 @@ def episode_command(
     episode_id: Annotated[int, typer.Argument(metavar="ID", help="Episode id (the `id` of episodes.jsonl).")],
     run: Annotated[Path | None, typer.Option("--run", help="Run folder; default: the latest under runs/.")] = None,
     host: Annotated[str, typer.Option("--host", help="Address to listen on (loopback by default).")] = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", help="Port; a busy one moves to the next free port.")] = 8080,
+    port: Annotated[int, count("--port", help="Port (0: any free one); a busy one moves to the next free port.",
+                               low=0, high=65535)] = 8080,
     export_html: Annotated[Path | None, typer.Option(
         "--export-html", help="Write a standalone HTML page of the episode to FILE and exit.")] = None,
     data_dir: DataDir = None,
@@ -43,10 +44,14 @@ def episode_command(
         typer.echo(f"wrote {export_html} (episode {episode_id} of {loaded.folder}); open it in a browser")
         return
 
-    from ditaeval.viewer.app import failure_categories, serve, wait_forever
+    from ditaeval.viewer.app import failure_categories, is_loopback, serve, wait_forever
 
     viewer, url, busy = serve(loaded, world, episode_id, host, port)
     try:  # from here on, Ctrl-C at any moment stops the server (its threads would keep the process alive)
+        if not is_loopback(host):
+            typer.echo(f"warning: --host {host} is not a loopback address: anyone who can reach this "
+                       f"machine can open the viewer and read the run; leave --host out to keep it local",
+                       err=True)
         if busy:
             typer.echo(f"port {port} is busy; using {viewer.server.get_port()}", err=True)
         typer.echo(f"viewer: {url}  (episode {episode_id} of {loaded.folder}; Ctrl-C to stop)")

@@ -9,7 +9,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Json, WorldSeed, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, Json, PerScene, Seed, WorldSeed, user_errors
 from ditaeval.world.classes import CLASS_INDEX, ROOM_TARGETS
 from ditaeval.world.episodes import (
     DEFAULT_PER_SCENE,
@@ -77,8 +77,8 @@ def episodes_command(
     split: Annotated[str, typer.Option("--split", help="train, test or val.")] = "test",
     data_dir: DataDir = None,
     scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
-    per_scene: Annotated[int, typer.Option("--per-scene", help="Episodes per scene.")] = DEFAULT_PER_SCENE,
-    seed: Annotated[int, typer.Option("--seed", help="Episode seed.")] = 0,
+    per_scene: PerScene = DEFAULT_PER_SCENE,
+    seed: Seed = 0,
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
     as_json: Json = False,
 ) -> None:

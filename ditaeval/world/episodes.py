@@ -10,11 +10,13 @@ over goals, as the original code counts it. One reverse multi-source search per
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import networkx as nx
 import numpy as np
 
+from ditaeval.cliutil import check_seed
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX, ROOM_TARGETS, max_steps_for
 from ditaeval.world.scene import Scene
@@ -90,7 +92,7 @@ def _scene_entropy(name: str) -> int:
 
 
 def episode_seed_sequence(seed: int, scene: str, index: int) -> np.random.SeedSequence:
-    return np.random.SeedSequence([int(seed) & 0xFFFFFFFF, _scene_entropy(scene), int(index)])
+    return np.random.SeedSequence([check_seed(seed, "--seed"), _scene_entropy(scene), int(index)])
 
 
 def scene_episodes(scene: Scene, count: int, seed: int, first_id: int = 0) -> list[EpisodeSpec]:
@@ -116,11 +118,14 @@ def scene_episodes(scene: Scene, count: int, seed: int, first_id: int = 0) -> li
 
 
 def sample_episodes(world, scene_names: list[str], per_scene: int = DEFAULT_PER_SCENE,
-                    seed: int = 0) -> list[EpisodeSpec]:
-    """Episodes of several scenes, ids numbered in scene order."""
+                    seed: int = 0, on_scene: Callable[[str], None] | None = None) -> list[EpisodeSpec]:
+    """Episodes of several scenes, ids numbered in scene order; ``on_scene(name)`` after each
+    scene (a progress display)."""
     if per_scene < 1:
         raise DitaevalError(f"--per-scene must be at least 1 (got {per_scene})")
     specs: list[EpisodeSpec] = []
     for name in scene_names:
         specs.extend(scene_episodes(world.load(name), per_scene, seed, first_id=len(specs)))
+        if on_scene is not None:
+            on_scene(name)
     return specs

@@ -10,6 +10,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from ditaeval.cliutil import check_seed
 from ditaeval.errors import DitaevalError
 from ditaeval.io import sha256_bytes
 from ditaeval.world.cache import load_scene, resolve_cache_dir
@@ -43,6 +44,7 @@ class World:
              world_seed: int = DEFAULT_WORLD_SEED) -> World:
         cache = resolve_cache_dir(cache_dir)
         if data_dir is None:
+            check_seed(world_seed, "--world-seed")
             from ditaeval.world.builtin import GENERATOR_VERSION
 
             root = cache / "builtin" / f"v{GENERATOR_VERSION}-seed{world_seed}"

@@ -7,10 +7,13 @@ folder, is flushed to disk, then renamed over the destination.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -90,3 +93,42 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
 
             raise DitaevalError(f"{path}: line {number} is not valid JSON; the file is corrupt") from None
     return records
+
+
+LOCK_FILE = ".ditaeval.lock"
+
+
+@contextlib.contextmanager
+def exclusive_folder(folder: str | os.PathLike, what: str) -> Iterator[Path]:
+    """Hold ``folder`` (made if missing) as its one writer while the block runs.
+
+    An exclusive ``fcntl.flock`` on ``folder/.ditaeval.lock``: the OS releases it when the
+    process ends, however it ends, so a killed writer never leaves the folder locked. A
+    second writer is refused with a one-line ``DitaevalError`` (``what`` names the folder's
+    kind, e.g. "run"). A lock file (and a folder) made here is removed again when the block
+    fails, so a refused command leaves nothing behind.
+    """
+    from ditaeval.errors import DitaevalError
+
+    folder = Path(folder)
+    made_folder = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_FILE
+    made_lock = not lock.exists()
+    handle = open(lock, "a")  # noqa: SIM115 - held open for the block
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise DitaevalError(f"{folder}: another ditaeval process is writing this {what} now; wait "
+                            f"for it to end, or use another --out") from None
+    try:
+        yield folder
+    except BaseException:
+        if made_lock:
+            lock.unlink(missing_ok=True)
+        if made_folder and not any(folder.iterdir()):
+            folder.rmdir()
+        raise
+    finally:
+        handle.close()

@@ -27,6 +27,7 @@ import hashlib
 import json
 import re
 import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,6 +59,22 @@ def tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
+def non_finite_tensor(tensors: dict[str, torch.Tensor]) -> str | None:
+    """The first (by name) floating-point tensor holding a NaN or an infinity, or None."""
+    for name in sorted(tensors):
+        tensor = tensors[name]
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            return name
+    return None
+
+
+def _refuse_non_finite(path, tensors: dict[str, torch.Tensor], doing: str) -> None:
+    name = non_finite_tensor(tensors)
+    if name is not None:
+        raise DitaevalError(f"{path}: tensor {name} holds NaN or infinite values ({doing}); the "
+                            f"network is broken, e.g. by a training that diverged")
+
+
 def _metadata_sha256(metadata: dict) -> str:
     body = {key: value for key, value in metadata.items() if key != "metadata_sha256"}
     return hashlib.sha256(dumps_json(body).encode()).hexdigest()
@@ -67,6 +84,7 @@ def _save(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict) ->
     from safetensors.torch import save
 
     tensors = {name: t.detach().cpu().contiguous().clone() for name, t in tensors.items()}
+    _refuse_non_finite(path, tensors, "not written")
     metadata = dict(metadata, format=FORMAT, format_version=FORMAT_VERSION,
                     ditaeval_version=ditaeval.__version__,
                     tensors_sha256=tensors_sha256(tensors))
@@ -118,6 +136,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
         raise DitaevalError(f"{path}: corrupt checkpoint: its metadata does not match its checksum")
     if metadata.get("tensors_sha256") != tensors_sha256(tensors):
         raise DitaevalError(f"{path}: corrupt checkpoint: tensor data does not match its checksum")
+    _refuse_non_finite(path, tensors, "refused")
     return tensors, metadata
 
 
@@ -273,6 +292,7 @@ def read_original_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise DitaevalError(f"{path}: no such file")
+    _check_zip_crcs(path)
     try:
         with warnings.catch_warnings():  # torch warns about pickle protocols; the error says it all
             warnings.simplefilter("ignore")
@@ -287,7 +307,23 @@ def read_original_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in loaded.items()):
         raise DitaevalError(f"{path}: refused: holds a {type(loaded).__name__} that is not a flat "
                             f"dict of named tensors")
+    _refuse_non_finite(path, loaded, "refused")
     return dict(loaded)
+
+
+def _check_zip_crcs(path: Path) -> None:
+    """A torch file of the zip format (torch >= 1.6) must pass its members' CRC checks:
+    ``torch.load`` does not verify them, so a damaged file would load changed weights."""
+    if not zipfile.is_zipfile(path):
+        return  # the legacy format has no checksums
+    try:
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as err:
+        raise DitaevalError(f"{path}: refused: a damaged zip archive ({err}); download it again") from None
+    if damaged is not None:
+        raise DitaevalError(f"{path}: refused: member {damaged} fails its zip CRC check (the file is "
+                            f"damaged); download it again")
 
 
 def _require(path, state: dict, names) -> None:

@@ -12,7 +12,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ditaeval.agents.checkpoints import non_finite_tensor
 from ditaeval.agents.networks import focal_loss
+from ditaeval.errors import DitaevalError
 
 STOP, GO_ON = 0, 1
 
@@ -76,6 +78,20 @@ def classification_metrics(predicted: np.ndarray, labels: np.ndarray) -> dict[st
     return out
 
 
+def stop_if_non_finite(values: dict[str, torch.Tensor], what: str) -> None:
+    """Stop a training at the first NaN or infinity: a one-line ``DitaevalError`` naming
+    the first non-finite entry of ``values`` (``what``: e.g. "the judge's weight").
+
+    Checked on the losses before each optimizer step and on the weights after it, so
+    nothing non-finite is ever saved; what was saved before stays the last good state.
+    """
+    name = non_finite_tensor(values)
+    if name is not None:
+        raise DitaevalError(f"training stopped: {what} {name} is NaN or infinite (the training "
+                            f"diverged: lower the learning rate or the focal gamma); the files "
+                            f"saved before, at the last validation, are kept")
+
+
 def judge_update(judge: torch.nn.Module, optimizer: torch.optim.Optimizer, inputs: np.ndarray,
                  labels: np.ndarray, gamma: float, device: torch.device | str = "cpu") -> dict:
     """One focal-loss step on one full buffer. Metrics are of the predictions before it."""
@@ -84,9 +100,11 @@ def judge_update(judge: torch.nn.Module, optimizer: torch.optim.Optimizer, input
     y = torch.from_numpy(np.ascontiguousarray(labels)).to(device)
     probs = judge(x)
     loss = focal_loss(probs, y, gamma)
+    stop_if_non_finite({"focal_loss": loss.detach()}, "the judge's")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
+    stop_if_non_finite(dict(judge.named_parameters()), "the judge's weight")
     predicted = probs.detach().argmax(dim=1).cpu().numpy()
     metrics = classification_metrics(predicted, labels)
     metrics.update(loss=float(loss.detach()), samples=int(len(labels)),

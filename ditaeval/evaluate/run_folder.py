@@ -60,7 +60,9 @@ STEP_FIELDS: dict[str, Check] = {
     "action": (lambda v: type(v) is int and 0 <= v < NUM_ACTIONS, f"an action 0..{NUM_ACTIONS - 1}"),
     "p_lambda": PROBABILITY, "p_d": PROBABILITY,
     "decision": (lambda v: type(v) is str and v in DECISIONS, "one of " + ", ".join(DECISIONS)),
-    "policy_action": INT, "detected": BOOL, "visible": BOOL,
+    "policy_action": (lambda v: type(v) is int and -1 <= v < NUM_ACTIONS,
+                      f"an action 0..{NUM_ACTIONS - 1} or -1 (no policy)"),
+    "detected": BOOL, "visible": BOOL,
 }
 
 
@@ -90,14 +92,19 @@ def validate_record(record: object, where: str) -> dict:
     """``record`` if it is an episode record of docs/ARCHITECTURE.md, else a one-line
     ``DitaevalError`` starting with ``where`` (e.g. ``"runs/x/episodes.jsonl: line 3"``).
 
-    Checks every documented field and type, each step's fields, ``step["t"]`` counting
-    from 0, and ``length == len(steps)``. Extra fields are allowed.
+    Checks every documented field, its type and range (numbers finite), each step's
+    fields, ``step["t"]`` counting from 0, ``length == len(steps) <= max_steps`` and an
+    SPL of 0 for a failure. Extra fields are allowed.
     """
     if not isinstance(record, dict):
         raise DitaevalError(f"{where} is not an episode record (a JSON object); {REMAKE}")
     problem = _problem(record, RECORD_FIELDS) or _steps_problem(record["steps"])
     if problem is None and record["length"] != len(record["steps"]):
         problem = f"'length' is {record['length']}, its 'steps' hold {len(record['steps'])}"
+    if problem is None and record["length"] > record["max_steps"]:
+        problem = f"'length' {record['length']} exceeds its 'max_steps' {record['max_steps']}"
+    if problem is None and not record["success"] and record["spl"] != 0:
+        problem = f"'spl' is {record['spl']} for a failed episode (must be 0)"
     if problem is not None:
         raise DitaevalError(f"{where}: the episode record {problem}; {REMAKE}")
     return record

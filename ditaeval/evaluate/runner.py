@@ -9,10 +9,11 @@ continues, so the final files equal those of an uninterrupted run.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
@@ -24,11 +25,13 @@ from ditaeval.agents.base import Agent
 from ditaeval.agents.shipped import AGENT_NAMES, check_frame_features, make_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.rollout import evaluate_episodes, record_line
+from ditaeval.evaluate.run_folder import read_manifest, read_records
 from ditaeval.io import (
     append_line,
+    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
-    read_jsonl,
+    exclusive_folder,
     sha256_bytes,
     sha256_file,
 )
@@ -37,6 +40,8 @@ from ditaeval.world.episodes import DEFAULT_PER_SCENE, EpisodeSpec, sample_episo
 from ditaeval.world.source import World
 
 RUN_FILES = ("episodes.jsonl", "summary.json", "tables.md", "tables.csv", "manifest.json")
+MAX_EPISODES = 100_000
+"""Episodes per run: the records are held in memory for the summary (about 25 kB each)."""
 
 
 # -- run folders --------------------------------------------------------------------------------
@@ -131,13 +136,14 @@ def _first_difference(old: dict, new: dict, prefix: str = "") -> str | None:
 
 
 def _read_finished(path: Path, specs: list[EpisodeSpec]) -> list[dict]:
-    """Finished records of an interrupted run; drops a cut last line from the file too."""
+    """Finished records of an interrupted run (checked by the run-folder reader); drops a
+    cut last line from the file too."""
     if not path.is_file():
         return []
-    text = path.read_text(encoding="utf-8")
-    if text and not text.endswith("\n"):  # an append cut short: keep the complete lines only
-        atomic_write_text(path, text[: text.rfind("\n") + 1])
-    records = read_jsonl(path)
+    records = read_records(path, allow_cut_last_line=True)
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):  # an append cut short: keep the complete lines only
+        atomic_write_bytes(path, data[: data.rfind(b"\n") + 1])
     if len(records) > len(specs):
         raise DitaevalError(f"{path}: holds {len(records)} episodes, the run has {len(specs)}; "
                             f"the folder belongs to another run")
@@ -163,44 +169,48 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
         raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
     if config.split is not None:
         split_scene_names(config.split)  # an unknown split is an error even beside --scenes
-    world = World.open(config.data_dir, cache_dir, config.world_seed)
-    names = world.scene_names(config.split, config.scenes)
-    check_frame_features(config.agent, world, names)
     checkpoints = resolve_checkpoints(config.agent, config.policy and Path(config.policy),
                                       config.judge and Path(config.judge))
-    specs = sample_episodes(world, names, config.per_scene, config.seed)
+    world = World.open(config.data_dir, cache_dir, config.world_seed)
+    names = world.scene_names(config.split, config.scenes)
+    if len(names) * config.per_scene > MAX_EPISODES:
+        raise DitaevalError(f"{len(names)} scenes x {config.per_scene} episodes per scene is more than "
+                            f"{MAX_EPISODES} episodes for one run; lower --per-scene or split the "
+                            f"scenes over several runs with --scenes")
+    check_frame_features(config.agent, world, names)
+    with _preparing(len(names), enabled=progress) as advance:  # loads (or builds) every scene
+        specs = sample_episodes(world, names, config.per_scene, config.seed, on_scene=advance)
     world_info = world.describe(names)
     fingerprint = _fingerprint(config, checkpoints, world_info, specs)
-    existing, finished = _finished_part(out, resume, fingerprint, specs)
+    with exclusive_folder(out, "run"):  # one writer: a second run on --out is refused
+        existing, finished = _finished_part(out, resume, fingerprint, specs)
+        agent = make_agent(config.agent, min(batch_size, max(1, len(specs) - len(finished))),
+                           checkpoints, config.threshold)
+        _preflight(agent, world, specs)
+        if not existing:
+            atomic_write_json(out / "manifest.json", {
+                "command": command_line(config, out, batch_size),
+                "config": fingerprint,
+                "batch_size": batch_size,
+                "seeds": {"episodes": config.seed, "world": config.world_seed,
+                          "bootstrap": config.bootstrap_seed,
+                          "episode_streams": "numpy default_rng(spec.seed).random((max_steps, 3))"},
+                "checkpoints": {kind: {"path": str(path), "sha256": fingerprint["checkpoint_sha256"][kind]}
+                                for kind, path in checkpoints.items()},
+                "world": world_info,
+                "scenes": names,
+                "versions": _versions(),
+            })
+            (out / "episodes.jsonl").touch()
 
-    agent = make_agent(config.agent, min(batch_size, max(1, len(specs) - len(finished))),
-                       checkpoints, config.threshold)
-    _preflight(agent, world, specs)
-    if not existing:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / "manifest.json", {
-            "command": command_line(config, out, batch_size),
-            "config": fingerprint,
-            "batch_size": batch_size,
-            "seeds": {"episodes": config.seed, "world": config.world_seed,
-                      "bootstrap": config.bootstrap_seed,
-                      "episode_streams": "numpy default_rng(spec.seed).random((max_steps, 3))"},
-            "checkpoints": {kind: {"path": str(path), "sha256": fingerprint["checkpoint_sha256"][kind]}
-                            for kind, path in checkpoints.items()},
-            "world": world_info,
-            "scenes": names,
-            "versions": _versions(),
-        })
-        (out / "episodes.jsonl").touch()
-
-    display = _Progress(len(specs), len(finished), sum(bool(r["success"]) for r in finished),
-                        config.agent, enabled=progress)
-    new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], agent,
-                                 batch_size, display, on_record)
-    records = finished + new_records
-    summary = _write_summary(out, config, records, names, world)
-    return RunResult(out=out, summary=summary, episodes=len(records), new_episodes=len(new_records),
-                     seconds=time.perf_counter() - started)
+        display = _Progress(len(specs), len(finished), sum(bool(r["success"]) for r in finished),
+                            config.agent, enabled=progress)
+        new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], agent,
+                                     batch_size, display, on_record)
+        records = finished + new_records
+        summary = _write_summary(out, config, records, names, world)
+        return RunResult(out=out, summary=summary, episodes=len(records), new_episodes=len(new_records),
+                         seconds=time.perf_counter() - started)
 
 
 def _finished_part(out: Path, resume: bool, fingerprint: dict,
@@ -217,10 +227,7 @@ def _finished_part(out: Path, resume: bool, fingerprint: dict,
     if not manifest_path.is_file():
         raise DitaevalError(f"{out}: has {existing[0]} but no manifest.json; cannot resume "
                             f"it, use a new --out")
-    try:
-        old = json.loads(manifest_path.read_text(encoding="utf-8"))["config"]
-    except (json.JSONDecodeError, KeyError, TypeError):
-        raise DitaevalError(f"{manifest_path}: not a ditaeval run manifest") from None
+    old = read_manifest(manifest_path)["config"]
     difference = _first_difference(old, fingerprint)
     if difference:
         raise DitaevalError(f"{out} holds a run with other settings ({difference}); "
@@ -301,6 +308,22 @@ class _EpisodeLog:
             append_line(self.path, "\n".join(self.pending))
             self.pending = []
         self.last_flush = time.perf_counter()
+
+
+@contextlib.contextmanager
+def _preparing(scenes: int, enabled: bool) -> Iterator[Callable[[str], None]]:
+    """A transient progress bar over the scenes whose episodes are sampled (on stderr)."""
+    if not enabled:
+        yield lambda name: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("preparing episodes"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[scene]}"), TimeElapsedColumn(),
+                  console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("prepare", total=scenes, scene="")
+        yield lambda name: bar.update(task, advance=1, scene=name)
 
 
 class _Progress:

@@ -113,7 +113,7 @@ class CellStore:
         if marker.is_file():
             try:
                 existing = json.loads(marker.read_text(encoding="utf-8"))
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 raise DitaevalError(f"{marker} is corrupt; delete the folder or choose another "
                                     "--out") from None
             if existing != json.loads(dumps_json(sweep)):

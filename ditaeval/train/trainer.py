@@ -47,9 +47,9 @@ import torch
 import torch.nn.functional as F
 
 from ditaeval.agents.base import sample_categorical
-from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update
+from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update, stop_if_non_finite
 from ditaeval.errors import DitaevalError
-from ditaeval.io import atomic_write_json
+from ditaeval.io import LOCK_FILE, atomic_write_json, exclusive_folder
 from ditaeval.train import logs
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.forward import Groups, encode
@@ -351,7 +351,9 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
             learner.optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            stop_if_non_finite({name: value.detach() for name, value in losses.items()}, "the policy's")
             learner.optimizer.step()
+            stop_if_non_finite(dict(learner.policy.named_parameters()), "the policy's weight")
             for name, value in losses.items():
                 totals[name] = totals.get(name, 0.0) + float(value.detach())
     learner.hidden = (learner.hidden[0].detach(), learner.hidden[1].detach())
@@ -410,13 +412,22 @@ def _deterministic_torch(seed: int):
         torch.use_deterministic_algorithms(deterministic)
 
 
+# What a training writes before its first resume state: a folder holding only these (and no
+# training.json) was stopped before anything could be resumed, so a rerun starts it over.
+UNRESUMABLE_START = {"logs", "policy.safetensors", "judge.safetensors", LOCK_FILE}
+
+
 def _check_out_folder(options: TrainOptions) -> None:
     out = Path(options.out)
     if options.agent not in AGENTS:
         raise DitaevalError(f"unknown agent {options.agent!r} to train: use one of {', '.join(AGENTS)}")
+    entries = {p.name for p in out.iterdir()} if out.is_dir() else set()
+    started_only = entries <= UNRESUMABLE_START
     if options.resume and not (out / RESUME_FILE).is_file():
-        raise DitaevalError(f"{out}: no training state to resume ({RESUME_FILE} missing)")
-    if not options.resume and out.exists() and any(out.iterdir()):
+        hint = ("it stopped before its first validation saved one: train again without --resume to "
+                "start it over" if entries and started_only else "nothing was trained there")
+        raise DitaevalError(f"{out}: no training state to resume ({RESUME_FILE} missing); {hint}")
+    if not options.resume and not started_only:
         raise DitaevalError(f"{out} already holds files: pick a new --out, or pass --resume "
                             f"to continue the training there")
 
@@ -429,9 +440,10 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
     every validation (``{"validation": ...}``); an exception raised there (e.g. Ctrl-C)
     stops the training, which ``resume=True`` continues from the last checkpoint.
     """
-    _check_out_folder(options)
-    with _deterministic_torch(options.seed):
-        return _train(options, progress)
+    with exclusive_folder(options.out, "training"):  # one writer: a second one is refused
+        _check_out_folder(options)
+        with _deterministic_torch(options.seed):
+            return _train(options, progress)
 
 
 def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> TrainResult:

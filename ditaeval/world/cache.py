@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.io import atomic_write_bytes
+from ditaeval.world.classes import NUM_CLASSES
 from ditaeval.world.offline import attach_frame_features, parse_scene, source_hash
 from ditaeval.world.scene import Scene
 
@@ -59,17 +60,48 @@ def save_cached(scene: Scene, path: Path) -> None:
             stale.unlink(missing_ok=True)
 
 
+def _consistent(scene: Scene) -> bool:
+    """Whether the arrays have the shapes, dtypes and index ranges of ``Scene``'s docstring
+    (a cache file edited or written by other code may not; the parser's always do)."""
+    def length(array: np.ndarray) -> int:
+        return array.shape[0] if array.ndim else -1
+
+    states, instances = scene.num_states, scene.num_instances
+    boxes, points = length(scene.box_class), length(scene.grid_xyz)
+    expected = {
+        "state_xz": (np.float32, (states, 2)), "state_rotation": (np.int16, (states,)),
+        "state_horizon": (np.int16, (states,)), "state_grid": (np.int32, (states,)),
+        "grid_xyz": (np.float32, (points, 3)), "next_state": (np.int32, (states, 6)),
+        "instance_class": (np.int16, (instances,)), "instance_xyz": (np.float32, (instances, 3)),
+        "visible": (np.bool_, (states, instances)), "box_offsets": (np.int64, (states + 1,)),
+        "box_class": (np.int16, (boxes,)), "box_xyxy": (np.int16, (boxes, 4)),
+    }
+    if any(getattr(scene, name).dtype != dtype or getattr(scene, name).shape != shape
+           for name, (dtype, shape) in expected.items()):
+        return False
+    offsets = scene.box_offsets
+    return bool(states and offsets[0] == 0 and offsets[-1] == boxes and (np.diff(offsets) >= 0).all()
+                and ((scene.next_state >= 0) & (scene.next_state < states)).all()
+                and ((scene.state_grid >= 0) & (scene.state_grid < points)).all()
+                and ((scene.box_class >= 0) & (scene.box_class < NUM_CLASSES)).all()
+                and ((scene.instance_class >= -1) & (scene.instance_class < NUM_CLASSES)).all()
+                and np.isfinite(scene.grid_xyz).all() and np.isfinite(scene.state_xz).all())
+
+
 def load_cached(path: Path, folder: Path) -> Scene | None:
-    """The cached scene, or None when the cache file is missing or unreadable."""
+    """The cached scene, or None when the cache file is missing, unreadable or inconsistent
+    (the caller parses the scene again and rewrites it)."""
     try:
         with np.load(path, allow_pickle=False) as data:
             values = {name: data[name] for name in _ARRAYS}
             name, room, digest = (str(v) for v in data["meta"])
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
+        for name_ in _STRINGS:
+            values[name_] = tuple(str(v) for v in values[name_].reshape(-1).tolist())
+    except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile, EOFError):
         return None
-    for name_ in _STRINGS:
-        values[name_] = tuple(values[name_].tolist())
     scene = Scene(name=name, room=room, folder=folder, source_hash=digest, **values)
+    if not _consistent(scene):
+        return None
     attach_frame_features(scene)
     return scene
 

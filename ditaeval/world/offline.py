@@ -41,6 +41,9 @@ def _load_json(folder: Path, name: str):
         return json.loads(raw), raw
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DitaevalError(f"{path}: malformed JSON ({err}); re-extract or re-export the scene") from None
+    except RecursionError:  # json's parser recurses once per nesting level
+        raise DitaevalError(f"{path}: JSON nested too deeply to be scene data; re-extract or "
+                            f"re-export the scene") from None
 
 
 def parse_key(key: str, where: str) -> tuple[float, float, int, int]:
@@ -146,6 +149,10 @@ def _graph_lists(graph_doc, where: Path) -> tuple[list, list[tuple]]:
         edge_keys = [(link["source"], link["target"]) for link in links]
     except (TypeError, KeyError):
         raise DitaevalError(f"{where}: a node lacks 'id' or a link lacks 'source'/'target'") from None
+    named = [key for key in node_keys + [k for edge in edge_keys for k in edge] if not isinstance(key, str)]
+    if named:
+        raise DitaevalError(f"{where}: {json.dumps(named[0])[:40]} names a state; state keys are strings "
+                            f"like -1.50|4.50|180|0")
     if not node_keys:
         raise DitaevalError(f"{where}: the graph has no states")
     return node_keys, edge_keys
@@ -212,6 +219,9 @@ def _grid(grid_doc, coords: np.ndarray, state_keys: tuple[str, ...], where: Path
         raise DitaevalError(f"{where}: expected a list of {{'x','y','z'}} positions") from None
     if grid_xyz.ndim != 2 or len(grid_xyz) == 0:
         raise DitaevalError(f"{where}: the grid is empty")
+    if not np.isfinite(grid_xyz).all():
+        point = grid_xyz[~np.isfinite(grid_xyz).all(axis=1)][0].tolist()
+        raise DitaevalError(f"{where}: position {point} is not finite (NaN or infinite)")
     grid_index = {(round(float(x), 2), round(float(z), 2)): i for i, (x, _, z) in enumerate(grid_xyz)}
     state_grid = np.empty(len(state_keys), dtype=np.int32)
     for sid, (x, z, _, _) in enumerate(coords):
@@ -239,7 +249,7 @@ def _visibility(visible_doc, key_to_id: dict[str, int],
         if not isinstance(keys, list):
             raise DitaevalError(f"{where}: {object_id} must map to a list of state keys")
         for key in keys:
-            sid = key_to_id.get(key)
+            sid = key_to_id.get(key) if isinstance(key, str) else None
             if sid is None:
                 raise DitaevalError(f"{where}: {object_id} is visible in {key!r}, a state not in graph.json")
             visible[sid, index] = True
@@ -269,9 +279,10 @@ def _state_boxes(key: str, by_type, where: Path) -> list[tuple[int, int, int, in
     out = []
     for object_type, flat in by_type.items():
         if (not isinstance(flat, list) or len(flat) % 4 or not flat
-                or not all(isinstance(v, int | float) for v in flat)):
+                or not all(isinstance(v, int | float) and math.isfinite(v) for v in flat)):
             raise DitaevalError(
-                f"{where}: {key} {object_type}: boxes must be a non-empty list of x1,y1,x2,y2 quadruples")
+                f"{where}: {key} {object_type}: boxes must be a non-empty list of x1,y1,x2,y2 quadruples "
+                f"of finite numbers")
         klass = CLASS_INDEX.get(object_type)
         for q in range(0, len(flat), 4):
             x1, y1, x2, y2 = (int(v) for v in flat[q:q + 4])
@@ -302,7 +313,10 @@ def attach_frame_features(scene: Scene) -> None:
                         raise DitaevalError(
                             f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
                     dim = int(np.prod(handle[scene.state_keys[0]].shape))
-            except OSError as err:
+            except (OSError, AttributeError) as err:  # AttributeError: a group, not an array
                 raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None
-            scene.frame_features = FrameFeatures(path, scene.state_keys, dim)
+            features = FrameFeatures(path, scene.state_keys, dim)
+            features.get([0])  # refuses features of NaNs here, before a run writes anything
+            features.close()
+            scene.frame_features = features
             return

@@ -54,7 +54,8 @@ class FrameFeatures:
     """Per-state frame feature vectors, read lazily from an hdf5 file (key -> array).
 
     ``get(state_ids)`` returns float32 ``[len(state_ids), dim]`` (maps are flattened).
-    Rows are cached once read, so repeated states cost one read.
+    Rows are cached once read, so repeated states cost one read. A row of another width
+    than ``dim`` (the first state's) or with a NaN or infinity is a one-line error.
     """
 
     def __init__(self, path: Path, state_keys: tuple[str, ...], dim: int):
@@ -79,10 +80,25 @@ class FrameFeatures:
             cached = self._rows.get(state)
             if cached is None:
                 handle = handle or self._open()
-                cached = np.asarray(handle[self.state_keys[state]], dtype=np.float32).reshape(-1)
+                cached = self._read(handle, state)
                 self._rows[state] = cached
             out[row] = cached
         return out
+
+    def _read(self, handle, state: int) -> np.ndarray:
+        from ditaeval.errors import DitaevalError
+
+        key = self.state_keys[state]
+        try:
+            row = np.asarray(handle[key], dtype=np.float32).reshape(-1)
+        except (OSError, TypeError, ValueError) as err:
+            raise DitaevalError(f"{self.path}: the features of state {key} are unreadable ({err})") from None
+        if row.size != self.dim:
+            raise DitaevalError(f"{self.path}: state {key} has {row.size} features, the first state "
+                                f"{self.dim}; every state needs the same width")
+        if not np.isfinite(row).all():
+            raise DitaevalError(f"{self.path}: the features of state {key} hold NaN or infinite values")
+        return row
 
     def close(self) -> None:
         if self._file is not None:

@@ -28,7 +28,7 @@ import json
 import re
 import warnings
 import zipfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +39,8 @@ from ditaeval.agents.embeddings import class_list_hash, embedding_hash
 from ditaeval.agents.encoding import BOX_RULES
 from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
 from ditaeval.agents.relations import RelationPrior
+from ditaeval.agents.servo import ServoConfig
+from ditaeval.agents.stop_rules import BoxCalibration
 from ditaeval.errors import DitaevalError
 from ditaeval.io import atomic_write_bytes, dumps_json, sha256_file
 from ditaeval.world.classes import NUM_CLASSES
@@ -405,3 +407,45 @@ def import_original(kind: str, source: str | Path, out: str | Path, box_rule: st
                             f"(--glove thor_glove/glove_thorv1_300.hdf5)")
     return save_judge(out, model, vectors, box_rule or "largest", provenance)
 
+
+
+# -- servo: the hand-coded reference's calibrated stop thresholds --------------------------------
+@dataclass
+class ServoCheckpoint:
+    """A loaded servo file: its stop calibration, its constants and its metadata."""
+
+    calibration: BoxCalibration
+    config: ServoConfig
+    metadata: dict
+
+
+def save_servo(path: str | Path, calibration: BoxCalibration, config: ServoConfig,
+               metadata: dict | None = None) -> dict:
+    """Write the servo's stop thresholds. Tensors: ``area_threshold`` float64 [N, H] (0 where
+    the cell never stops) and ``stops`` uint8 [N, H]; the metadata keeps the readable
+    calibration (per class and horizon: threshold, source, samples)."""
+    never = np.isinf(calibration.thresholds)
+    tensors = {"area_threshold": torch.from_numpy(np.where(never, 0.0, calibration.thresholds)),
+               "stops": torch.from_numpy((~never).astype(np.uint8))}
+    header = _caller_sections(metadata)
+    header.update(kind="servo", network="servo", config=asdict(config), box_rule=calibration.box_rule,
+                  classes={"count": int(calibration.thresholds.shape[0]), "sha256": class_list_hash()},
+                  calibration=calibration.to_json())
+    return _save(path, tensors, header)
+
+
+def load_servo(path: str | Path, num_classes: int = NUM_CLASSES) -> ServoCheckpoint:
+    tensors, metadata = read_checkpoint(path)
+    _expect_kind(path, metadata, "servo")
+    _expect_classes(path, metadata, num_classes)
+    try:
+        calibration = BoxCalibration.from_json(metadata["calibration"])
+        config = ServoConfig(**metadata["config"])
+        stops = tensors["stops"].numpy().astype(bool)
+        thresholds = np.where(stops, tensors["area_threshold"].numpy(), np.inf)
+    except (KeyError, TypeError, ValueError):
+        raise DitaevalError(f"{path}: servo checkpoint without a readable calibration; make it again "
+                            f"with `ditaeval checkpoints calibrate-servo`") from None
+    if not np.array_equal(thresholds, calibration.thresholds):
+        raise DitaevalError(f"{path}: corrupt servo checkpoint: its thresholds and its calibration differ")
+    return ServoCheckpoint(calibration=calibration, config=config, metadata=metadata)

@@ -34,11 +34,19 @@ TrainScenes = Annotated[list[str] | None, typer.Option(
     "--train-scenes", help="Scenes to collect training states in (default: the train split).")]
 
 
+EngineName = Annotated[str, typer.Option(
+    "--engine", help="Where the cells run: local (here, in turn) or ray (one Ray task per cell).")]
+Address = Annotated[str | None, typer.Option(
+    "--address", help="Ray cluster to run the cells on (auto or HOST:PORT; default: a local "
+                      "instance with this machine's CPUs).")]
+
+
 def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, test_scenes,
-           batch_size: int, train_scenes=None):
+           batch_size: int, train_scenes=None, engine: str = "local", address: str | None = None):
+    from ditaeval.evaluate.engines import Engine
     from ditaeval.evaluate.sweep import SweepSetup
 
-    return SweepSetup(per_scene=per_scene, seed=seed,
+    return SweepSetup(engine=Engine(engine, address), per_scene=per_scene, seed=seed,
                       data_dir=str(data_dir) if data_dir is not None else None, world_seed=world_seed,
                       val_scenes=tuple(val_scenes) if val_scenes else None,
                       test_scenes=tuple(test_scenes) if test_scenes else None,
@@ -56,12 +64,14 @@ def threshold_command(
     cache_dir: CacheDir = None,
     world_seed: WorldSeed = 0,
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+    engine: EngineName = "local", address: Address = None,
 ) -> None:
     """Sweep DITA's fusion threshold on the same episodes; choose on val, report on test."""
     from ditaeval.evaluate.ablate_threshold import threshold_ablation
     from ditaeval.evaluate.sweep import parse_values
 
-    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size)
+    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size,
+                   engine=engine, address=address)
     out = out or Path("runs") / f"ablate-threshold-s{seed}"
     report = threshold_ablation(parse_values(values), setup, out, policy, judge, cache_dir)
     typer.echo((Path(out) / "threshold.md").read_text(encoding="utf-8"))
@@ -83,11 +93,13 @@ def box_command(
     cache_dir: CacheDir = None,
     world_seed: WorldSeed = 0,
     test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+    engine: EngineName = "local", address: Address = None,
 ) -> None:
     """Largest vs mean box: each policy as trained and with the other rule, same episodes."""
     from ditaeval.evaluate.ablate_box import box_ablation
 
-    setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size)
+    setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size,
+                   engine=engine, address=address)
     out = out or Path("runs") / f"ablate-box-{agent}-s{seed}"
     box_ablation(setup, out, policy_largest, policy_mean, agent, judge, cache_dir)
     typer.echo((Path(out) / "box.md").read_text(encoding="utf-8"))
@@ -119,6 +131,7 @@ def gamma_command(
     world_seed: WorldSeed = 0,
     train_scenes: TrainScenes = None,
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+    engine: EngineName = "local", address: Address = None,
 ) -> None:
     """Retrain only the judge for each focal gamma on cached effective states; evaluate each."""
     from ditaeval.agents.networks import AREA_SCALES
@@ -127,7 +140,8 @@ def gamma_command(
 
     if area_scale not in AREA_SCALES:
         raise DitaevalError(f"--area-scale must be one of {', '.join(AREA_SCALES)} (got {area_scale!r})")
-    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes)
+    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes,
+                   engine=engine, address=address)
     training = JudgeTraining(epochs=epochs, batch=judge_batch, learning_rate=learning_rate, seed=seed,
                              area_scale=area_scale, collect_per_scene=collect_per_scene)
     out = out or Path("runs") / f"ablate-gamma-s{seed}"
@@ -152,12 +166,14 @@ def judge_command(
     val_scenes: Annotated[list[str] | None, typer.Option(
         "--val-scenes", help="Scenes of --split val (default: the val split).")] = None,
     test_scenes: TestScenes = None, batch_size: BatchSize = 256,
+    engine: EngineName = "local", address: Address = None,
 ) -> None:
     """Termination arms on DITA's policy (policy, gate, judge, judge-argmax, box-judge,
     oracle-judge, oracle-stop), paired against judge, and the decomposition they imply."""
     from ditaeval.evaluate.ablate_judge import judge_ablation
 
-    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes)
+    setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes,
+                   engine=engine, address=address)
     out = out or Path("runs") / f"ablate-judge-{split}-s{seed}"
     judge_ablation(setup, out, split, policy, judge, cache_dir, resume)
     typer.echo((Path(out) / "judge.md").read_text(encoding="utf-8"))

@@ -242,7 +242,8 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
         return episodes.evaluate("test", lambda slots: build_agent(
             "dita", slots, policy=policy_path, judge=path), on_record)
 
-    results = run_cells(store, cells, lambda cell: len(episodes.specs["test"]), evaluate, "gamma sweep")
+    results = run_cells(store, cells, lambda cell: len(episodes.specs["test"]), evaluate, "gamma sweep",
+                        engine=setup.engine)
     table = paired_table({value_label(c.settings["gamma"]): results[c.name] for c in cells},
                          value_label(REFERENCE_GAMMA), setup.bootstrap_resamples, setup.bootstrap_seed)
     table.insert(0, "gamma", values)

@@ -167,7 +167,8 @@ def judge_ablation(setup: SweepSetup, out: Path, split: str = "test", policy: Pa
         return episodes.evaluate(split, lambda slots: arm_agent(cell.settings["arm"], slots, checkpoints,
                                                                 calibration), on_record)
 
-    results = run_cells(store, cells, lambda cell: len(episodes.specs[split]), evaluate, "judge ablation")
+    results = run_cells(store, cells, lambda cell: len(episodes.specs[split]), evaluate, "judge ablation",
+                        engine=setup.engine)
     by_arm = {cell.settings["arm"]: results[cell.name] for cell in cells}
     table = arm_table(by_arm, setup.bootstrap_resamples, setup.bootstrap_seed)
     parts = decomposition(table, by_arm, setup.bootstrap_resamples, setup.bootstrap_seed)

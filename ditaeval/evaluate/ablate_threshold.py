@@ -69,7 +69,7 @@ def threshold_ablation(values: list[float], setup: SweepSetup, out: Path, policy
                                                                        threshold), on_record)
 
     results = run_cells(store, cells, lambda cell: len(episodes.specs[cell.split]), evaluate,
-                        "threshold sweep")
+                        "threshold sweep", engine=setup.engine)
     tables = {}
     for split in SPLITS:
         by_value = {value_label(v): results[f"{split}-threshold={value_label(v)}"] for v in values}

@@ -26,6 +26,7 @@ import pandas as pd
 
 from ditaeval.agents.shipped import check_frame_features
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.engines import LOCAL, Engine, run_tasks
 from ditaeval.evaluate.metrics import LONG_EPISODE, group_metrics, outcome_frame
 from ditaeval.evaluate.rollout import evaluate_episodes, record_line
 from ditaeval.evaluate.stats import holm_adjust, mcnemar_exact, paired_bootstrap
@@ -146,11 +147,13 @@ def progress(*columns):
 
 def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[Cell], int],
               evaluate: Callable[[Cell, Callable[[dict], None]], list[dict]],
-              description: str) -> dict[str, list[dict]]:
-    """Evaluate every unfinished cell (finished ones are read back), with a progress bar.
+              description: str, engine: Engine = LOCAL) -> dict[str, list[dict]]:
+    """Evaluate every unfinished cell (finished ones are read back), with a progress bar,
+    on ``engine`` (``engines.py``: here, or one Ray task per cell).
 
     evaluate(cell, on_record) returns the cell's records in episode-id order and calls
-    on_record once per finished episode (it moves the bar).
+    on_record once per finished episode (it moves the bar; on Ray a finished cell does).
+    Each finished cell is saved at once, so an interrupted sweep keeps it.
     """
     from rich.progress import (
         BarColumn,
@@ -176,11 +179,16 @@ def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[
         task = bar.add_task(description, total=max(total, 1), cell="")
         if not todo:
             bar.update(task, completed=1, cell=f"{len(cells)} cells reused")
-        for cell in todo:
-            bar.update(task, cell=cell.name)
-            records = evaluate(cell, lambda _record: bar.advance(task))
+        def finished(cell: Cell, records: list[dict]) -> None:
             store.save(cell, records)
             results[cell.name] = records
+            if engine.name != "local":
+                bar.advance(task, len(records))
+            bar.update(task, cell=cell.name)
+
+        if todo:
+            bar.update(task, cell=todo[0].name if engine.name == "local" else f"{len(todo)} cells on {engine.name}")
+        run_tasks(engine, todo, evaluate, finished, lambda _record: bar.advance(task))
     return results
 
 
@@ -339,6 +347,7 @@ class SweepSetup:
     batch_size: int = 256
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
+    engine: Engine = LOCAL  # where the cells run; not part of what they are (sweep.json)
 
 
 class SweepEpisodes:

@@ -39,6 +39,10 @@ class World:
         self.world_seed = world_seed
         self._scenes: dict[str, Scene] = {}
 
+    def __getstate__(self):
+        """Pickled without its loaded scenes (a Ray worker reloads them from the cache)."""
+        return {key: value for key, value in self.__dict__.items() if key != "_scenes"} | {"_scenes": {}}
+
     @classmethod
     def open(cls, data_dir: str | os.PathLike | None = None, cache_dir: str | os.PathLike | None = None,
              world_seed: int = DEFAULT_WORLD_SEED) -> World:

@@ -1,0 +1,86 @@
+"""Sweeps on Ray (``--engine ray``): the same files as the local engine, resumable, and a
+failing cell reported while the others finish. Skipped only where the ``ray`` extra is
+not installed (``.ci/run`` installs it)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from ditaeval.cli import app
+from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.engines import Engine
+from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
+
+ray = pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')
+
+SWEEP_FILES = ("threshold.csv", "threshold.md", "threshold.json", "threshold.png", "sweep.json")
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray instance with 2 CPUs for the module (started once: ~seconds)."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    # The workers cannot import this test module: ship its functions by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    yield
+    ray.shutdown()
+
+
+def _threshold_sweep(out, tiny_data, tiny_checkpoints, cache_dir, *engine):
+    return invoke("ablate", "threshold", "--values", "1.0,1.5", "--policy", tiny_checkpoints["policy-largest"],
+                  "--judge", tiny_checkpoints["judge"], "--data-dir", tiny_data, "--cache-dir", cache_dir,
+                  "--per-scene", 2, "--seed", 1, "--out", out, *engine)
+
+
+def test_ray_sweep_files_equal_the_local_ones_and_resume(ray_instance, tmp_path, tiny_data,
+                                                         tiny_checkpoints, cache_dir):
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    assert _threshold_sweep(local, tiny_data, tiny_checkpoints, cache_dir).exit_code == 0
+    result = _threshold_sweep(on_ray, tiny_data, tiny_checkpoints, cache_dir, "--engine", "ray")
+    assert result.exit_code == 0, result.output
+    for name in SWEEP_FILES:
+        assert (on_ray / name).read_bytes() == (local / name).read_bytes(), name
+    cells = sorted(p.name for p in (local / "cells").iterdir())
+    assert cells == sorted(p.name for p in (on_ray / "cells").iterdir()) and len(cells) == 4
+    for name in cells:
+        assert (on_ray / "cells" / name).read_bytes() == (local / "cells" / name).read_bytes()
+    # An interrupted sweep: one cell lost. The rerun computes it alone (the others keep
+    # their files untouched) and the tables come out the same.
+    (on_ray / "cells" / "val-threshold=1.0.jsonl").unlink()
+    kept = {p.name: p.stat().st_mtime_ns for p in (on_ray / "cells").iterdir()}
+    assert _threshold_sweep(on_ray, tiny_data, tiny_checkpoints, cache_dir, "--engine", "ray").exit_code == 0
+    assert {p.name: p.stat().st_mtime_ns for p in (on_ray / "cells").iterdir() if p.name in kept} == kept
+    for name in SWEEP_FILES:
+        assert (on_ray / name).read_bytes() == (local / name).read_bytes(), name
+
+
+def _fails_on_b(cell: Cell, on_record):
+    if cell.name == "b":
+        raise ValueError("cell b cannot be evaluated")
+    return [{"cell": cell.name, "value": cell.settings["value"]}]
+
+
+def test_a_failing_cell_is_reported_and_the_others_are_saved(ray_instance, tmp_path):
+    store = CellStore(tmp_path, {"sweep": "synthetic"})
+    cells = [Cell(name, "test", {"value": k}) for k, name in enumerate("abc")]
+    with pytest.raises(DitaevalError, match=r"1 of 3 cells failed on Ray \(first: b: ValueError: cell b"):
+        run_cells(store, cells, lambda cell: 1, _fails_on_b, "synthetic", engine=Engine("ray"))
+    assert store.done(cells[0]) and store.done(cells[2]) and not store.done(cells[1])
+    assert [json.loads(line) for line in store.path(cells[2]).read_text().splitlines()] == [
+        {"cell": "c", "value": 2}]
+
+
+def test_engine_options_are_checked_before_any_work(tmp_path):
+    result = invoke("ablate", "threshold", "--engine", "spark", "--out", tmp_path / "x")
+    assert result.exit_code == 2 and "unknown engine 'spark'" in result.output
+    assert not (tmp_path / "x").exists()
+    result = invoke("ablate", "threshold", "--address", "auto", "--out", tmp_path / "y")
+    assert result.exit_code == 2 and "--address applies to --engine ray only" in result.output

@@ -273,6 +273,10 @@ def build_agent(name: str, num_slots: int, policy=None, judge=None,
         return RandomAgent(num_slots)
     if name == "oracle":
         return OracleAgent(num_slots)
+    if name == "servo":  # judge: the servo's stop-threshold file (its stop rule)
+        from ditaeval.agents.servo import servo_agent
+
+        return servo_agent(num_slots, judge)
     if name not in AGENT_NAMES:
         raise DitaevalError(f"unknown agent {name!r}: use one of {', '.join(AGENT_NAMES)}")
     model, encoder = _as_policy(policy, box_rule)

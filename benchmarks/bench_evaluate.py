@@ -8,7 +8,7 @@ batched runner took on the whole set (both runners take the same steps: the benc
 checks that they agree on the shared episodes). Scenes are loaded before timing (warm
 world cache).
 
-    python benchmarks/bench_evaluate.py                      # dita, built-in world, test
+    python benchmarks/bench_evaluate.py                      # dita and mjolnir-o, built-in world, test
     python benchmarks/bench_evaluate.py --agent mjolnir-o \
         --data-dir ../shared/reference/thor_v1_offline_data --per-scene 1000
 """
@@ -43,49 +43,32 @@ def agreement(reference: list[dict], batched: list[dict]) -> tuple[bool, float]:
     return same, largest
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--agent", default="dita")
-    parser.add_argument("--policy", type=Path)
-    parser.add_argument("--judge", type=Path)
-    parser.add_argument("--data-dir", type=Path)
-    parser.add_argument("--split", default="test")
-    parser.add_argument("--per-scene", type=int, default=25)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--reference-episodes", type=int, default=50,
-                        help="episodes the slow reference runs (spread evenly); 0 = all")
-    parser.add_argument("--reference-network", choices=("literal", "fast"), default="literal",
-                        help="the reference's policy forward: the literal per-row computation "
-                             "(MjolnirO.forward_reference, as the original) or the fast path")
-    args = parser.parse_args()
+def timed(function):
+    """(result, wall seconds, this process's CPU seconds) of ``function()``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = function()
+    return result, time.perf_counter() - wall, time.process_time() - cpu
 
-    world = World.open(args.data_dir)
-    names = world.scene_names(args.split)
-    specs = sample_episodes(world, names, args.per_scene, args.seed)
-    for name in names:
-        world.load(name)
-    checkpoints = resolve_checkpoints(args.agent, args.policy, args.judge)
-    print(f"{args.agent} on {len(specs)} {args.split} episodes of {world.describe_short()}, "
+
+def bench_agent(name: str, world: World, specs: list, args) -> None:
+    """Time the batched runner and the reference for one agent and print the figures."""
+    checkpoints = resolve_checkpoints(name, args.policy, args.judge)
+    print(f"{name} on {len(specs)} {args.split} episodes of {world.describe_short()}, "
           f"torch threads {torch.get_num_threads()}")
-
-    agent = make_agent(args.agent, min(args.batch_size, len(specs)), checkpoints, 1.5)
-    started = time.perf_counter()
-    batched = evaluate_episodes(world, specs, agent, args.batch_size)
-    batched_seconds = time.perf_counter() - started
+    agent = make_agent(name, min(args.batch_size, len(specs)), checkpoints, 1.5)
+    batched, batched_seconds, batched_cpu = timed(lambda: evaluate_episodes(world, specs, agent, args.batch_size))
     total_steps = sum(r["length"] for r in batched)
 
     count = len(specs) if args.reference_episodes <= 0 else min(args.reference_episodes, len(specs))
     stride = len(specs) / count
     picked = [int(i * stride) for i in range(count)]
     subset = [specs[i] for i in picked]
-    reference_agent = make_agent(args.agent, 1, checkpoints, 1.5)
+    reference_agent = make_agent(name, 1, checkpoints, 1.5)
     policy = getattr(reference_agent, "policy", None)
     if policy is not None and args.reference_network == "literal":
-        policy.forward = policy.forward_reference  # no GCN cache, no folded weights
-    started = time.perf_counter()
-    reference = evaluate_episodes_reference(world, subset, reference_agent)
-    reference_seconds = time.perf_counter() - started
+        reference_agent.use_literal_networks()  # no tables, no folded weights, row by row
+    reference, reference_seconds, reference_cpu = timed(
+        lambda: evaluate_episodes_reference(world, subset, reference_agent))
     reference_steps = sum(r["length"] for r in reference)
     same, largest = agreement(reference, [batched[i] for i in picked])
 
@@ -98,12 +81,43 @@ def main() -> None:
         f"{reference_seconds:.1f} s) at {reference_steps_per_s:.0f} steps/s")
     print(f"batched (B={args.batch_size}): {len(specs)} episodes, {total_steps} steps in "
           f"{batched_seconds:.2f} s = {batched_rate:.1f} episodes/s ({total_steps / batched_seconds:.0f} steps/s)")
-    network = f", {args.reference_network} policy forward" if policy is not None else ""
+    network = f", {args.reference_network} networks" if policy is not None else ""
     print(f"reference (one episode at a time, batch 1{network}): {reference_full_seconds:.1f} s for the same "
           f"{len(specs)} episodes = {reference_rate:.2f} episodes/s ({measured})")
-    print(f"ratio batched / reference: {batched_rate / reference_rate:.1f}x")
+    print(f"{name} ratio batched / reference: {batched_rate / reference_rate:.1f}x")
+    # On a shared machine the wall ratio moves with the other load; CPU seconds of this
+    # process (one torch thread) move less.
+    cpu_ratio = (reference_cpu / reference_steps * total_steps) / batched_cpu
+    print(f"{name} ratio in process CPU seconds: {cpu_ratio:.1f}x ({batched_cpu:.2f} s batched, "
+          f"{reference_cpu:.1f} s reference for {reference_steps} steps)")
     print(f"agreement on the {count} shared episodes: actions and outcomes "
           f"{'identical' if same else 'DIFFERENT'}, max |p_lambda difference| {largest:.1e}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agent", nargs="+", default=["dita", "mjolnir-o"], help="agents, each timed in turn")
+    parser.add_argument("--policy", type=Path)
+    parser.add_argument("--judge", type=Path)
+    parser.add_argument("--data-dir", type=Path)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--per-scene", type=int, default=25)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--reference-episodes", type=int, default=50,
+                        help="episodes the slow reference runs (spread evenly); 0 = all")
+    parser.add_argument("--reference-network", choices=("literal", "fast"), default="literal",
+                        help="the reference's networks: as written (MjolnirO.forward_reference row "
+                             "by row, the judge on every detected row; as the original) or the fast path")
+    args = parser.parse_args()
+
+    world = World.open(args.data_dir)
+    names = world.scene_names(args.split)
+    specs = sample_episodes(world, names, args.per_scene, args.seed)
+    for name in names:
+        world.load(name)
+    for name in args.agent:
+        bench_agent(name, world, specs, args)
     print(f"peak memory (max RSS): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

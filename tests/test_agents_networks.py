@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from ditaeval.agents.detection_table import DetectionPartTable
 from ditaeval.agents.networks import (
     Judge,
     JudgeConfig,
@@ -94,19 +95,48 @@ def test_fast_gradients_equal_reference_gradients():
     assert fast["A"].abs().sum() > 0  # the adjacency is trained
 
 
-def test_eval_cache_is_reused_and_dropped_when_weights_change():
+def test_invariant_detection_part_equals_detection_part_and_ignores_the_batch():
+    policy = make_policy().eval()
+    patterns = make_inputs(40)[0]
+    with torch.no_grad():
+        together = policy.invariant_detection_part(patterns)
+        alone = torch.cat([policy.invariant_detection_part(patterns[i:i + 1]) for i in range(40)])
+        torch.testing.assert_close(together, policy.detection_part(patterns), atol=1e-5, rtol=1e-5)
+    assert torch.equal(together, alone)  # bitwise: a row does not depend on its batch
+
+
+def test_detection_table_computes_each_pattern_once_and_drops_them_when_weights_change():
+    policy = make_policy().eval()
+    detected = make_inputs(9)[0].numpy().astype(bool)
+    table = DetectionPartTable(policy)
+    ids = table.register(detected)
+    assert ids[9 // 2] == ids[0] and len(np.unique(ids)) == len(np.unique(detected, axis=0))
+    assert np.array_equal(table.register(detected[::-1]), ids[::-1])  # known patterns keep their ids
+    calls = []
+    compute = policy.invariant_detection_part
+    policy.invariant_detection_part = lambda rows: calls.append(len(rows)) or compute(rows)
+    first = table.parts(ids)
+    again = table.parts(ids[:3])
+    assert calls == [len(np.unique(ids))] and torch.equal(again, first[:3])
+    with torch.no_grad():
+        torch.testing.assert_close(first, policy.detection_part(torch.from_numpy(detected).float()),
+                                   atol=1e-5, rtol=1e-5)
+        policy.W1.weight.mul_(0.5)  # an in-place update (as an optimiser step) must invalidate
+        changed = table.parts(ids)
+        torch.testing.assert_close(changed, policy.detection_part(torch.from_numpy(detected).float()),
+                                   atol=1e-5, rtol=1e-5)
+    assert len(calls) == 2 and not torch.allclose(changed, first)
+
+
+def test_eval_forward_equals_reference_and_follows_weight_updates():
     policy = make_policy().eval()
     inputs = make_inputs(9)
     with torch.no_grad():
         first = policy(*inputs)
         reference = policy.forward_reference(*inputs)
         for fast, ref in zip(first[:2] + first[2], reference[:2] + reference[2], strict=True):
-            torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)  # cached + folded path
-        cached = len(policy._pattern_cache)
-        again = policy(*inputs)
-        torch.testing.assert_close(first[0], again[0], atol=0, rtol=0)
-        assert len(policy._pattern_cache) == cached == len(torch.unique(inputs[0], dim=0))
-        policy.W1.weight.mul_(0.5)  # an in-place update (as an optimiser step) must invalidate
+            torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)  # invariant + folded path
+        policy.lstm.weight_ih.mul_(0.5)  # the folded weights must follow an in-place update
         changed = policy(*inputs)
         reference = policy.forward_reference(*inputs)
     torch.testing.assert_close(changed[0], reference[0], atol=1e-5, rtol=1e-5)

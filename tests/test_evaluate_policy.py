@@ -70,7 +70,11 @@ def test_policy_agents_do_not_depend_on_the_batch(world, checkpoints, name):
     many = evaluate_episodes(world, specs, make_agent(name, 256, policy, 1.5), batch_size=256)
     assert_same_up_to_rounding(one, many)
     reference = evaluate_episodes_reference(world, specs[:3], make_agent(name, 1, policy, 1.5))
-    assert_same_up_to_rounding(reference, many[:3], exact=False)  # other arithmetic
+    assert_same_up_to_rounding(reference, many[:3])  # batch 1: the same tables and kernels
+    literal_agent = make_agent(name, 1, policy, 1.5)
+    literal_agent.use_literal_networks()
+    literal = evaluate_episodes_reference(world, specs[:3], literal_agent)
+    assert_same_up_to_rounding(literal, many[:3], exact=False)  # other arithmetic
     assert all(s["p_lambda"] is not None and s["p_d"] is None for r in many for s in r["steps"])
     if name == "mjolnir-o+oracle-stop":  # Done exactly where the target is visible
         assert all(r["success"] == (r["ended_by"] == "done") for r in many)
@@ -123,6 +127,13 @@ def test_dita_does_not_depend_on_the_batch(builtin_world, checkpoints):
     one = evaluate_episodes(builtin_world, specs, make_agent("dita", 1, files, 1.5), batch_size=1)
     many = evaluate_episodes(builtin_world, specs, make_agent("dita", 64, files, 1.5), batch_size=64)
     assert_same_up_to_rounding(one, many)
+    literal_agent = make_agent("dita", 1, files, 1.5)
+    literal_agent.use_literal_networks()  # forward_reference, the judge on every detected row
+    literal = evaluate_episodes_reference(builtin_world, specs, literal_agent)
+    assert_same_up_to_rounding(literal, many, exact=False)
+    for x, y in zip(literal, many, strict=True):
+        for s, t in zip(x["steps"], y["steps"], strict=True):
+            assert (s["p_d"] is None and t["p_d"] is None) or abs(s["p_d"] - t["p_d"]) <= 1e-5
     steps = [s for r in many for s in r["steps"]]
     assert {s["decision"] for s in steps} <= {"fused", "judge_stop", "judge_go", "undetected"}
     for s in steps:  # the judge is consulted exactly where the target is detected

@@ -11,8 +11,11 @@
 
 Policy agents keep, per slot, the LSTM state (h, c) and the previous action
 distribution (zeros at episode start, as the original), and each ``act`` runs ONE
-batched forward pass (``torch.no_grad``, eval mode, GCN cache per detection pattern).
-Rows are grouped by scene for the encoder.
+batched step (``torch.no_grad``, eval mode): the GCN's detection parts gathered from a
+``DetectionPartTable`` (each detection pattern computed once), then ``eval_head``.
+Rows are grouped by scene for the encoder. ``use_literal_networks`` switches an agent to
+the networks as written (``MjolnirO.forward_reference`` row by row, the judge on every
+detected row, nothing kept between steps): the benchmark's batch-1 baseline.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ from ditaeval.agents.base import (
     without_done,
 )
 from ditaeval.agents.control import DEFAULT_THRESHOLD, JUDGE_DRAWS, fused_control
+from ditaeval.agents.detection_table import DetectionPartTable
 from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import Judge, MjolnirO
+from ditaeval.agents.networks import Judge, MjolnirO, weights_version
 from ditaeval.agents.shipped import AGENT_NAMES
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
@@ -79,17 +83,37 @@ class PolicyAgent:
         self.scene_key = np.full(num_slots, -1, dtype=np.int64)  # one key per scene seen
         self._keys: dict[str, int] = {}
         self.targets = np.full(num_slots, -1, dtype=np.int64)
+        self.detection_parts = DetectionPartTable(policy)
+        # The pattern id and the five moves' next states (local ids) of every state of the
+        # scenes seen, stacked in key order: a slot's row is _state_offset[its key] + its state.
+        self._state_pattern = np.zeros(0, dtype=np.int64)
+        self._state_moves = np.zeros((0, DONE), dtype=np.int64)
+        self._state_offset: list[int] = []
+        self.literal = False
 
     def reset(self, slots, episodes, scenes) -> None:
         slots = np.asarray(slots, dtype=np.int64)
         for slot, spec, scene in zip(slots.tolist(), episodes, scenes, strict=True):
+            if scene.name not in self._keys:
+                self._add_scene(scene)
             self.scenes[slot] = scene
-            self.scene_key[slot] = self._keys.setdefault(scene.name, len(self._keys))
+            self.scene_key[slot] = self._keys[scene.name]
             self.targets[slot] = CLASS_INDEX[spec.target]
         index = torch.from_numpy(slots).to(self.device)
         self.h[index] = 0.0
         self.c[index] = 0.0
         self.prev_probs[index] = 0.0
+
+    def use_literal_networks(self) -> None:
+        """Run the policy as written (``forward_reference``, one row at a time)."""
+        self.literal = True
+
+    def _add_scene(self, scene: Scene) -> None:
+        self._keys[scene.name] = len(self._keys)
+        self._state_offset.append(len(self._state_pattern))
+        self._state_pattern = np.concatenate([self._state_pattern,
+                                              self.detection_parts.register(scene.detected)])
+        self._state_moves = np.concatenate([self._state_moves, scene.next_state[:, :DONE]])
 
     def _groups(self, slots: np.ndarray) -> list[tuple[Scene, np.ndarray]]:
         """(scene, positions within ``slots``) for each scene among the slots."""
@@ -97,23 +121,36 @@ class PolicyAgent:
 
     def _policy_step(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         """One batched forward for the rows; updates the slots' memory; P_con float64 [B, 6]."""
-        batch = len(slots)
         n = self.encoder.num_classes
-        detection = np.empty((batch, n), dtype=np.float32)
-        context = np.empty((batch, n, 5), dtype=np.float32)
+        context = np.empty((len(slots), n, 5), dtype=np.float32)
+        detection = np.empty((len(slots), n), dtype=np.float32) if self.literal else None
         for scene, rows in self._groups(slots):
-            detection[rows] = self.encoder.detection(scene, states[rows])
             context[rows] = self.encoder.context(scene, states[rows], self.targets[slots[rows]])
+            if self.literal:
+                detection[rows] = self.encoder.detection(scene, states[rows])
         index = torch.from_numpy(slots).to(self.device)
+        context_tensor = torch.from_numpy(context).to(self.device)
+        memory = (self.prev_probs[index], (self.h[index], self.c[index]))
         with torch.no_grad(), one_thread():
-            logits, _, (h, c) = self.policy(torch.from_numpy(detection).to(self.device),
-                                            torch.from_numpy(context).to(self.device),
-                                            self.prev_probs[index], (self.h[index], self.c[index]))
+            if self.literal:
+                logits, _, (h, c) = self.policy.forward_reference(
+                    torch.from_numpy(detection).to(self.device), context_tensor, *memory)
+            else:
+                logits, _, (h, c) = self.policy.eval_head(self._gcn_part(slots, states), context_tensor,
+                                                          *memory)
             probs = torch.softmax(logits, dim=1)
         self.h[index] = h
         self.c[index] = c
         self.prev_probs[index] = probs
         return probs.double().cpu().numpy()
+
+    def _gcn_part(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
+        """The GCN's detection parts of the rows [B, N], from the table (the patterns one
+        step on fill the free rows of what it computes now)."""
+        offsets = np.asarray(self._state_offset, dtype=np.int64)[self.scene_key[slots]]
+        one_step_on = offsets[:, None] + self._state_moves[offsets + states]  # [B, 5]
+        return self.detection_parts.parts(self._state_pattern[offsets + states],
+                                          ahead=self._state_pattern[one_step_on.reshape(-1)])
 
     def _detected(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         detected = np.empty(len(slots), dtype=bool)
@@ -151,8 +188,12 @@ class OracleStopAgent(PolicyAgent):
 
 
 class NetworkJudge:
-    """The stop rule of DITA (``agents/stop_rules.py``): the trained judge's P(stop), one
-    forward pass for every detected row of the step.
+    """The stop rule of DITA (``agents/stop_rules.py``): the trained judge's P(stop).
+
+    The judge's input depends on (scene, state, target) only, so its P(stop) is kept in a
+    table per scene (float32 [S, N], NaN until computed; dropped when the weights change)
+    and each step runs one forward pass over the distinct detected cells not computed yet
+    (rows padded as ``Judge.forward`` does, so a row's value does not depend on the batch).
 
     ``encoder`` may use another box rule than the policy's (each network sees its inputs
     the way it was trained).
@@ -166,6 +207,9 @@ class NetworkJudge:
                                 f"the encoder gives {encoder.embed_dim}")
         self.judge = judge.eval()
         self.encoder = encoder
+        self._stop: dict[str, np.ndarray] = {}  # scene name -> P(stop) float32 [S, N]
+        self._version: tuple | None = None
+        self.literal = False  # every row through the judge, nothing kept (the baseline)
 
     def check(self, scene: Scene) -> None:
         width = self.encoder.frame_dim(scene)
@@ -174,13 +218,45 @@ class NetworkJudge:
                                 f"trained on {self.judge.config.frame_dim}; use a matching judge")
 
     def stop_probability(self, groups, count: int) -> np.ndarray:
-        inputs = np.empty((count, self.judge.config.input_dim), dtype=np.float32)
-        for scene, positions, states, targets in groups:
-            inputs[positions] = self.encoder.judge_input(scene, states, targets)
+        if self.literal:
+            inputs = np.empty((count, self.judge.config.input_dim), dtype=np.float32)
+            for scene, positions, states, targets in groups:
+                inputs[positions] = self.encoder.judge_input(scene, states, targets)
+            return self._judge(inputs).astype(np.float64)
+        version = weights_version(self.judge)
+        if version != self._version:
+            self._stop = {}
+            self._version = version
+        tables = [self._stop_table(scene) for scene, *_ in groups]
+        new_cells = []  # per group: the distinct (state, target) cells not computed yet
+        for table, (_, _, states, targets) in zip(tables, groups, strict=True):
+            unknown = np.isnan(table[states, targets])
+            cells = np.unique(np.stack([states[unknown], targets[unknown]], axis=1), axis=0)
+            new_cells.append((cells[:, 0], cells[:, 1]))
+        if sum(len(states) for states, _ in new_cells):
+            stop = self._judge(np.concatenate([
+                self.encoder.judge_input(scene, states, targets)
+                for (scene, *_), (states, targets) in zip(groups, new_cells, strict=True)]))
+            low = 0
+            for table, (states, targets) in zip(tables, new_cells, strict=True):
+                table[states, targets] = stop[low:low + len(states)]
+                low += len(states)
+        out = np.empty(count)
+        for table, (_, positions, states, targets) in zip(tables, groups, strict=True):
+            out[positions] = table[states, targets]
+        return out
+
+    def _judge(self, inputs: np.ndarray) -> np.ndarray:
+        """The judge's P(stop) float32 [R] for judge inputs [R, D]."""
         device = next(self.judge.parameters()).device
         with torch.no_grad(), one_thread():
-            stop = self.judge(torch.from_numpy(inputs).to(device))[:, 0]
-        return stop.double().cpu().numpy()
+            return self.judge(torch.from_numpy(inputs).to(device))[:, 0].cpu().numpy()
+
+    def _stop_table(self, scene: Scene) -> np.ndarray:
+        if scene.name not in self._stop:
+            self._stop[scene.name] = np.full((scene.num_states, self.encoder.num_classes), np.nan,
+                                             dtype=np.float32)
+        return self._stop[scene.name]
 
 
 class DitaAgent(PolicyAgent):
@@ -209,6 +285,12 @@ class DitaAgent(PolicyAgent):
         self.judge_draw = judge_draw
         if name is not None:
             self.name = name
+
+    def use_literal_networks(self) -> None:
+        """The policy and the trained judge as written (see ``PolicyAgent``)."""
+        super().use_literal_networks()
+        if isinstance(self.stop_rule, NetworkJudge):
+            self.stop_rule.literal = True
 
     def reset(self, slots, episodes, scenes) -> None:
         for scene in {id(s): s for s in scenes}.values():

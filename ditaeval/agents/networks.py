@@ -21,10 +21,12 @@ Two ways to compute the same forward pass:
 - ``forward``: the batched fast path. ``A X`` splits into a rank-1 term plus a constant
   (``A X = [(A 1) d^T | A Emb]``), so the first layer is ``relu((A 1) (W0_d d)^T + A Emb
   W0_e^T)``; the first three layers depend on d only, so identical detection rows of a
-  batch are computed once (``torch.unique``); with gradients off in eval mode, the last
-  layer's detection-only part ``A (H3 W3_h^T)`` is cached per detection pattern and
-  reused across calls while the weights stay unchanged, and ``final_mapping`` is folded
-  into the LSTM's input weights (one GEMM per step for all gates).
+  batch are computed once (``torch.unique``); with gradients off in eval mode the
+  detection-only part ``A (H3 W3_h^T)`` is computed by ``invariant_detection_part`` (a
+  pattern's row does not depend on the batch) and ``eval_head`` runs the rest with
+  ``final_mapping`` folded into the LSTM's input weights (one GEMM per step for all
+  gates). Evaluation keeps the detection part of every pattern it met in a table
+  (``agents/detection_table.py``), so a step is a gather plus ``eval_head``.
 """
 
 from __future__ import annotations
@@ -51,6 +53,12 @@ def pad_rows(x: torch.Tensor, minimum: int = MIN_INVARIANT_ROWS) -> torch.Tensor
     if missing <= 0:
         return x
     return torch.cat([x, x.new_zeros((missing, *x.shape[1:]))])
+
+
+def weights_version(module: nn.Module) -> tuple:
+    """Changes whenever a parameter of ``module`` is replaced or updated in place (an
+    optimiser step bumps its version): what evaluation computed from the weights is stale."""
+    return tuple((id(p), p._version) for p in module.parameters())
 
 
 def normalize_adjacency(adjacency: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -115,8 +123,7 @@ class MjolnirO(nn.Module):
         self.lstm = nn.LSTMCell(config.lstm_input, config.hidden_size)
         self.actor_linear = nn.Linear(config.hidden_size, config.num_actions)
         self.critic_linear = nn.Linear(config.hidden_size, 1)
-        self._pattern_cache: dict[bytes, torch.Tensor] = {}
-        self._pattern_cache_key: tuple | None = None
+        self._folded_version: tuple | None = None
         self._folded: tuple[torch.Tensor, torch.Tensor] | None = None
 
     # -- shared pieces -----------------------------------------------------------------------
@@ -164,34 +171,54 @@ class MjolnirO(nn.Module):
         bias = self.lstm.bias_ih + self.lstm.bias_hh + w_gcn @ self.final_mapping.bias
         return weight, bias
 
-    def _propagate(self, nodes: torch.Tensor, batch_invariant: bool = False) -> torch.Tensor:
-        """A @ x for every x of a batch [U, N, D].
-
-        Training: one [N, N] x [N, U*D] GEMM (faster than a broadcast batched matmul,
-        forward and backward). ``batch_invariant``: one equal-shaped GEMM per pattern, so a
-        pattern's result is bitwise the same whatever other patterns share the batch.
-        """
-        if batch_invariant:
-            return torch.matmul(self.A, nodes)
+    def _propagate(self, nodes: torch.Tensor) -> torch.Tensor:
+        """A @ x for every x of a batch [U, N, D]: one [N, N] x [N, U*D] GEMM (faster than
+        a broadcast batched matmul, forward and backward)."""
         u, n, d = nodes.shape
         flat = nodes.transpose(0, 1).reshape(n, u * d)
         return (self.A @ flat).reshape(n, u, d).transpose(0, 1)
 
-    def detection_part(self, patterns: torch.Tensor, batch_invariant: bool = False) -> torch.Tensor:
+    def detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
         """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
         n = self.config.num_classes
-        count = patterns.shape[0]
-        if batch_invariant:
-            patterns = pad_rows(patterns)
         ones_term = self.A.sum(dim=1)  # A 1, [N]
         w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
         constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
         h1 = F.relu(ones_term[None, :, None] * (patterns @ w0_detection.T)[:, None, :]
                     + constant[None])
-        h2 = F.relu(self.W1(self._propagate(h1, batch_invariant)))
-        h3 = F.relu(self.W2(self._propagate(h2, batch_invariant)))  # [U, N, 5]
+        h2 = F.relu(self.W1(self._propagate(h1)))
+        h3 = F.relu(self.W2(self._propagate(h2)))  # [U, N, 5]
         w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
-        return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)[:count]
+        return torch.matmul(self.A, h3 @ w3_nodes.T).squeeze(-1)
+
+    def invariant_detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
+        """``detection_part`` for evaluation (no gradients): [U, N] -> [U, N], each row
+        bitwise the same whatever other rows share the call.
+
+        Computed in blocks of ``MIN_INVARIANT_ROWS`` patterns (the last one padded), so every
+        GEMM has the same shape whatever U is and a pattern's arithmetic cannot depend on
+        its neighbours or on the number of patterns (``_detection_block``).
+        """
+        blocks = [self._detection_block(pad_rows(patterns[low:low + MIN_INVARIANT_ROWS]))
+                  for low in range(0, patterns.shape[0], MIN_INVARIANT_ROWS)]
+        return torch.cat(blocks)[:patterns.shape[0]]
+
+    def _detection_block(self, patterns: torch.Tensor) -> torch.Tensor:
+        """``detection_part`` of one block of patterns [U, N], node-major: with H [N, U, D]
+        each A-propagation is one [N, N] x [N, U*D] GEMM and W1, W2 act on N*U rows."""
+        n = self.config.num_classes
+        rows = patterns.shape[0]
+        ones_term = self.A.sum(dim=1)  # A 1, [N]
+        w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
+        constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
+        signal = patterns @ w0_detection.T  # [U, N+E]
+        width = signal.shape[1]
+        # In place where a fresh tensor would only be copied: same operations, same bits.
+        h1 = (ones_term[:, None, None] * signal[None]).add_(constant[:, None, :]).relu_()  # [N, U, N+E]
+        h2 = self.W1((self.A @ h1.reshape(n, rows * width)).reshape(n, rows, width)).relu_()
+        h3 = self.W2((self.A @ h2.reshape(n, rows * width)).reshape(n, rows, width)).relu_()
+        w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
+        return (self.A @ (h3 @ w3_nodes.T).reshape(n, rows)).T
 
     def training_detection_part(self, patterns: torch.Tensor,
                                 dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -219,26 +246,20 @@ class MjolnirO(nn.Module):
         w3_nodes = self.W3.weight[0, :self.config.gcn_node_out]
         return (self.A @ (h3 @ w3_nodes)).T
 
-    def _weights_key(self) -> tuple:
-        return tuple((id(p), p._version) for p in self.parameters())
-
-    def _refresh_eval_cache(self) -> None:
-        """Drop what was computed from other weights (any in-place update bumps a version)."""
-        key = self._weights_key()
-        if key != self._pattern_cache_key:
-            self._pattern_cache = {}
+    def eval_head(self, detection_part, context, prev_action_probs, hidden):
+        """``head`` without gradients for evaluation: the folded weights (recomputed when
+        the weights changed) and rows padded to ``MIN_INVARIANT_ROWS``, so a row's result
+        does not depend on the batch. Same arguments and results as ``head``."""
+        version = weights_version(self)
+        if version != self._folded_version:
             self._folded = self._folded_weights()
-            self._pattern_cache_key = key
-
-    def _cached_detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
-        rows = patterns.cpu().numpy()
-        keys = [row.tobytes() for row in rows]
-        missing = [index for index, k in enumerate(keys) if k not in self._pattern_cache]
-        if missing:
-            computed = self.detection_part(patterns[missing], batch_invariant=True)
-            for index, row in zip(missing, computed, strict=True):
-                self._pattern_cache[keys[index]] = row
-        return torch.stack([self._pattern_cache[k] for k in keys])
+            self._folded_version = version
+        batch = detection_part.shape[0]
+        logits, value, (h, c) = self.head(
+            pad_rows(detection_part), pad_rows(context.to(torch.float32)),
+            pad_rows(prev_action_probs.to(torch.float32)),
+            (pad_rows(hidden[0]), pad_rows(hidden[1])), self._folded)
+        return logits[:batch], value[:batch], (h[:batch], c[:batch])
 
     # -- forward passes ----------------------------------------------------------------------
     def forward(self, detection: torch.Tensor, context: torch.Tensor,
@@ -247,22 +268,16 @@ class MjolnirO(nn.Module):
 
         detection [B, N], context [B, N, 5], prev_action_probs [B, 6], hidden (h, c)
         [B, H] each -> logits [B, 6], value [B, 1], (h, c). Differentiable; in eval mode
-        with gradients off, GCN results are cached per detection pattern and the rows are
-        padded to ``MIN_INVARIANT_ROWS``, so a row's result does not depend on the batch.
+        with gradients off, ``invariant_detection_part`` and ``eval_head``, so a row's
+        result does not depend on the batch.
         """
         detection = detection.to(torch.float32)
         patterns, inverse = torch.unique(detection.detach(), dim=0, return_inverse=True)
         if self.training or torch.is_grad_enabled():
             return self.head(self.detection_part(patterns)[inverse], context.to(torch.float32),
                               prev_action_probs.to(torch.float32), hidden)
-        self._refresh_eval_cache()
-        batch = detection.shape[0]
-        unique_part = self._cached_detection_part(patterns.contiguous())
-        logits, value, (h, c) = self.head(
-            pad_rows(unique_part[inverse]), pad_rows(context.to(torch.float32)),
-            pad_rows(prev_action_probs.to(torch.float32)),
-            (pad_rows(hidden[0]), pad_rows(hidden[1])), self._folded)
-        return logits[:batch], value[:batch], (h[:batch], c[:batch])
+        unique_part = self.invariant_detection_part(patterns.contiguous())
+        return self.eval_head(unique_part[inverse], context, prev_action_probs, hidden)
 
     def forward_reference(self, detection: torch.Tensor, context: torch.Tensor,
                           prev_action_probs: torch.Tensor,

@@ -1,0 +1,72 @@
+"""Evaluation's table of the GCN's detection-only term, one row per detection pattern.
+
+The first three GCN layers and the detection-only part of the last one depend on the
+detection vector alone (``networks.py``), and evaluation's weights stay fixed, so every
+distinct pattern is computed once and a step only gathers rows. A scene is registered once
+(``register``: the pattern id of each of its states, one dict lookup per distinct pattern
+of the scene, none per step); ``parts(ids)`` computes the patterns among ``ids`` not yet
+computed in one batched call of ``MjolnirO.invariant_detection_part`` (a row's values do not
+depend on the batch, so neither the order episodes run in nor the batch size can change a
+number) and gathers. That call works in blocks of ``MIN_INVARIANT_ROWS`` patterns; the
+free rows of the last block, padding otherwise, compute patterns met one step ahead
+(``ahead``), so they are ready when the episodes get there. The computed rows are
+dropped when the weights change (a training run validates the same agent between
+optimiser steps).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ditaeval.agents.networks import MIN_INVARIANT_ROWS, MjolnirO, weights_version
+
+
+class DetectionPartTable:
+    """Detection patterns met so far (float32 [P, N]) and their detection parts [P, N]."""
+
+    def __init__(self, policy: MjolnirO):
+        self.policy = policy
+        n = policy.config.num_classes
+        self._index: dict[bytes, int] = {}
+        self._patterns = np.zeros((0, n), dtype=np.float32)
+        self._parts = torch.zeros(0, n, device=policy.A.device)
+        self._computed = np.zeros(0, dtype=bool)
+        self._version: tuple | None = None
+
+    def register(self, detected: np.ndarray) -> np.ndarray:
+        """int64 [S]: the pattern id of each row of ``detected`` (bool [S, N]), adding the
+        patterns not seen before (a dict over the rows' bytes: faster than sorting them)."""
+        known = len(self._index)
+        ids = np.array([self._index.setdefault(row.tobytes(), len(self._index))
+                        for row in np.ascontiguousarray(detected, dtype=bool)], dtype=np.int64)
+        added, first_row = np.unique(ids[ids >= known], return_index=True)
+        if len(added):
+            rows = detected[np.flatnonzero(ids >= known)[first_row]].astype(np.float32)
+            self._patterns = np.concatenate([self._patterns, rows])
+            self._parts = torch.cat([self._parts, self._parts.new_zeros(len(added), self._parts.shape[1])])
+            self._computed = np.concatenate([self._computed, np.zeros(len(added), dtype=bool)])
+        return ids
+
+    def parts(self, ids: np.ndarray, ahead: np.ndarray | None = None) -> torch.Tensor:
+        """float32 [B, N]: the detection parts of the pattern ids [B] (no gradients).
+
+        ahead: pattern ids likely needed soon; those not computed yet fill the free rows of
+        the last block of patterns computed now (lowest ids first).
+        """
+        version = weights_version(self.policy)
+        if version != self._version:
+            self._computed[:] = False
+            self._version = version
+        missing = np.unique(ids[~self._computed[ids]])
+        free = -len(missing) % MIN_INVARIANT_ROWS
+        if free and ahead is not None:
+            upcoming = np.setdiff1d(ahead[~self._computed[ahead]], missing)
+            missing = np.concatenate([missing, upcoming[:free]])
+        device = self._parts.device
+        if len(missing):
+            with torch.no_grad():
+                patterns = torch.from_numpy(self._patterns[missing]).to(device)
+                self._parts[torch.from_numpy(missing).to(device)] = self.policy.invariant_detection_part(patterns)
+            self._computed[missing] = True
+        return self._parts[torch.from_numpy(ids).to(device)]

@@ -5,7 +5,7 @@ scene build seconds, the second (cached) run, the time to load one built scene f
 binary cache, and for the real FloorPlan227 (when present beside the repo) the time of
 ``parse_scene`` (JSON) vs ``load_scene`` (cache) and their ratio.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_world_build.py --split test --jobs 2
+    OMP_NUM_THREADS=1 python benchmarks/bench_world_build.py --split test   # --jobs: one per CPU
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from ditaeval.world.build import build_builtin, default_jobs  # noqa: E402
 from ditaeval.world.builtin.generate import build_scene  # noqa: E402
 from ditaeval.world.cache import load_scene  # noqa: E402
-from ditaeval.world.commands import build_builtin  # noqa: E402
 from ditaeval.world.offline import parse_scene  # noqa: E402
 from ditaeval.world.source import World  # noqa: E402
 
@@ -40,7 +40,7 @@ def best_of(function, repeats: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split", default="test")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=int, default=default_jobs(), help="build processes (default: one per CPU)")
     parser.add_argument("--scenes", nargs="*", default=None, help="only these scenes")
     args = parser.parse_args()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import networkx as nx
 import numpy as np
@@ -10,6 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
+from ditaeval.world import build
+from ditaeval.world.build import build_builtin
 from ditaeval.world.builtin import BUILTIN_SCENES, GENERATOR_VERSION, ensure_scene
 from ditaeval.world.builtin.catalog import CATALOG, ROOM_PROGRAM
 from ditaeval.world.builtin.generate import COMPLETE_MARKER, build_scene, write_scene
@@ -168,6 +171,33 @@ def test_cli_build_export_and_read_back(tmp_path, cache_dir, living):
     again = runner.invoke(app, ["world", "export", "--scene", LIVING, "--out", str(out),
                                 "--cache-dir", str(cache_dir)])
     assert again.exit_code == 2 and "exists" in again.output
+
+
+def test_parallel_build_writes_the_same_files_as_one_process(tmp_path, world, living, bath):
+    parallel = World.open(None, tmp_path / "cache", 0)
+    seconds = build_builtin(parallel, [LIVING, BATH], jobs=2, progress=False)
+    assert set(seconds) == {LIVING, BATH} and all(s > 0 for s in seconds.values())
+    for name in (LIVING, BATH):  # the session world built them in this process, one by one
+        ours, theirs = parallel.scene_folder(name), world.scene_folder(name)
+        files = sorted(p.relative_to(theirs) for p in theirs.rglob("*") if p.is_file())
+        assert files == sorted(p.relative_to(ours) for p in ours.rglob("*") if p.is_file())
+        assert all((ours / f).read_bytes() == (theirs / f).read_bytes() for f in files)
+    cached = sorted((tmp_path / "cache" / "scenes").glob("*.npz"))
+    assert len(cached) == 2
+    assert all(f.read_bytes() == (world.cache_dir / "scenes" / f.name).read_bytes() for f in cached)
+
+
+def test_build_uses_every_cpu_by_default(tmp_path, monkeypatch):
+    used = []
+    monkeypatch.setattr(build, "default_jobs", lambda: 3)
+    monkeypatch.setattr(build, "_build_in_processes", lambda tasks, jobs, done: used.append(jobs))
+    build.build_builtin(World.open(None, tmp_path, 0), [LIVING, BATH, "FloorPlan1", "FloorPlan2"],
+                        progress=False)
+    assert used == [3]
+
+
+def test_default_jobs_is_the_cpus_this_process_may_use():
+    assert build.default_jobs() == len(os.sched_getaffinity(0))
 
 
 def test_cli_rejects_bad_input(cache_dir):

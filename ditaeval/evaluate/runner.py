@@ -35,6 +35,7 @@ from ditaeval.io import (
     sha256_bytes,
     sha256_file,
 )
+from ditaeval.world.build import build_missing
 from ditaeval.world.classes import split_scene_names
 from ditaeval.world.episodes import DEFAULT_PER_SCENE, EpisodeSpec, sample_episodes
 from ditaeval.world.source import World
@@ -177,6 +178,7 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
         raise DitaevalError(f"{len(names)} scenes x {config.per_scene} episodes per scene is more than "
                             f"{MAX_EPISODES} episodes for one run; lower --per-scene or split the "
                             f"scenes over several runs with --scenes")
+    build_missing(world, names, progress=progress)  # on every core, before the first load
     check_frame_features(config.agent, world, names)
     with _preparing(len(names), enabled=progress) as advance:  # loads (or builds) every scene
         specs = sample_episodes(world, names, config.per_scene, config.seed, on_scene=advance)

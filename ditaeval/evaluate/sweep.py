@@ -31,6 +31,7 @@ from ditaeval.evaluate.metrics import LONG_EPISODE, group_metrics, outcome_frame
 from ditaeval.evaluate.rollout import evaluate_episodes, record_line
 from ditaeval.evaluate.stats import holm_adjust, mcnemar_exact, paired_bootstrap
 from ditaeval.io import atomic_write_json, atomic_write_text, dumps_json, read_jsonl, sha256_bytes, sha256_file
+from ditaeval.world.build import build_missing
 from ditaeval.world.episodes import sample_episodes
 from ditaeval.world.source import World
 
@@ -376,6 +377,7 @@ class SweepEpisodes:
             except DitaevalError:
                 raise DitaevalError(f"{self.world.describe_short()} holds no scene of the {split} "
                                     f"split; name the scenes to use with --{split}-scenes") from None
+        build_missing(self.world, names)  # on every core, before the first load
         if frame_features:
             check_frame_features("dita", self.world, names)
         return names

@@ -23,6 +23,7 @@ from ditaeval.train.forward import PolicyForward
 from ditaeval.train.resume import RESUME_FILE, load_resume
 from ditaeval.train.rewards import RewardConfig
 from ditaeval.train.training_episodes import TrainingEpisodes, limit_per_room, parent_table
+from ditaeval.world.build import build_missing
 from ditaeval.world.classes import NUM_CLASSES
 from ditaeval.world.episodes import EpisodeSpec, sample_episodes
 from ditaeval.world.scene import Scene
@@ -120,6 +121,7 @@ def build_setup(options: TrainOptions) -> Setup:
     train_names = limit_per_room(world.scene_names("train", options.train_scenes),
                                  config.scenes_per_room)
     val_names = limit_per_room(world.scene_names("val", options.val_scenes), config.scenes_per_room)
+    build_missing(world, train_names + val_names)  # on every core, before the first load
     embeddings = world_embeddings(world)
     return Setup(world=world, train_names=train_names, val_names=val_names,
                  train_scenes=[world.load(name) for name in train_names],

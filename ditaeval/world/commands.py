@@ -10,6 +10,7 @@ import numpy as np
 import typer
 
 from ditaeval.cliutil import CacheDir, DataDir, Json, PerScene, Seed, WorldSeed, user_errors
+from ditaeval.world.build import build_builtin
 from ditaeval.world.classes import CLASS_INDEX, ROOM_TARGETS
 from ditaeval.world.episodes import (
     DEFAULT_PER_SCENE,
@@ -104,77 +105,13 @@ def episodes_command(
 
 # --- built-in world: build, export, compare (issue 3) --------------------------------------------
 
-def _build_one(args: tuple[str, int, str, str]) -> tuple[str, float, bool]:
-    """Worker: build one built-in scene and parse it into the binary cache.
-
-    Returns (name, seconds, whether it was built rather than found complete).
-    """
-    import time
-
-    from ditaeval.world.builtin import ensure_scene
-    from ditaeval.world.builtin.generate import is_complete
-    from ditaeval.world.cache import load_scene
-
-    name, world_seed, folder, cache_dir = args
-    start = time.perf_counter()
-    cached = is_complete(Path(folder))
-    ensure_scene(name, world_seed, Path(folder))
-    load_scene(folder, cache_dir)
-    return name, time.perf_counter() - start, not cached
-
-
-def build_builtin(world: World, names: list[str], jobs: int = 1, progress: bool = True) -> dict[str, float]:
-    """Build the named built-in scenes (``jobs`` processes) and parse them into the cache.
-
-    Returns the seconds each scene took to build (0 for a cache hit).
-    """
-    import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from ditaeval.errors import DitaevalError
-
-    if world.kind != "builtin":
-        raise DitaevalError("`world build` builds the built-in world; drop --data-dir")
-    if jobs < 1:
-        raise DitaevalError(f"--jobs must be at least 1 (got {jobs})")
-    tasks = [(name, world.world_seed, str(world.scene_folder(name)), str(world.cache_dir)) for name in names]
-    seconds: dict[str, float] = {}
-    columns = (TextColumn("[bold]building[/] {task.fields[scene]}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn())
-    with Progress(*columns, disable=not progress, transient=False) as bar:
-        task = bar.add_task("build", total=len(tasks), scene="")
-
-        def done(name: str, took: float, built: bool) -> None:
-            seconds[name] = took if built else 0.0
-            bar.update(task, advance=1, scene=name)
-
-        if jobs == 1 or len(tasks) <= 1:
-            for item in tasks:
-                done(*_build_one(item))
-        else:
-            env_threads = os.environ.get("OMP_NUM_THREADS")
-            os.environ["OMP_NUM_THREADS"] = "1"
-            try:
-                with ProcessPoolExecutor(max_workers=jobs) as pool:
-                    futures = [pool.submit(_build_one, item) for item in tasks]
-                    for future in as_completed(futures):
-                        done(*future.result())
-            finally:
-                if env_threads is None:
-                    os.environ.pop("OMP_NUM_THREADS", None)
-                else:
-                    os.environ["OMP_NUM_THREADS"] = env_threads
-    return seconds
-
-
 @world_app.command("build")
 @user_errors
 def build_command(
     split: Annotated[str | None, typer.Option("--split", help="train, test or val (default: all 140).")] = None,
     scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
-    jobs: Annotated[int, typer.Option("--jobs", help="Parallel build processes.")] = 1,
+    jobs: Annotated[int | None, typer.Option(
+        "--jobs", help="Parallel build processes (default: one per CPU).")] = None,
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
 ) -> None:
     """Generate built-in scenes into the cache (a second run is a cache hit)."""
@@ -228,7 +165,8 @@ def compare_command(
     split: Annotated[str, typer.Option("--split", help="Built-in scenes of this split.")] = "test",
     builtin_scenes: Annotated[list[str] | None, typer.Option(
         "--builtin-scenes", help="Only these built-in scenes (default: the split's scenes of the room).")] = None,
-    jobs: Annotated[int, typer.Option("--jobs", help="Parallel build processes.")] = 1,
+    jobs: Annotated[int | None, typer.Option(
+        "--jobs", help="Parallel build processes (default: one per CPU).")] = None,
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0, as_json: Json = False,
 ) -> None:
     """Realism statistics of built-in scenes beside a real scene of the same room type."""

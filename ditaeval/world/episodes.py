@@ -13,7 +13,6 @@ import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
-import networkx as nx
 import numpy as np
 
 from ditaeval.cliutil import check_seed
@@ -46,6 +45,8 @@ def optimal_lengths(scene: Scene, target_class: int) -> np.ndarray:
                 reverse = scene._cache["reverse_graph"] = scene.graph().reverse(copy=False)
             # Breadth-first layers from all goals at once on the reversed graph: layer k
             # holds the states k moves away from the nearest goal.
+            import networkx as nx  # here: the command line imports this module before checking arguments
+
             for distance, layer in enumerate(nx.bfs_layers(reverse, goals)):
                 lengths[layer] = distance + 1
         lengths.setflags(write=False)

@@ -10,11 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import networkx as nx
 import numpy as np
 
 from ditaeval.world.classes import NUM_CLASSES
+
+if TYPE_CHECKING:
+    import networkx as nx
 
 # Actions, in the original order; index 5 is Done.
 ACTIONS: tuple[str, ...] = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown", "Done")
@@ -211,6 +214,8 @@ class Scene:
 
     def graph(self) -> nx.DiGraph:
         """The navigation graph: an edge for every action that changes the state."""
+        import networkx as nx  # here: the command line imports this module before checking arguments
+
         graph = nx.DiGraph()
         graph.add_nodes_from(range(self.num_states))
         sources = np.repeat(np.arange(self.num_states), 5)
@@ -221,4 +226,6 @@ class Scene:
 
     def keyed_graph(self) -> nx.DiGraph:
         """The navigation graph with state keys as nodes (the form of graph.json)."""
+        import networkx as nx
+
         return nx.relabel_nodes(self.graph(), dict(enumerate(self.state_keys)))

@@ -10,7 +10,6 @@ import socket
 import struct
 import subprocess
 import sys
-import time
 import zipfile
 from pathlib import Path
 
@@ -209,10 +208,8 @@ def test_2_the_lock_is_released_when_its_process_dies(tmp_path):
 
 # -- 3. bounded work -----------------------------------------------------------------------------
 def test_3_unbounded_runs_are_refused_at_once(tmp_path, reference_data, cache_dir, monkeypatch):
-    started = time.perf_counter()
     one_line_error(invoke("run", "--per-scene", 1_000_000_000, "--out", tmp_path / "a"),
-                   "Invalid value for '--per-scene'", "10000")
-    assert time.perf_counter() - started < 1
+                   "Invalid value for '--per-scene'", "10000")  # while parsing: nothing loaded
     monkeypatch.setattr(runner_module, "MAX_EPISODES", 10)
     one_line_error(invoke("run", "--split", "test", "--agent", "random", "--data-dir", reference_data,
                           "--per-scene", 11, "--out", tmp_path / "b", "--cache-dir", cache_dir),
@@ -344,10 +341,9 @@ def test_5_6_the_viewer_refuses_bad_ports_and_warns_of_other_hosts(finished, tmp
 # -- 6. silent acceptance ------------------------------------------------------------------------
 @pytest.mark.parametrize("value", ["nan", "inf", "-1", "2.5"])
 def test_6_a_threshold_out_of_range_is_a_usage_error(tmp_path, value):
-    started = time.perf_counter()
     one_line_error(invoke("run", f"--threshold={value}", "--out", tmp_path / "run"),
                    "Invalid value for '--threshold'")
-    assert time.perf_counter() - started < 1 and not (tmp_path / "run").exists()  # nothing loaded
+    assert not (tmp_path / "run").exists()
 
 
 def test_6_a_grid_point_at_infinity_is_one_line(reference_data, tmp_path, cache_dir):
@@ -444,6 +440,8 @@ def test_10_usage_errors_of_the_console_script_are_one_line_before_heavy_imports
     result = subprocess.run([sys.executable, "-m", "ditaeval.cli", "run", "--threshold", "nan"],
                             capture_output=True, text=True)
     assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
-    imported = subprocess.run([sys.executable, "-c", "import sys, ditaeval.cli; print('torch' in sys.modules)"],
-                              capture_output=True, text=True).stdout
-    assert imported.strip() == "False"  # what made a usage error take 4 s
+    for args in (["run", "--split", "nope"], ["run", "--agent", "nope"], ["run", "--seed", "-5"]):
+        probe = ("import sys\nfrom ditaeval.cli import main\nsys.argv = ['ditaeval', *sys.argv[1:]]\n"
+                 "try:\n    main()\nexcept SystemExit:\n    pass\nprint('torch' in sys.modules)")
+        imported = subprocess.run([sys.executable, "-c", probe, *args], capture_output=True, text=True).stdout
+        assert imported.strip() == "False", args  # torch (seconds to import) is not loaded to refuse them

@@ -353,9 +353,10 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
             losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
             stop_if_non_finite({name: value.detach() for name, value in losses.items()}, "the policy's")
             learner.optimizer.step()
-            stop_if_non_finite(dict(learner.policy.named_parameters()), "the policy's weight")
             for name, value in losses.items():
                 totals[name] = totals.get(name, 0.0) + float(value.detach())
+    # Once per update: a step that made a weight non-finite makes the next step's loss so.
+    stop_if_non_finite(dict(learner.policy.named_parameters()), "the policy's weight")
     learner.hidden = (learner.hidden[0].detach(), learner.hidden[1].detach())
     steps = sum(len(epoch) for epoch in schedule)
     return {name: total / steps for name, total in totals.items()}

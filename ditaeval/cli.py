@@ -14,7 +14,7 @@ from ditaeval.cliutil import OneLineUsageErrors
 from ditaeval.evaluate.ablate_commands import ablate_app
 from ditaeval.evaluate.commands import compare_command, report_command, run_command
 from ditaeval.evaluate.failure_commands import failures_command
-from ditaeval.train.commands import train_command
+from ditaeval.train.commands import sweep_app, train_command
 from ditaeval.viewer.commands import view_app
 from ditaeval.world.commands import episodes_command, world_app
 
@@ -28,6 +28,7 @@ app.command("report")(report_command)
 app.command("failures")(failures_command)
 app.add_typer(ablate_app, name="ablate")
 app.command("train")(train_command)
+app.add_typer(sweep_app, name="sweep")
 app.add_typer(view_app, name="view")
 app.add_typer(world_app, name="world")
 app.command("episodes")(episodes_command)

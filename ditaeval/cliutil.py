@@ -112,3 +112,8 @@ DataDir = Annotated[Path | None, typer.Option(
 CacheDir = Annotated[Path | None, typer.Option(
     "--cache-dir", help="Cache folder (default $DITAEVAL_CACHE, else the user cache dir).")]
 Json = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+EngineName = Annotated[str, typer.Option(
+    "--engine", help="Where a sweep's cells run: local (here, in turn) or ray (one Ray task per cell).")]
+Address = Annotated[str | None, typer.Option(
+    "--address", help="Ray cluster to run the cells on (auto or HOST:PORT; default: a local "
+                      "instance with this machine's CPUs).")]

@@ -84,3 +84,45 @@ def test_engine_options_are_checked_before_any_work(tmp_path):
     assert not (tmp_path / "x").exists()
     result = invoke("ablate", "threshold", "--address", "auto", "--out", tmp_path / "y")
     assert result.exit_code == 2 and "--address applies to --engine ray only" in result.output
+
+
+# -- ditaeval sweep train -------------------------------------------------------------------------
+def _sweep_train(out, reference_data, cache_dir, *extra):
+    return invoke("sweep", "train", "--agent", "mjolnir-o", "--preset", "smoke", "--seeds", "0,1",
+                  "--data-dir", reference_data, "--cache-dir", cache_dir, "--train-scenes", "FloorPlan227",
+                  "--val-scenes", "FloorPlan227", "--out", out, *extra)
+
+
+def test_sweep_train_on_ray_equals_local_and_skips_finished_seeds(ray_instance, tmp_path, reference_data,
+                                                                  cache_dir):
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    result = _sweep_train(local, reference_data, cache_dir)
+    assert result.exit_code == 0, result.output
+    assert _sweep_train(on_ray, reference_data, cache_dir, "--engine", "ray").exit_code == 0
+    for name in ("train_sweep.csv", "train_sweep.md", "cells/seed=0.jsonl", "cells/seed=1.jsonl",
+                 "seed-1/logs/val.jsonl", "seed-1/logs/train.jsonl"):
+        assert (on_ray / name).read_bytes() == (local / name).read_bytes(), name
+    from ditaeval.agents.checkpoints import read_checkpoint
+
+    # The same weights (the metadata differs only in the --out each training recorded).
+    weights = {(where, seed): read_checkpoint(where / f"seed-{seed}" / "policy.safetensors")[1]["tensors_sha256"]
+               for where in (local, on_ray) for seed in (0, 1)}
+    assert weights[local, 0] == weights[on_ray, 0] and weights[local, 1] == weights[on_ray, 1]
+    assert weights[local, 0] != weights[local, 1]
+    table = (local / "train_sweep.csv").read_text().splitlines()
+    assert table[0].startswith("seed,best_val_sr") and len(table) == 3
+    # Each seed's checkpoint records the single training that remakes it.
+    _, metadata = read_checkpoint(local / "seed-1" / "policy.safetensors")
+    assert "--seed 1" in metadata["training"]["command"] and "seed-1" in metadata["training"]["command"]
+    # A rerun trains nothing: finished seeds are read back.
+    kept = (on_ray / "seed-0" / "policy.safetensors").stat().st_mtime_ns
+    assert _sweep_train(on_ray, reference_data, cache_dir, "--engine", "ray").exit_code == 0
+    assert (on_ray / "seed-0" / "policy.safetensors").stat().st_mtime_ns == kept
+
+
+def test_sweep_train_refuses_bad_seed_lists(tmp_path):
+    for seeds, message in (("0,x", "comma-separated whole numbers"), ("1,1", "distinct seeds"),
+                           ("-1", "distinct seeds")):
+        result = invoke("sweep", "train", "--seeds", seeds, "--out", tmp_path / "s")
+        assert result.exit_code == 2 and message in result.output, seeds
+    assert not (tmp_path / "s").exists()

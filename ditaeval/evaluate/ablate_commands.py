@@ -9,9 +9,11 @@ import typer
 
 from ditaeval.cliutil import (
     MAX_PER_SCENE,
+    Address,
     BatchSize,
     CacheDir,
     DataDir,
+    EngineName,
     PerScene,
     Seed,
     WorldSeed,
@@ -32,13 +34,6 @@ TestScenes = Annotated[list[str] | None, typer.Option(
     "--test-scenes", help="Scenes to report on (default: the test split).")]
 TrainScenes = Annotated[list[str] | None, typer.Option(
     "--train-scenes", help="Scenes to collect training states in (default: the train split).")]
-
-
-EngineName = Annotated[str, typer.Option(
-    "--engine", help="Where the cells run: local (here, in turn) or ray (one Ray task per cell).")]
-Address = Annotated[str | None, typer.Option(
-    "--address", help="Ray cluster to run the cells on (auto or HOST:PORT; default: a local "
-                      "instance with this machine's CPUs).")]
 
 
 def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, test_scenes,

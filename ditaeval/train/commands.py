@@ -9,11 +9,22 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Seed, WorldSeed, number, user_errors
+from ditaeval.cliutil import SEED_MAX, Address, CacheDir, DataDir, EngineName, Seed, WorldSeed, number, user_errors
 from ditaeval.errors import DitaevalError
 from ditaeval.train.config import PRESETS, preset
 
 AgentOption = Annotated[str, typer.Option("--agent", help="mjolnir-o or dita (policy + judge).")]
+PresetOption = Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRESETS)}.")]
+BoxOption = Annotated[str | None, typer.Option(
+    "--box", help="Box rule: largest or mean (default: largest for dita, mean for mjolnir-o).")]
+FocalGamma = Annotated[float | None, number(
+    "--focal-gamma", help="Focal loss gamma of the judge (0 .. 10, default 0.7).", low=0.0, high=10.0)]
+DeviceOption = Annotated[str, typer.Option("--device", help="cpu or cuda.")]
+DitaShaping = Annotated[bool, typer.Option("--dita-shaping", help="Add DITA's episode shaping to the rewards.")]
+TrainScenes = Annotated[str | None, typer.Option(
+    "--train-scenes", help="Comma-separated training scenes (default: the train split).")]
+ValScenes = Annotated[str | None, typer.Option(
+    "--val-scenes", help="Comma-separated validation scenes (default: the val split).")]
 
 
 def _scene_list(value: str | None, option: str) -> list[str] | None:
@@ -36,30 +47,11 @@ def _command_line(pairs: list[tuple[str, object]]) -> str:
     return " ".join(shlex.quote(w) for w in words)
 
 
-@user_errors
-def train_command(
-    agent: AgentOption = "dita",
-    preset_name: Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRESETS)}.")] = "reduced",
-    box: Annotated[str | None, typer.Option(
-        "--box", help="Box rule: largest or mean (default: largest for dita, mean for mjolnir-o).")] = None,
-    focal_gamma: Annotated[float | None, number(
-        "--focal-gamma", help="Focal loss gamma of the judge (0 .. 10, default 0.7).", low=0.0, high=10.0)] = None,
-    seed: Seed = 0,
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="Output folder (default: a new folder under runs/).")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue the training in --out.")] = False,
-    device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
-    dita_shaping: Annotated[bool, typer.Option(
-        "--dita-shaping", help="Add DITA's episode shaping to the rewards.")] = False,
-    train_scenes: Annotated[str | None, typer.Option(
-        "--train-scenes", help="Comma-separated training scenes (default: the train split).")] = None,
-    val_scenes: Annotated[str | None, typer.Option(
-        "--val-scenes", help="Comma-separated validation scenes (default: the val split).")] = None,
-    data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
-) -> None:
-    """Train a policy (and DITA's judge) with batched A2C; keep the best by validation SR."""
+def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
+                   train_scenes, val_scenes, data_dir, cache_dir, world_seed):
+    """The ``TrainOptions`` of ``ditaeval train``'s arguments (checked; the command line the
+    checkpoints record)."""
     from ditaeval.train.state import AGENTS, TrainOptions
-    from ditaeval.train.trainer import train
 
     if agent not in AGENTS:
         raise DitaevalError(f"unknown agent {agent!r} to train: use one of {', '.join(AGENTS)}")
@@ -83,11 +75,35 @@ def train_command(
         ("--device", device if device != "cpu" else None), ("--dita-shaping", dita_shaping),
         ("--train-scenes", train_scenes), ("--val-scenes", val_scenes),
         ("--data-dir", data_dir), ("--world-seed", world_seed or None)])
-    options = TrainOptions(agent=agent, config=config, out=out, box_rule=box, seed=seed,
-                           resume=resume, device=device, command=command,
-                           data_dir=data_dir, cache_dir=cache_dir, world_seed=world_seed,
-                           train_scenes=_scene_list(train_scenes, "--train-scenes"),
-                           val_scenes=_scene_list(val_scenes, "--val-scenes"))
+    return TrainOptions(agent=agent, config=config, out=out, box_rule=box, seed=seed,
+                        resume=resume, device=device, command=command,
+                        data_dir=data_dir, cache_dir=cache_dir, world_seed=world_seed,
+                        train_scenes=_scene_list(train_scenes, "--train-scenes"),
+                        val_scenes=_scene_list(val_scenes, "--val-scenes"))
+
+
+@user_errors
+def train_command(
+    agent: AgentOption = "dita",
+    preset_name: PresetOption = "reduced",
+    box: BoxOption = None,
+    focal_gamma: FocalGamma = None,
+    seed: Seed = 0,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Output folder (default: a new folder under runs/).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the training in --out.")] = False,
+    device: DeviceOption = "cpu",
+    dita_shaping: DitaShaping = False,
+    train_scenes: TrainScenes = None,
+    val_scenes: ValScenes = None,
+    data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
+) -> None:
+    """Train a policy (and DITA's judge) with batched A2C; keep the best by validation SR."""
+    from ditaeval.train.trainer import train
+
+    options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
+                             train_scenes, val_scenes, data_dir, cache_dir, world_seed)
+    config = options.config
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]train {task.fields[agent]}"), BarColumn(),
@@ -108,3 +124,58 @@ def train_command(
     typer.echo(f"trained {agent} ({config.preset}): {result.episodes} episodes, "
                f"{result.env_steps} env steps, {result.wall_seconds:.1f} s; best val SR "
                f"{result.best_val_sr:.3f} at {result.best_episodes} episodes -> {result.out}")
+
+
+MAX_SEEDS = 100
+sweep_app = typer.Typer(no_args_is_help=True, help="Sweeps of trainings (one cell per seed; local or Ray).")
+
+
+@sweep_app.command("train")
+@user_errors
+def sweep_train_command(
+    agent: AgentOption = "dita",
+    seeds: Annotated[str, typer.Option("--seeds", help="Comma-separated training seeds, e.g. 0,1,2.")] = "0,1,2",
+    preset_name: PresetOption = "reduced",
+    box: BoxOption = None,
+    focal_gamma: FocalGamma = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Sweep folder (default runs/sweep-train-<agent>-<preset>).")] = None,
+    device: DeviceOption = "cpu",
+    dita_shaping: DitaShaping = False,
+    train_scenes: TrainScenes = None,
+    val_scenes: ValScenes = None,
+    data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
+    engine: EngineName = "local",
+    address: Address = None,
+) -> None:
+    """Train the same configuration once per seed; a rerun skips finished seeds and resumes
+    interrupted ones. Writes seed-K/ (each a `ditaeval train` folder) and train_sweep.md/.csv."""
+    from ditaeval.evaluate.engines import Engine
+
+    chosen = Engine(engine, address)
+    seed_list = _seed_list(seeds)
+    out = out or Path("runs") / f"sweep-train-{agent}-{preset_name}"
+    base = _train_options(agent, preset_name, box, focal_gamma, seed_list[0], out, False, device, dita_shaping,
+                          train_scenes, val_scenes, data_dir, cache_dir, world_seed)
+
+    def command_for(seed: int, folder: Path) -> str:
+        return _train_options(agent, preset_name, box, focal_gamma, seed, folder, False, device, dita_shaping,
+                              train_scenes, val_scenes, data_dir, cache_dir, world_seed).command
+
+    from ditaeval.train.seed_sweep import seed_sweep
+
+    seed_sweep(base, seed_list, out, command_for, chosen)
+    typer.echo((out / "train_sweep.md").read_text(encoding="utf-8"))
+    typer.echo(f"-> {out}/train_sweep.md, train_sweep.csv, seed-*/")
+
+
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise DitaevalError(f"--seeds {text!r}: give comma-separated whole numbers, e.g. 0,1,2") from None
+    if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= s <= SEED_MAX for s in seeds):
+        raise DitaevalError(f"--seeds {text!r}: distinct seeds in 0 .. {SEED_MAX}, e.g. 0,1,2")
+    if len(seeds) > MAX_SEEDS:
+        raise DitaevalError(f"--seeds: {len(seeds)} seeds; a sweep takes at most {MAX_SEEDS}")
+    return seeds

@@ -1,0 +1,101 @@
+"""``ditaeval sweep train``: the same training once per seed, each seed a cell of a sweep.
+
+The cells run on the sweep engines of ``evaluate/engines.py`` (here in turn, or one Ray
+task per seed) and are stored by ``evaluate/sweep.CellStore``: ``cells/seed=K.jsonl`` holds
+the seed's summary once its training finished, ``seed-K/`` its checkpoints and logs. A rerun
+skips finished seeds, resumes a seed stopped mid-way from its ``resume.pt`` and restarts
+one stopped before its first validation. ``train_sweep.md`` / ``.csv``: best and last
+validation SR per seed, with the mean over seeds and its 95% t-interval.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from ditaeval.evaluate.engines import LOCAL, Engine
+from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
+from ditaeval.io import atomic_write_text, read_jsonl
+from ditaeval.train.resume import RESUME_FILE
+from ditaeval.train.state import TrainOptions
+
+SUMMARY_FIELDS = ("seed", "best_val_sr", "best_episodes", "last_val_sr", "episodes", "env_steps", "updates")
+
+
+def seed_folder(out: Path, seed: int) -> Path:
+    return Path(out) / f"seed-{seed}"
+
+
+def train_seed(options: TrainOptions) -> dict:
+    """Train (or resume) one seed into ``options.out`` and return its summary (no wall time,
+    so the summary is the same on every engine and machine)."""
+    from ditaeval.train.trainer import train
+
+    folder = Path(options.out)
+    if not (folder / "training.json").is_file():
+        train(replace(options, resume=(folder / RESUME_FILE).is_file()))
+    record = json.loads((folder / "training.json").read_text(encoding="utf-8"))
+    validations = read_jsonl(folder / "logs" / "val.jsonl")
+    return {"seed": options.seed, "best_val_sr": record["best_val_sr"], "best_episodes": record["best_episodes"],
+            "last_val_sr": validations[-1]["sr"], "episodes": record["steps"]["episodes"],
+            "env_steps": record["steps"]["env_steps"], "updates": record["steps"]["updates"]}
+
+
+def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Callable[[int, Path], str],
+               engine: Engine = LOCAL) -> pd.DataFrame:
+    """Train ``base`` once per seed (``base.seed``, ``base.out`` and ``base.command`` are
+    replaced; ``command_for(seed, folder)`` is the single-training command each records);
+    write ``train_sweep.md`` / ``.csv`` under ``out`` and return the per-seed table."""
+    store = CellStore(out, {"sweep": "train", "agent": base.agent, "box_rule": base.box,
+                            "config": base.config.to_json(), "data_dir": str(base.data_dir or ""),
+                            "world_seed": base.world_seed, "train_scenes": base.train_scenes,
+                            "val_scenes": base.val_scenes})
+    cells = [Cell(f"seed={seed}", "train", {"seed": seed}) for seed in seeds]
+
+    def evaluate(cell: Cell, on_record) -> list[dict]:
+        seed = cell.settings["seed"]
+        folder = seed_folder(out, seed)
+        summary = train_seed(replace(base, seed=seed, out=folder, command=command_for(seed, folder)))
+        on_record(summary)
+        return [summary]
+
+    results = run_cells(store, cells, lambda cell: 1, evaluate, f"train {base.agent} x {len(seeds)} seeds",
+                        engine=engine)
+    table = pd.DataFrame([results[cell.name][0] for cell in cells], columns=list(SUMMARY_FIELDS))
+    write_sweep_tables(table, base, out)
+    return table
+
+
+def mean_interval(values: np.ndarray) -> tuple[float, float, float]:
+    """Mean and 95% t-interval over seeds (NaN interval below two seeds)."""
+    values = np.asarray(values, dtype=np.float64)
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, math.nan, math.nan
+    if np.all(values == values[0]):  # no spread: the t-interval is the point itself
+        return mean, mean, mean
+    low, high = stats.t.interval(0.95, len(values) - 1, loc=mean, scale=stats.sem(values))
+    return mean, float(low), float(high)
+
+
+def write_sweep_tables(table: pd.DataFrame, base: TrainOptions, out: Path) -> None:
+    table.to_csv(Path(out) / "train_sweep.csv", index=False, float_format="%.6g")
+    lines = [f"# {base.agent}, preset {base.config.preset}: {len(table)} training seeds", "",
+             "Validation SR (percent) of each seed's training; the mean over seeds with its 95% "
+             "t-interval.", "", "| seed | best val SR | at episodes | last val SR | episodes | env steps |",
+             "|---:|---:|---:|---:|---:|---:|"]
+    for row in table.itertuples():
+        lines.append(f"| {row.seed} | {100 * row.best_val_sr:.1f} | {row.best_episodes} | "
+                     f"{100 * row.last_val_sr:.1f} | {row.episodes} | {row.env_steps} |")
+    for column, label in (("best_val_sr", "best"), ("last_val_sr", "last")):
+        mean, low, high = mean_interval(table[column].to_numpy())
+        bounds = "" if math.isnan(low) else f" [{100 * low:.1f}, {100 * high:.1f}]"
+        lines.append(f"\nMean {label} val SR: {100 * mean:.1f}{bounds} over {len(table)} seeds.")
+    atomic_write_text(Path(out) / "train_sweep.md", "\n".join(lines) + "\n")

@@ -26,7 +26,9 @@ area_scale=$(python -c "from ditaeval.agents.checkpoints import load_judge; \
 print(load_judge('checkpoints/dita/judge.safetensors').model.config.area_scale)")
 ditaeval ablate gamma --area-scale "$area_scale" --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-gamma
 ditaeval ablate judge --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-judge --resume
-for name in threshold box box-dita gamma judge; do
+# The judge against the gate on all 1000 test episodes (the acceptance test of the judge).
+ditaeval ablate judge --per-scene 25 --out runs/ablate-judge-1000 --resume
+for name in threshold box box-dita gamma judge judge-1000; do
   mkdir -p "reports/ablations/$name"
   find "runs/ablate-$name" -maxdepth 1 -type f \( -name '*.md' -o -name '*.csv' -o -name '*.png' \) \
     -exec cp {} "reports/ablations/$name/" \;

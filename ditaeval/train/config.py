@@ -98,7 +98,7 @@ PAPER = TrainConfig(
 
 REDUCED = TrainConfig(
     preset="reduced",
-    total_episodes=40_000,
+    total_episodes=64_000,
     num_envs=64,
     rollout_steps=32,
     gae_lambda=0.95,

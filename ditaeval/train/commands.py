@@ -98,7 +98,7 @@ def train_command(
     val_scenes: ValScenes = None,
     data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
 ) -> None:
-    """Train a policy (and DITA's judge) with batched A2C; keep the best by validation SR."""
+    """Train a policy (and DITA's judge) with batched PPO or A2C; keep the best by validation SR."""
     from ditaeval.train.trainer import train
 
     options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,

@@ -43,19 +43,21 @@ LOCAL = Engine()
 
 
 def run_tasks(engine: Engine, cells: list, evaluate: Callable, finished: Callable,
-              on_record: Callable[[dict], None]) -> None:
+              on_record: Callable[[dict], None], started: Callable = lambda cell: None) -> None:
     """Evaluate every cell (``evaluate(cell, on_record) -> records``) and call
     ``finished(cell, records)`` for each, in the driver.
 
-    local: in order, ``on_record`` per episode. ray: as the tasks finish; ``on_record`` is
-    not called (the records come back whole). Raises one ``DitaevalError`` naming the cells
-    that failed, after the others were handed to ``finished``.
+    local: in order, ``started(cell)`` before each, ``on_record`` as its episodes finish.
+    ray: as the tasks finish, ``on_record`` for each record of a cell when it comes back.
+    Raises one ``DitaevalError`` naming the cells that failed, after the others were handed
+    to ``finished``.
     """
     if engine.name == "local":
         for cell in cells:
+            started(cell)
             finished(cell, evaluate(cell, on_record))
         return
-    failures = _run_on_ray(engine, cells, evaluate, finished)
+    failures = _run_on_ray(engine, cells, evaluate, finished, on_record)
     if failures:
         name, error = next(iter(failures.items()))
         raise DitaevalError(f"{len(failures)} of {len(cells)} cells failed on Ray (first: {name}: "
@@ -79,7 +81,8 @@ def _ray():
     return ray
 
 
-def _run_on_ray(engine: Engine, cells: list, evaluate: Callable, finished: Callable) -> dict[str, str]:
+def _run_on_ray(engine: Engine, cells: list, evaluate: Callable, finished: Callable,
+                on_record: Callable[[dict], None]) -> dict[str, str]:
     ray = _ray()
     started_here = not ray.is_initialized()
     if started_here:
@@ -106,6 +109,8 @@ def _run_on_ray(engine: Engine, cells: list, evaluate: Callable, finished: Calla
             except ray.exceptions.RayError as err:
                 failures[cell.name] = _first_line(err)
                 continue
+            for record in records:
+                on_record(record)
             finished(cell, records)
         return failures
     finally:

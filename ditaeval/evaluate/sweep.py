@@ -153,7 +153,7 @@ def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[
     on ``engine`` (``engines.py``: here, or one Ray task per cell).
 
     evaluate(cell, on_record) returns the cell's records in episode-id order and calls
-    on_record once per finished episode (it moves the bar; on Ray a finished cell does).
+    on_record once per finished episode (it moves the bar).
     Each finished cell is saved at once, so an interrupted sweep keeps it.
     """
     from rich.progress import (
@@ -180,16 +180,15 @@ def run_cells(store: CellStore, cells: list[Cell], episodes_per_cell: Callable[[
         task = bar.add_task(description, total=max(total, 1), cell="")
         if not todo:
             bar.update(task, completed=1, cell=f"{len(cells)} cells reused")
+        elif engine.name != "local":
+            bar.update(task, cell=f"{len(todo)} cells on {engine.name}")
+
         def finished(cell: Cell, records: list[dict]) -> None:
             store.save(cell, records)
             results[cell.name] = records
-            if engine.name != "local":
-                bar.advance(task, len(records))
-            bar.update(task, cell=cell.name)
 
-        if todo:
-            bar.update(task, cell=todo[0].name if engine.name == "local" else f"{len(todo)} cells on {engine.name}")
-        run_tasks(engine, todo, evaluate, finished, lambda _record: bar.advance(task))
+        run_tasks(engine, todo, evaluate, finished, on_record=lambda _record: bar.advance(task),
+                  started=lambda cell: bar.update(task, cell=cell.name))
     return results
 
 

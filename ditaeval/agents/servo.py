@@ -48,6 +48,7 @@ from ditaeval.world.scene import (
     ROTATE_RIGHT,
     ROTATIONS,
     Scene,
+    move_rules,
 )
 
 SERVO_BOX_RULE = "largest"
@@ -93,8 +94,9 @@ def _cell(scene: Scene, state: int) -> tuple[int, int]:
 
 
 def _ahead(cell: tuple[int, int], heading: int) -> tuple[int, int]:
-    radians = np.deg2rad(heading)
-    return cell[0] + int(np.round(np.sin(radians))), cell[1] + int(np.round(np.cos(radians)))
+    """The cell a MoveAhead on ``heading`` would reach (the world's motion rule)."""
+    x, z, _, _ = move_rules(cell[0] * GRID_STEP, cell[1] * GRID_STEP, heading, 0)[MOVE_AHEAD]
+    return int(round(x / GRID_STEP)), int(round(z / GRID_STEP))
 
 
 def _turns_toward(heading: int, wanted: int) -> int:

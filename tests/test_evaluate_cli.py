@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+from cli_checks import one_line_error
 from typer.testing import CliRunner
 
 from ditaeval.agents import shipped
@@ -35,15 +36,6 @@ def runs(reference_data, tmp_path_factory):
         result = invoke(*run_args(reference_data, root / agent, agent))
         assert result.exit_code == 0, result.output
     return root
-
-
-def assert_one_line_error(result, *fragments):
-    assert result.exit_code == 2, result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    assert "Traceback" not in result.output
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
 
 
 def test_run_writes_the_run_folder(runs):
@@ -211,28 +203,28 @@ def test_report_writes_markdown_and_figures(runs, tmp_path):
 
 def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
     data = reference_data
-    assert_one_line_error(invoke(*run_args(data, tmp_path / "a", "walker")), "unknown agent")
-    assert_one_line_error(invoke("run", "--split", "holdout", "--agent", "random", "--data-dir", data),
-                          "unknown split")
-    assert_one_line_error(invoke("run", "--agent", "random", "--data-dir", data, "--scenes",
-                                 "FloorPlan230"), "unknown scene FloorPlan230")
-    assert_one_line_error(invoke(*run_args(data, tmp_path / "b", "dita")),
-                          "dita cannot run", "frame features", "mjolnir-o", "random", "oracle")
-    assert_one_line_error(invoke(*run_args(data, tmp_path / "c", "mjolnir-o", "--policy",
-                                           tmp_path / "none.safetensors")), "no such policy checkpoint")
-    assert_one_line_error(invoke(*run_args(data, tmp_path / "d", "random", "--policy", "x")),
-                          "does not apply")
-    assert_one_line_error(invoke(*run_args(data, runs / "random")), "already holds a run", "--resume")
-    assert_one_line_error(invoke(*run_args(data, runs / "random", "random", "--resume", "--seed", 3)),
-                          "other settings", "seed")
-    assert_one_line_error(invoke(*run_args(data, tmp_path / "e", "random", "--per-scene", 0)),
-                          "per-scene")
-    assert_one_line_error(invoke("compare", runs / "random", tmp_path), "not a run folder")
-    assert_one_line_error(invoke("report", tmp_path / "nothing"), "no such run folder")
+    one_line_error(invoke(*run_args(data, tmp_path / "a", "walker")), "unknown agent")
+    one_line_error(invoke("run", "--split", "holdout", "--agent", "random", "--data-dir", data),
+                   "unknown split")
+    one_line_error(invoke("run", "--agent", "random", "--data-dir", data, "--scenes",
+                          "FloorPlan230"), "unknown scene FloorPlan230")
+    one_line_error(invoke(*run_args(data, tmp_path / "b", "dita")),
+                   "dita cannot run", "frame features", "mjolnir-o", "random", "oracle")
+    one_line_error(invoke(*run_args(data, tmp_path / "c", "mjolnir-o", "--policy",
+                                    tmp_path / "none.safetensors")), "no such policy checkpoint")
+    one_line_error(invoke(*run_args(data, tmp_path / "d", "random", "--policy", "x")),
+                   "does not apply")
+    one_line_error(invoke(*run_args(data, runs / "random")), "already holds a run", "--resume")
+    one_line_error(invoke(*run_args(data, runs / "random", "random", "--resume", "--seed", 3)),
+                   "other settings", "seed")
+    one_line_error(invoke(*run_args(data, tmp_path / "e", "random", "--per-scene", 0)),
+                   "per-scene")
+    one_line_error(invoke("compare", runs / "random", tmp_path), "not a run folder")
+    one_line_error(invoke("report", tmp_path / "nothing"), "no such run folder")
     monkeypatch.setattr(shipped, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
-    assert_one_line_error(invoke(*run_args(data, tmp_path / "f", "mjolnir-o")),
-                          "checkpoints/mjolnir-o/policy.safetensors",
-                          "ditaeval train --agent mjolnir-o")
+    one_line_error(invoke(*run_args(data, tmp_path / "f", "mjolnir-o")),
+                   "checkpoints/mjolnir-o/policy.safetensors",
+                   "ditaeval train --agent mjolnir-o")
     for folder in "abcdef":  # no error left files behind
         assert not (tmp_path / folder).exists()
 
@@ -241,7 +233,7 @@ def test_unfinished_run_is_refused_by_compare(reference_data, tmp_path, runs):
     config = RunConfig(split="test", agent="random", per_scene=PER_SCENE, data_dir=str(reference_data))
     with pytest.raises(KeyboardInterrupt):
         run(config, out=tmp_path / "half", progress=False, on_record=Interrupt(5))
-    assert_one_line_error(invoke("compare", tmp_path / "half", runs / "random"), "--resume")
+    one_line_error(invoke("compare", tmp_path / "half", runs / "random"), "--resume")
 
 
 def test_default_out_folder_name(reference_data, tmp_path, monkeypatch):
@@ -307,18 +299,18 @@ def test_run_files_of_the_wrong_shape_are_one_line(runs, reference_data, tmp_pat
         args = {"report": ["report", folder, "--out", tmp_path / "report"],
                 "compare": ["compare", runs / "random", folder],
                 "failures": ["failures", folder, "--data-dir", reference_data]}[command]
-        assert_one_line_error(invoke(*args), str(folder), message)
+        one_line_error(invoke(*args), str(folder), message)
         assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
 
 
 def test_bad_batch_size_split_and_out_path_are_one_line(reference_data, tmp_path):
     out = tmp_path / "run"
-    assert_one_line_error(invoke(*run_args(reference_data, out, "random", "--batch-size", 0)),
-                          "--batch-size", "greater than or equal to 1")
-    assert_one_line_error(invoke("run", "--split", "nope", "--scenes", "FloorPlan227", "--data-dir",
-                                 reference_data, "--per-scene", 2, "--out", out), "unknown split 'nope'")
+    one_line_error(invoke(*run_args(reference_data, out, "random", "--batch-size", 0)),
+                   "--batch-size", "greater than or equal to 1")
+    one_line_error(invoke("run", "--split", "nope", "--scenes", "FloorPlan227", "--data-dir",
+                          reference_data, "--per-scene", 2, "--out", out), "unknown split 'nope'")
     assert not out.exists()
     a_file = tmp_path / "notes.txt"
     a_file.write_text("keep me\n")
-    assert_one_line_error(invoke(*run_args(reference_data, a_file, "random")), str(a_file))
+    one_line_error(invoke(*run_args(reference_data, a_file, "random")), str(a_file))
     assert a_file.read_text() == "keep me\n"

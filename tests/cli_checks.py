@@ -1,0 +1,15 @@
+"""Checks shared by the command-line tests (importable: pytest puts ``tests/`` on the path)."""
+
+from __future__ import annotations
+
+
+def one_line_error(result, *fragments) -> str:
+    """The error line of a refused command (exit 2, one line on stderr, no traceback), which
+    must hold every fragment."""
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.output
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    return lines[0]

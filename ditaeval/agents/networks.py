@@ -178,12 +178,17 @@ class MjolnirO(nn.Module):
         flat = nodes.transpose(0, 1).reshape(n, u * d)
         return (self.A @ flat).reshape(n, u, d).transpose(0, 1)
 
+    def _first_layer_terms(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the first GCN layer takes from the weights alone (``A X = [(A 1) d^T | A Emb]``):
+        A 1 [N], W0's detection columns W0_d [N+E, N] and the constant A Emb W0_e^T [N, N+E]."""
+        n = self.config.num_classes
+        ones_term = self.A.sum(dim=1)  # first: the autograd graph keeps detection_part's order
+        w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
+        return ones_term, w0_detection, self.A @ (self.all_glove @ w0_embedding.T)
+
     def detection_part(self, patterns: torch.Tensor) -> torch.Tensor:
         """A (H3 W3_h^T) for U unique detection rows [U, N] -> [U, N] (fast, batched)."""
-        n = self.config.num_classes
-        ones_term = self.A.sum(dim=1)  # A 1, [N]
-        w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
-        constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
+        ones_term, w0_detection, constant = self._first_layer_terms()
         h1 = F.relu(ones_term[None, :, None] * (patterns @ w0_detection.T)[:, None, :]
                     + constant[None])
         h2 = F.relu(self.W1(self._propagate(h1)))
@@ -199,18 +204,18 @@ class MjolnirO(nn.Module):
         GEMM has the same shape whatever U is and a pattern's arithmetic cannot depend on
         its neighbours or on the number of patterns (``_detection_block``).
         """
-        blocks = [self._detection_block(pad_rows(patterns[low:low + MIN_INVARIANT_ROWS]))
+        terms = self._first_layer_terms()  # once per call, not per block
+        blocks = [self._detection_block(pad_rows(patterns[low:low + MIN_INVARIANT_ROWS]), *terms)
                   for low in range(0, patterns.shape[0], MIN_INVARIANT_ROWS)]
         return torch.cat(blocks)[:patterns.shape[0]]
 
-    def _detection_block(self, patterns: torch.Tensor) -> torch.Tensor:
-        """``detection_part`` of one block of patterns [U, N], node-major: with H [N, U, D]
-        each A-propagation is one [N, N] x [N, U*D] GEMM and W1, W2 act on N*U rows."""
+    def _detection_block(self, patterns: torch.Tensor, ones_term: torch.Tensor,
+                         w0_detection: torch.Tensor, constant: torch.Tensor) -> torch.Tensor:
+        """``detection_part`` of one block of patterns [U, N] (the first layer's weight terms
+        given), node-major: with H [N, U, D] each A-propagation is one [N, N] x [N, U*D]
+        GEMM and W1, W2 act on N*U rows."""
         n = self.config.num_classes
         rows = patterns.shape[0]
-        ones_term = self.A.sum(dim=1)  # A 1, [N]
-        w0_detection, w0_embedding = self.W0.weight[:, :n], self.W0.weight[:, n:]
-        constant = self.A @ (self.all_glove @ w0_embedding.T)  # [N, N+E]
         signal = patterns @ w0_detection.T  # [U, N+E]
         width = signal.shape[1]
         # In place where a fresh tensor would only be copied: same operations, same bits.

@@ -214,3 +214,43 @@ def test_judge_log_area_scale_changes_only_how_the_area_is_read():
     assert JudgeConfig.from_dict(log.config.to_dict()) == log.config
     with pytest.raises(ValueError, match="area_scale"):
         JudgeConfig(area_scale="cubic")
+
+
+def test_head_over_rollout_equals_head_step_by_step_with_resets():
+    """The training replay's whole-rollout LSTM (one input GEMM, a custom backward for the
+    recurrence) gives the step-by-step ``head`` loop's outputs and every gradient."""
+    torch.manual_seed(3)
+    policy = make_policy(num_classes=12, embed_dim=8)
+    steps, batch, n = 7, 5, 12
+    detection_part = torch.randn(steps, batch, n, requires_grad=True)
+    context = torch.rand(steps, batch, n, 5)
+    prev = torch.softmax(torch.randn(steps, batch, 6), dim=2)
+    h0, c0 = torch.randn(batch, 512) * 0.1, torch.randn(batch, 512) * 0.1
+    keep = torch.ones(steps, batch)
+    keep[2, 1] = keep[4, 3] = keep[5, 1] = 0.0  # episodes that end mid-rollout
+
+    def step_by_step():
+        hidden, logits, values = (h0, c0), [], []
+        for t in range(steps):
+            logit, value, hidden = policy.head(detection_part[t], context[t], prev[t], hidden)
+            logits.append(logit)
+            values.append(value.squeeze(1))
+            hidden = (hidden[0] * keep[t][:, None], hidden[1] * keep[t][:, None])
+        return torch.stack(logits), torch.stack(values)
+
+    weights = torch.randn(steps, batch, 6)
+    results = []
+    for run in (step_by_step, lambda: policy.head_over_rollout(detection_part, context, prev, (h0, c0), keep)):
+        policy.zero_grad()
+        detection_part.grad = None
+        logits, values = run()
+        ((logits * weights).sum() + (values ** 2).sum()).backward()
+        grads = {name: p.grad.clone() for name, p in policy.named_parameters() if p.grad is not None}
+        results.append((logits.detach(), values.detach(), detection_part.grad.clone(), grads))
+    (logits_a, values_a, part_a, grads_a), (logits_b, values_b, part_b, grads_b) = results
+    assert torch.allclose(logits_a, logits_b, atol=1e-5)
+    assert torch.allclose(values_a, values_b, atol=1e-5)
+    assert torch.allclose(part_a, part_b, atol=1e-5)
+    assert grads_a.keys() == grads_b.keys() and "lstm.weight_hh" in grads_a
+    for name in grads_a:
+        assert torch.allclose(grads_a[name], grads_b[name], atol=1e-5, rtol=1e-4), name

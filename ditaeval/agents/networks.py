@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ditaeval.agents.recurrence import lstm_over_rollout
 from ditaeval.world.scene import FRAME_SIZE, NUM_ACTIONS
 
 CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]
@@ -138,17 +139,10 @@ class MjolnirO(nn.Module):
         ``folded``: the eval-time weights of ``_folded_weights`` (final_mapping folded into
         the LSTM's input weights, one GEMM for all gates), else the modules as they are.
         """
-        w3_context = self.W3.weight[0, self.config.gcn_node_out:]  # [5]
-        # A (context W3_c^T) per row, written as [B, N] x A^T: one GEMM over the rows, so a
-        # row's result does not depend on where it sits in the batch (a broadcast matmul
-        # over [B, N, 1] does).
-        context_term = (context * w3_context).sum(-1) @ self.A.T  # [B, N]
-        gcn_nodes = F.relu(detection_part + context_term)  # [B, N]
-        action = F.relu(self.embed_action(prev_action_probs))
         if folded is None:
-            features = torch.cat([context.flatten(1), action, self.final_mapping(gcn_nodes)], dim=1)
-            h, c = self.lstm(features, hidden)
+            h, c = self.lstm(self._lstm_inputs(detection_part, context, prev_action_probs), hidden)
         else:
+            gcn_nodes, action = self._gcn_nodes_and_action(detection_part, context, prev_action_probs)
             weight, bias = folded
             inputs = torch.cat([context.flatten(1), action, gcn_nodes, hidden[0]], dim=1)
             gates = torch.addmm(bias, inputs, weight.T)
@@ -156,6 +150,35 @@ class MjolnirO(nn.Module):
             c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
             h = torch.sigmoid(out_gate) * torch.tanh(c)
         return self.actor_linear(h), self.critic_linear(h), (h, c)
+
+    def _gcn_nodes_and_action(self, detection_part, context, prev_action_probs):
+        """The last GCN layer's nodes [B, N] and the embedded previous action [B, 10]."""
+        w3_context = self.W3.weight[0, self.config.gcn_node_out:]  # [5]
+        # A (context W3_c^T) per row, written as [B, N] x A^T: one GEMM over the rows, so a
+        # row's result does not depend on where it sits in the batch (a broadcast matmul
+        # over [B, N, 1] does).
+        context_term = (context * w3_context).sum(-1) @ self.A.T  # [B, N]
+        gcn_nodes = F.relu(detection_part + context_term)  # [B, N]
+        return gcn_nodes, F.relu(self.embed_action(prev_action_probs))
+
+    def _lstm_inputs(self, detection_part, context, prev_action_probs) -> torch.Tensor:
+        """The LSTM's input [B, 5N + 10 + 512] (the original's concatenation order)."""
+        gcn_nodes, action = self._gcn_nodes_and_action(detection_part, context, prev_action_probs)
+        return torch.cat([context.flatten(1), action, self.final_mapping(gcn_nodes)], dim=1)
+
+    def head_over_rollout(self, detection_part, context, prev_action_probs, hidden, keep):
+        """``head`` over a whole recorded rollout, for training: detection_part [T, b, N],
+        context [T, b, N, 5], prev_action_probs [T, b, 6], hidden (h0, c0) [b, H] each,
+        keep [T, b] (0 where an episode ended at step t: the state resets) -> logits
+        [T, b, 6], values [T, b]. Equal to calling ``head`` step by step (up to rounding),
+        with every GEMM but the recurrent one over all T x b rows at once."""
+        steps, batch = keep.shape
+        inputs = self._lstm_inputs(detection_part.flatten(0, 1), context.flatten(0, 1),
+                                   prev_action_probs.flatten(0, 1))
+        h = lstm_over_rollout(self.lstm, inputs.reshape(steps, batch, -1), hidden, keep)
+        flat = h.reshape(steps * batch, -1)
+        return (self.actor_linear(flat).reshape(steps, batch, -1),
+                self.critic_linear(flat).reshape(steps, batch))
 
     def _folded_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
         """LSTM gate weights over [context | action | GCN nodes (N) | h] and their bias.

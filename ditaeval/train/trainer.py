@@ -50,6 +50,7 @@ from ditaeval.agents.base import sample_categorical
 from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update, stop_if_non_finite
 from ditaeval.errors import DitaevalError
 from ditaeval.io import LOCK_FILE, atomic_write_json, exclusive_folder
+from ditaeval.native_memory import release_freed_memory
 from ditaeval.train import logs
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.forward import Groups, encode
@@ -256,8 +257,9 @@ def replay(learner: Learner, rollout: Rollout, columns: np.ndarray) -> tuple[tor
     with gradients: log-probabilities [T, b, 6] and values [T, b].
 
     The GCN's detection part of all T x b rows is computed at once (each unique
-    detection row once); the LSTM then runs step by step from the rollout's memory,
-    reset where an episode ended, on the recorded previous action distributions.
+    detection row once), and so are the LSTM's input gates; only its recurrence runs step
+    by step from the rollout's memory, reset where an episode ended, on the recorded
+    previous action distributions (``MjolnirO.head_over_rollout``).
     """
     steps, width = len(rollout.actions), len(columns)
     index = torch.from_numpy(columns).to(rollout.h0.device)
@@ -267,15 +269,10 @@ def replay(learner: Learner, rollout: Rollout, columns: np.ndarray) -> tuple[tor
     groups = [(learner.envs.env.scenes[key], rows) for key, rows in group_rows(scene_index)]
     gcn_part = learner.forward.gcn_part(groups, states, detection).reshape(steps, width, -1)
     keep = torch.from_numpy(~np.stack(rollout.dones)[:, columns]).to(rollout.h0.device, torch.float32)
-    hidden = (rollout.h0[index], rollout.c0[index])
-    log_probs, values = [], []
-    for t in range(steps):
-        logits, value, hidden = learner.policy.head(gcn_part[t], rollout.context[t][index],
-                                                    rollout.prev_probs[t][index], hidden)
-        log_probs.append(F.log_softmax(logits, dim=1))
-        values.append(value.squeeze(1))
-        hidden = (hidden[0] * keep[t][:, None], hidden[1] * keep[t][:, None])
-    return torch.stack(log_probs), torch.stack(values)
+    logits, values = learner.policy.head_over_rollout(
+        gcn_part, torch.stack(rollout.context)[:, index], torch.stack(rollout.prev_probs)[:, index],
+        (rollout.h0[index], rollout.c0[index]), keep)
+    return F.log_softmax(logits, dim=2), values
 
 
 def advantages_and_returns(rollout: Rollout, next_value: torch.Tensor, config: TrainConfig,
@@ -477,6 +474,8 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> Tr
         losses = update_policy(learner, rollout, bootstrap_value(setup, learner), config, device)
         counters.updates += 1
         line = update_line(counters, rollout, losses, judge_active)
+        del rollout
+        release_freed_memory()  # else the fragmented heap grows by GBs (native_memory.py)
         logs.train_line(out, line)
         if progress is not None:
             progress({**line, "total_episodes": config.total_episodes})

@@ -14,7 +14,7 @@ from pathlib import Path
 import ditaeval
 
 PACKAGE_ROOT = Path(ditaeval.__file__).resolve().parent
-SHARED = {"ditaeval", "ditaeval.io", "ditaeval.errors", "ditaeval.cliutil"}
+SHARED = {"ditaeval", "ditaeval.io", "ditaeval.errors", "ditaeval.cliutil", "ditaeval.native_memory"}
 LAYERS = ("world", "agents", "evaluate", "train", "viewer")
 # layer -> the layers it may import (besides itself and the shared modules)
 ALLOWED = {

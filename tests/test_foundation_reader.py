@@ -151,3 +151,36 @@ def test_illegal_edge_is_refused(reference_data, tmp_path):
     folder = _broken_copy(reference_data, tmp_path, "graph.json", add_jump)
     with pytest.raises(DitaevalError, match="not a move the navigation rules allow"):
         parse_scene(folder)
+
+
+def test_frame_features_are_kept_as_one_mapped_array_beside_the_cache(tiny_data, tmp_path):
+    """The first load reads every hdf5 row once into ``<scene>-...-frames-....npy``; later
+    loads map that array (no hdf5 read); an edited hdf5 or a broken array is read again."""
+    import h5py
+
+    folder = tmp_path / "FloorPlan227"
+    shutil.copytree(tiny_data / "FloorPlan227", folder, symlinks=True)
+    cache = tmp_path / "cache"
+    first = load_scene(folder, cache)
+    arrays = list((cache / "scenes").glob("FloorPlan227-*-frames-*.npy"))
+    assert len(arrays) == 1
+    with h5py.File(folder / "frame_features.hdf5", "r") as handle:
+        expected = np.stack([np.asarray(handle[key]) for key in first.state_keys])
+    states = [0, 7, len(first.state_keys) - 1, 7]
+    np.testing.assert_array_equal(first.frame_features.get(states), expected[states])
+
+    second = load_scene(folder, cache)
+    assert isinstance(second.frame_features._rows, np.memmap)  # mapped at load, not read
+    np.testing.assert_array_equal(second.frame_features.get(states), expected[states])
+
+    with h5py.File(folder / "frame_features.hdf5", "r+") as handle:  # edited: other values
+        handle[first.state_keys[7]][...] = np.full(expected.shape[1], 3.0, dtype=np.float32)
+    edited = load_scene(folder, cache)
+    assert edited.frame_features.get([7])[0].tolist() == [3.0] * expected.shape[1]
+    assert len(list((cache / "scenes").glob("FloorPlan227-*-frames-*.npy"))) == 1  # old one gone
+
+    (array,) = (cache / "scenes").glob("FloorPlan227-*-frames-*.npy")
+    array.write_bytes(array.read_bytes()[:100])  # truncated: rebuilt from the hdf5
+    rebuilt = load_scene(folder, cache)
+    assert rebuilt.frame_features.get([7])[0].tolist() == [3.0] * expected.shape[1]
+    np.testing.assert_array_equal(rebuilt.frame_features.get([0]), expected[[0]])

@@ -306,10 +306,11 @@ def _features(data: Path, rows) -> Path:
 def test_5_frame_features_of_different_widths_are_one_line(reference_data, tmp_path):
     data = copy_scene_data(reference_data, tmp_path / "data")
     path = _features(data, lambda index: np.ones(8 if index else 6, dtype=np.float32))
-    scene = World.open(data, tmp_path / "cache").load("FloorPlan227")
-    with pytest.raises(DitaevalError, match=r"state .* has 8 features, the first state 6; every state"):
-        scene.frame_features.get([0, 1])
-    assert str(path) in str(pytest.raises(DitaevalError, scene.frame_features.get, [2]).value)
+    # Every row is read and checked when the scene loads, before a run writes anything.
+    with pytest.raises(DitaevalError, match=r"state .* has 8 features, the first state 6; every state") as error:
+        World.open(data, tmp_path / "cache").load("FloorPlan227")
+    assert str(error.value).startswith(str(path)) and "\n" not in str(error.value)
+    assert not list((tmp_path / "cache").rglob("*frames*.npy"))  # nothing half-made kept
 
 
 def test_5_6_the_viewer_refuses_bad_ports_and_warns_of_other_hosts(finished, tmp_path):

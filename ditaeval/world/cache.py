@@ -2,7 +2,9 @@
 
 One ``.npz`` per scene (``np.load(allow_pickle=False)``: no code runs on load), named by
 the scene and the content hash of its source JSON files, so edited data is re-parsed and
-an unchanged scene loads in milliseconds. Written atomically. The cache folder is
+an unchanged scene loads in milliseconds, and beside it the scene's frame features as one
+``.npy`` array, memory-mapped when read (``world/offline.py:frame_array_path``). Written
+atomically. The cache folder is
 ``--cache-dir``, else ``$DITAEVAL_CACHE``, else the user's cache directory.
 """
 
@@ -102,7 +104,7 @@ def load_cached(path: Path, folder: Path) -> Scene | None:
     scene = Scene(name=name, room=room, folder=folder, source_hash=digest, **values)
     if not _consistent(scene):
         return None
-    attach_frame_features(scene)
+    attach_frame_features(scene, path.parent)
     return scene
 
 
@@ -117,6 +119,6 @@ def load_scene(folder: str | os.PathLike, cache_dir: str | os.PathLike | None = 
     path = cache_path(resolve_cache_dir(cache_dir), folder, digest)
     scene = load_cached(path, folder) if path.is_file() else None
     if scene is None or scene.source_hash != digest:
-        scene = parse_scene(folder)
+        scene = parse_scene(folder, array_dir=path.parent)
         save_cached(scene, path)
     return scene

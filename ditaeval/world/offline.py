@@ -80,8 +80,9 @@ def source_hash(folder: Path) -> str:
     return sha256_bytes("\n".join(parts).encode())
 
 
-def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
-    """Read and validate one scene folder. ``name`` defaults to the folder's name."""
+def parse_scene(folder: str | Path, name: str | None = None, array_dir: Path | None = None) -> Scene:
+    """Read and validate one scene folder. ``name`` defaults to the folder's name;
+    ``array_dir``: where its frame features are kept as one array (``attach_frame_features``)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise DitaevalError(f"{folder}: no such scene folder")
@@ -120,7 +121,7 @@ def parse_scene(folder: str | Path, name: str | None = None) -> Scene:
         folder=folder,
         source_hash=digest,
     )
-    attach_frame_features(scene)
+    attach_frame_features(scene, array_dir)
     return scene
 
 
@@ -297,26 +298,49 @@ def _state_boxes(key: str, by_type, where: Path) -> list[tuple[int, int, int, in
     return out
 
 
-def attach_frame_features(scene: Scene) -> None:
-    """Attach the scene folder's frame features, if it has any (read lazily)."""
+def frame_array_path(array_dir: Path, scene: Scene, features_file: Path) -> Path:
+    """Where ``FrameFeatures`` keeps a scene's rows as one array: named by the scene, its
+    source hash and the feature file's size and modification time (hashing a large hdf5
+    on every load would cost more than the array saves), so an edited file is re-read."""
+    stat = features_file.stat()
+    return (array_dir / f"{scene.folder.name}-{scene.source_hash[:20]}-frames-"
+                        f"{stat.st_size}-{stat.st_mtime_ns}.npy")
+
+
+def attach_frame_features(scene: Scene, array_dir: Path | None = None) -> None:
+    """Attach the scene folder's frame features, if it has any. With ``array_dir`` (the
+    scene cache) their rows are kept there as one array (``FrameFeatures``) and a scene
+    whose array is there already does not open the hdf5 at all."""
     if scene.folder is None:
         return
     for filename in FEATURE_FILES:
         path = scene.folder / filename
-        if path.is_file():
-            import h5py
+        if not path.is_file():
+            continue
+        array_path = None
+        if array_dir is not None:
+            array_path = frame_array_path(array_dir, scene, path)
+            mapped = FrameFeatures.mapped(path, scene.state_keys, array_path)
+            if mapped is not None:
+                scene.frame_features = mapped
+                return
+        import h5py
 
-            try:
-                with h5py.File(path, "r") as handle:
-                    missing = [k for k in scene.state_keys if k not in handle]
-                    if missing:
-                        raise DitaevalError(
-                            f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
-                    dim = int(np.prod(handle[scene.state_keys[0]].shape))
-            except (OSError, AttributeError) as err:  # AttributeError: a group, not an array
-                raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None
-            features = FrameFeatures(path, scene.state_keys, dim)
-            features.get([0])  # refuses features of NaNs here, before a run writes anything
-            features.close()
-            scene.frame_features = features
-            return
+        try:
+            with h5py.File(path, "r") as handle:
+                missing = [k for k in scene.state_keys if k not in handle]
+                if missing:
+                    raise DitaevalError(
+                        f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
+                dim = int(np.prod(handle[scene.state_keys[0]].shape))
+        except (OSError, AttributeError) as err:  # AttributeError: a group, not an array
+            raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None
+        features = FrameFeatures(path, scene.state_keys, dim, array_path)
+        features.get([0])  # reads (and stores) every row: bad features are refused here
+        features.close()
+        scene.frame_features = features
+        if array_path is not None:  # the arrays of older versions of this file
+            for stale in array_dir.glob(f"{scene.folder.name}-*-frames-*.npy"):
+                if stale != array_path:
+                    stale.unlink(missing_ok=True)
+        return

@@ -7,6 +7,7 @@ fancy-indexing operation (``next_state[states, actions]``).
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -54,64 +55,103 @@ def move_rules(x: float, z: float, rotation: int, horizon: int) -> list[tuple[fl
 
 
 class FrameFeatures:
-    """Per-state frame feature vectors, read lazily from an hdf5 file (key -> array).
+    """Per-state frame feature vectors of an hdf5 file (state key -> array), as one array.
 
-    ``get(state_ids)`` returns float32 ``[len(state_ids), dim]`` (maps are flattened).
-    Rows are cached once read, so repeated states cost one read. A row of another width
-    than ``dim`` (the first state's) or with a NaN or infinity is a one-line error.
+    ``get(state_ids)`` returns float32 ``[len(state_ids), dim]`` (maps are flattened). The
+    first ``get`` reads every state's row once (each checked: width ``dim``, the first
+    state's, and finite; else a one-line error) into one ``[S, dim]`` array, so a step
+    costs an index instead of an hdf5 read per new state. With ``array_path`` the array is
+    also written there (``.npy``, atomically) and memory-mapped: a later process maps it
+    (``mapped``) instead of reading thousands of hdf5 keys, and only the rows it touches
+    are resident.
     """
 
-    def __init__(self, path: Path, state_keys: tuple[str, ...], dim: int):
+    def __init__(self, path: Path, state_keys: tuple[str, ...], dim: int,
+                 array_path: Path | None = None):
         self.path = Path(path)
         self.state_keys = state_keys
         self.dim = int(dim)
-        self._file = None
-        self._rows: dict[int, np.ndarray] = {}
+        self.array_path = None if array_path is None else Path(array_path)
+        self._rows: np.ndarray | None = None
 
-    def _open(self):
-        if self._file is None:
-            import h5py
-
-            self._file = h5py.File(self.path, "r")
-        return self._file
+    @classmethod
+    def mapped(cls, path: Path, state_keys: tuple[str, ...], array_path: Path) -> FrameFeatures | None:
+        """The features of ``path`` from the array file a previous ``get`` wrote, or None when
+        that file is missing, unreadable or not float32 [S, dim] (then it is rebuilt)."""
+        rows = _map_array(array_path, len(state_keys))
+        if rows is None:
+            return None
+        features = cls(path, state_keys, rows.shape[1], array_path)
+        features._rows = rows
+        return features
 
     def get(self, state_ids) -> np.ndarray:
         ids = np.asarray(state_ids, dtype=np.int64).reshape(-1)
-        out = np.empty((len(ids), self.dim), dtype=np.float32)
-        handle = None
-        for row, state in enumerate(ids.tolist()):
-            cached = self._rows.get(state)
-            if cached is None:
-                handle = handle or self._open()
-                cached = self._read(handle, state)
-                self._rows[state] = cached
-            out[row] = cached
+        if self._rows is None:
+            self._rows = self._read_all()
+        out = np.array(self._rows[ids], dtype=np.float32)
+        if not np.isfinite(out).all():  # an edited array file; the hdf5 rows were checked
+            raise self._error(f"the features of state {self.state_keys[int(ids[0])]} hold NaN or "
+                              f"infinite values")
         return out
 
-    def _read(self, handle, state: int) -> np.ndarray:
-        from ditaeval.errors import DitaevalError
+    def _read_all(self) -> np.ndarray:
+        import h5py
 
-        key = self.state_keys[state]
+        rows = np.empty((len(self.state_keys), self.dim), dtype=np.float32)
+        try:
+            with h5py.File(self.path, "r") as handle:
+                for state, key in enumerate(self.state_keys):
+                    rows[state] = self._checked_row(handle, key)
+        except OSError as err:
+            raise self._error(f"not a readable hdf5 file ({err})") from None
+        if self.array_path is None:
+            return rows
+        from ditaeval.io import atomic_write_bytes
+
+        buffer = io.BytesIO()
+        np.save(buffer, rows)
+        atomic_write_bytes(self.array_path, buffer.getvalue())
+        return _map_array(self.array_path, len(self.state_keys)) if self.array_path.is_file() else rows
+
+    def _checked_row(self, handle, key: str) -> np.ndarray:
         try:
             row = np.asarray(handle[key], dtype=np.float32).reshape(-1)
-        except (OSError, TypeError, ValueError) as err:
-            raise DitaevalError(f"{self.path}: the features of state {key} are unreadable ({err})") from None
+        except (OSError, TypeError, ValueError, KeyError) as err:
+            raise self._error(f"the features of state {key} are unreadable ({err})") from None
         if row.size != self.dim:
-            raise DitaevalError(f"{self.path}: state {key} has {row.size} features, the first state "
-                                f"{self.dim}; every state needs the same width")
+            raise self._error(f"state {key} has {row.size} features, the first state {self.dim}; "
+                              f"every state needs the same width")
         if not np.isfinite(row).all():
-            raise DitaevalError(f"{self.path}: the features of state {key} hold NaN or infinite values")
+            raise self._error(f"the features of state {key} hold NaN or infinite values")
         return row
 
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+    def _error(self, message: str):
+        from ditaeval.errors import DitaevalError
 
-    def __getstate__(self):  # picklable for worker processes: reopen lazily
+        return DitaevalError(f"{self.path}: {message}")
+
+    def close(self) -> None:
+        """Let go of the rows (they are read or mapped again by the next ``get``)."""
+        if self.array_path is not None:
+            self._rows = None
+
+    def __getstate__(self):  # picklable for worker processes: they map or read it again
         state = self.__dict__.copy()
-        state["_file"] = None
+        state["_rows"] = None
         return state
+
+
+def _map_array(path: Path, num_states: int) -> np.ndarray | None:
+    """The float32 [num_states, dim] array of a ``.npy`` file, memory-mapped read-only, or
+    None when it is missing or another shape or type."""
+    try:
+        rows = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError):
+        return None
+    if rows.dtype != np.float32 or rows.ndim != 2 or rows.shape[0] != num_states or rows.shape[1] < 1:
+        return None
+    return rows
 
 
 @dataclass(eq=False)

@@ -4,7 +4,8 @@ The header's ``__metadata__["ditaeval"]`` holds canonical JSON:
 
 ```
 {"format": "ditaeval-checkpoint", "format_version": 1,
- "kind": "policy" | "judge", "network": "mjolnir-o" | "judge",
+ "kind": "policy" | "judge" | "baseline" | "servo",
+ "network": "mjolnir-o" | "judge" | "tdvn" | "scene-prior" | "savn" | "mjolnir-r" | "servo",
  "config": {...},                      # MjolnirConfig / JudgeConfig fields
  "classes": {"count": 101, "sha256": ...}, "embedding_sha256": ...,
  "box_rule": "largest" | "mean",
@@ -18,7 +19,8 @@ The header's ``__metadata__["ditaeval"]`` holds canonical JSON:
 Tensors: the network's ``state_dict`` (our names), plus ``relation_prior.adjacency``
 (the binary adjacency the policy was initialised from) for a policy. Loading checks the
 format, both checksums, the kind, the class count and (judge) the frame width, and
-raises a one-line ``DitaevalError`` on any mismatch.
+raises a one-line ``DitaevalError`` on any mismatch. The baselines' files are written and
+read by ``baseline_checkpoints.py``.
 """
 
 from __future__ import annotations
@@ -291,7 +293,8 @@ POLICY_NAMES = ("A", "all_glove", "W0.weight", "W1.weight", "W2.weight", "W3.wei
                 "lstm.bias_hh", "actor_linear.weight", "actor_linear.bias",
                 "critic_linear.weight", "critic_linear.bias")
 POLICY_DROPPED_PREFIXES = ("action_predict_linear.",)
-IMPORT_KINDS = ("mjolnir-o", "judge")
+BASELINE_IMPORT_KINDS = ("tdvn", "scene-prior", "savn", "mjolnir-r")  # baseline_checkpoints.py
+IMPORT_KINDS = ("mjolnir-o", "judge") + BASELINE_IMPORT_KINDS
 
 
 def read_original_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
@@ -385,7 +388,9 @@ def judge_from_original(state: dict[str, torch.Tensor], path="state dict") -> Ju
 
 def import_original(kind: str, source: str | Path, out: str | Path, box_rule: str | None = None,
                     embeddings: np.ndarray | None = None, c2p: dict | None = None) -> dict:
-    """Convert an original ``.dat`` (``mjolnir-o`` or ``judge``) into a ditaeval checkpoint.
+    """Convert an original ``.dat`` (``mjolnir-o``, ``judge`` or a baseline of
+    ``BASELINE_IMPORT_KINDS``, see ``baseline_checkpoints.import_baseline``) into a ditaeval
+    checkpoint.
 
     The policy keeps its own embeddings (``all_glove``); its recorded adjacency is the
     non-zero pattern of the imported (normalised, trained) ``A``. A judge records the
@@ -396,6 +401,11 @@ def import_original(kind: str, source: str | Path, out: str | Path, box_rule: st
 
     if kind not in IMPORT_KINDS:
         raise DitaevalError(f"unknown import kind {kind!r}: use one of {', '.join(IMPORT_KINDS)}")
+    if kind in BASELINE_IMPORT_KINDS:
+        from ditaeval.agents.baseline_checkpoints import import_baseline
+
+        vectors = builtin_embeddings() if embeddings is None else embeddings
+        return import_baseline(kind, source, out, vectors, box_rule=box_rule, c2p=c2p)
     state = read_original_state_dict(source)
     provenance = {"imported_from": {"file": Path(source).name, "sha256": sha256_file(source),
                                     "kind": kind}}

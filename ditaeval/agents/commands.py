@@ -57,12 +57,15 @@ def _numel(shape: list[int]) -> int:
 @user_errors
 def import_command(
     source: Annotated[Path, typer.Argument(help="The original torch-saved .dat state dict.")],
-    kind: Annotated[str, typer.Option("--from", help="What the file holds: mjolnir-o or judge.")],
+    kind: Annotated[str, typer.Option(
+        "--from", help="What the file holds: mjolnir-o, judge, tdvn, scene-prior, savn or mjolnir-r.")],
     out: Annotated[Path, typer.Option("--out", help="The .safetensors checkpoint to write.")],
     box_rule: Annotated[str | None, typer.Option(
-        "--box-rule", help="largest or mean; default: mean for mjolnir-o, largest for judge.")] = None,
+        "--box-rule", help="largest or mean; default: mean for mjolnir-o and mjolnir-r, largest for judge "
+                           "(the other baselines read no boxes).")] = None,
     glove: Annotated[Path | None, typer.Option(
-        "--glove", help="glove_thorv1_300.hdf5: the class embeddings a judge's inputs use.")] = None,
+        "--glove", help="glove_thorv1_300.hdf5: the class embeddings a judge's or a baseline's inputs "
+                        "use.")] = None,
     c2p: Annotated[Path | None, typer.Option(
         "--c2p", help="c2p_prob.json to record with an imported policy.")] = None,
     as_json: Json = False,

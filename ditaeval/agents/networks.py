@@ -14,6 +14,9 @@ MJOLNIR-o, for N classes with E-wide class embeddings:
   GCN output (512)] (the original's concatenation order, so imported weights line up),
   then actor (6 logits) and critic (1 value).
 
+The GCN (``A``, ``all_glove``, ``W0``-``W3``, ``final_mapping``) is ``ObjectGraph``, shared
+with MJOLNIR-r (``agents/baselines.py``).
+
 Two ways to compute the same forward pass:
 
 - ``forward_reference``: the literal per-row computation (one state at a time, as the
@@ -71,6 +74,14 @@ def normalize_adjacency(adjacency: np.ndarray | torch.Tensor) -> torch.Tensor:
     return (scale @ matrix.T @ scale).to(torch.float32)
 
 
+def propagate(adjacency: torch.Tensor, nodes: torch.Tensor) -> torch.Tensor:
+    """adjacency [N, N] @ x for every x of a batch nodes [U, N, D] -> [U, N, D]: one
+    [N, N] x [N, U*D] GEMM (faster than a broadcast batched matmul, forward and backward)."""
+    u, n, d = nodes.shape
+    flat = nodes.transpose(0, 1).reshape(n, u * d)
+    return (adjacency @ flat).reshape(n, u, d).transpose(0, 1)
+
+
 @dataclass(frozen=True)
 class MjolnirConfig:
     """Sizes of MJOLNIR-o (defaults: the original's, N = 101 classes, E = 300)."""
@@ -95,15 +106,17 @@ class MjolnirConfig:
         return cls(**{key: int(values[key]) for key in cls.__dataclass_fields__ if key in values})
 
 
-class MjolnirO(nn.Module):
-    """MJOLNIR-o actor-critic.
+class ObjectGraph(nn.Module):
+    """MJOLNIR's object-relation GCN (shared by MJOLNIR-o and MJOLNIR-r): parameters ``A``,
+    ``all_glove``, ``W0``-``W3``, ``final_mapping`` and the ways to compute its layers.
 
-    ``embeddings``: float32 [N, E] class vectors (frozen buffer ``all_glove``);
-    ``adjacency``: [N, N] binary (or weighted) class relation matrix; stored normalised
-    as the trainable parameter ``A``.
+    ``config``: any config with ``num_classes`` N, ``embed_dim`` E, ``gcn_node_out`` and
+    ``gcn_out``; ``embeddings``: float32 [N, E] class vectors (frozen buffer ``all_glove``);
+    ``adjacency``: [N, N] binary (or weighted) class relation matrix, stored normalised as
+    the trainable parameter ``A``.
     """
 
-    def __init__(self, config: MjolnirConfig, embeddings: np.ndarray, adjacency: np.ndarray):
+    def __init__(self, config, embeddings: np.ndarray, adjacency: np.ndarray):
         super().__init__()
         n, e = config.num_classes, config.embed_dim
         embeddings = np.asarray(embeddings, dtype=np.float32)
@@ -119,64 +132,31 @@ class MjolnirO(nn.Module):
         self.W2 = nn.Linear(n + e, config.gcn_node_out, bias=False)
         self.W3 = nn.Linear(config.gcn_node_out + CONTEXT_WIDTH, 1, bias=False)
         self.final_mapping = nn.Linear(n, config.gcn_out)
-        self.embed_action = nn.Linear(config.num_actions, config.action_embed)
-        self.lstm = nn.LSTMCell(config.lstm_input, config.hidden_size)
-        self.actor_linear = nn.Linear(config.hidden_size, config.num_actions)
-        self.critic_linear = nn.Linear(config.hidden_size, 1)
-        self._folded_version: tuple | None = None
-        self._folded: tuple[torch.Tensor, torch.Tensor] | None = None
 
-    # -- shared pieces -----------------------------------------------------------------------
-    def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Zero (h, c), float32 [batch, hidden_size] each."""
-        zeros = torch.zeros(batch, self.config.hidden_size, device=self.A.device)
-        return zeros, zeros.clone()
-
-    def head(self, detection_part, context, prev_action_probs, hidden, folded=None):
-        """From the last GCN layer's detection-only term [B, N] to logits, value, (h, c).
-
-        ``folded``: the eval-time weights of ``_folded_weights`` (final_mapping folded into
-        the LSTM's input weights, one GEMM for all gates), else the modules as they are.
-        """
+    def gcn_nodes(self, detection_part: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """The last GCN layer relu(W3 (A [H3 | context])) [B, N] from its detection-only term
+        ``A (H3 W3_h^T)`` [B, N] and the context matrices [B, N, 5]."""
         w3_context = self.W3.weight[0, self.config.gcn_node_out:]  # [5]
         # A (context W3_c^T) per row, written as [B, N] x A^T: one GEMM over the rows, so a
         # row's result does not depend on where it sits in the batch (a broadcast matmul
         # over [B, N, 1] does).
         context_term = (context * w3_context).sum(-1) @ self.A.T  # [B, N]
-        gcn_nodes = F.relu(detection_part + context_term)  # [B, N]
-        action = F.relu(self.embed_action(prev_action_probs))
-        if folded is None:
-            features = torch.cat([context.flatten(1), action, self.final_mapping(gcn_nodes)], dim=1)
-            h, c = self.lstm(features, hidden)
-        else:
-            weight, bias = folded
-            inputs = torch.cat([context.flatten(1), action, gcn_nodes, hidden[0]], dim=1)
-            gates = torch.addmm(bias, inputs, weight.T)
-            in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
-            c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
-            h = torch.sigmoid(out_gate) * torch.tanh(c)
-        return self.actor_linear(h), self.critic_linear(h), (h, c)
+        return F.relu(detection_part + context_term)
 
-    def _folded_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """LSTM gate weights over [context | action | GCN nodes (N) | h] and their bias.
-
-        W_ih's GCN block times final_mapping replaces the 512-wide GCN output by the N node
-        values (exact algebra: W (M x + m) = (W M) x + W m), so a step costs one GEMM of
-        width 10 + 5N + N + H instead of 10 + 5N + 512 + H, plus no final_mapping.
-        """
-        split = self.config.action_embed + CONTEXT_WIDTH * self.config.num_classes
-        w_ih = self.lstm.weight_ih
-        w_gcn = w_ih[:, split:]  # [4H, 512]
-        weight = torch.cat([w_ih[:, :split], w_gcn @ self.final_mapping.weight, self.lstm.weight_hh], 1)
-        bias = self.lstm.bias_ih + self.lstm.bias_hh + w_gcn @ self.final_mapping.bias
-        return weight, bias
+    def reference_gcn(self, detection: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """The literal GCN of one state: detection [N], context [N, 5] -> final_mapping's
+        output [1, gcn_out]."""
+        n = self.config.num_classes
+        x = torch.cat([detection.to(torch.float32).repeat(n, 1), self.all_glove], dim=1)  # [N, N+E]
+        x = F.relu(self.W0(self.A @ x))
+        x = F.relu(self.W1(self.A @ x))
+        x = F.relu(self.W2(self.A @ x))
+        x = torch.cat([x, context.to(torch.float32)], dim=1)
+        x = F.relu(self.W3(self.A @ x)).view(1, n)
+        return self.final_mapping(x)
 
     def _propagate(self, nodes: torch.Tensor) -> torch.Tensor:
-        """A @ x for every x of a batch [U, N, D]: one [N, N] x [N, U*D] GEMM (faster than
-        a broadcast batched matmul, forward and backward)."""
-        u, n, d = nodes.shape
-        flat = nodes.transpose(0, 1).reshape(n, u * d)
-        return (self.A @ flat).reshape(n, u, d).transpose(0, 1)
+        return propagate(self.A, nodes)
 
     def _first_layer_terms(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What the first GCN layer takes from the weights alone (``A X = [(A 1) d^T | A Emb]``):
@@ -251,6 +231,60 @@ class MjolnirO(nn.Module):
         w3_nodes = self.W3.weight[0, :self.config.gcn_node_out]
         return (self.A @ (h3 @ w3_nodes)).T
 
+
+class MjolnirO(ObjectGraph):
+    """MJOLNIR-o actor-critic: the object graph plus an LSTM over [context | action | GCN]
+    (arguments as ``ObjectGraph``)."""
+
+    def __init__(self, config: MjolnirConfig, embeddings: np.ndarray, adjacency: np.ndarray):
+        super().__init__(config, embeddings, adjacency)
+        self.embed_action = nn.Linear(config.num_actions, config.action_embed)
+        self.lstm = nn.LSTMCell(config.lstm_input, config.hidden_size)
+        self.actor_linear = nn.Linear(config.hidden_size, config.num_actions)
+        self.critic_linear = nn.Linear(config.hidden_size, 1)
+        self._folded_version: tuple | None = None
+        self._folded: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    # -- shared pieces -----------------------------------------------------------------------
+    def initial_state(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero (h, c), float32 [batch, hidden_size] each."""
+        zeros = torch.zeros(batch, self.config.hidden_size, device=self.A.device)
+        return zeros, zeros.clone()
+
+    def head(self, detection_part, context, prev_action_probs, hidden, folded=None):
+        """From the last GCN layer's detection-only term [B, N] to logits, value, (h, c).
+
+        ``folded``: the eval-time weights of ``_folded_weights`` (final_mapping folded into
+        the LSTM's input weights, one GEMM for all gates), else the modules as they are.
+        """
+        gcn_nodes = self.gcn_nodes(detection_part, context)  # [B, N]
+        action = F.relu(self.embed_action(prev_action_probs))
+        if folded is None:
+            features = torch.cat([context.flatten(1), action, self.final_mapping(gcn_nodes)], dim=1)
+            h, c = self.lstm(features, hidden)
+        else:
+            weight, bias = folded
+            inputs = torch.cat([context.flatten(1), action, gcn_nodes, hidden[0]], dim=1)
+            gates = torch.addmm(bias, inputs, weight.T)
+            in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
+            c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+            h = torch.sigmoid(out_gate) * torch.tanh(c)
+        return self.actor_linear(h), self.critic_linear(h), (h, c)
+
+    def _folded_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """LSTM gate weights over [context | action | GCN nodes (N) | h] and their bias.
+
+        W_ih's GCN block times final_mapping replaces the 512-wide GCN output by the N node
+        values (exact algebra: W (M x + m) = (W M) x + W m), so a step costs one GEMM of
+        width 10 + 5N + N + H instead of 10 + 5N + 512 + H, plus no final_mapping.
+        """
+        split = self.config.action_embed + CONTEXT_WIDTH * self.config.num_classes
+        w_ih = self.lstm.weight_ih
+        w_gcn = w_ih[:, split:]  # [4H, 512]
+        weight = torch.cat([w_ih[:, :split], w_gcn @ self.final_mapping.weight, self.lstm.weight_hh], 1)
+        bias = self.lstm.bias_ih + self.lstm.bias_hh + w_gcn @ self.final_mapping.bias
+        return weight, bias
+
     def eval_head(self, detection_part, context, prev_action_probs, hidden):
         """``head`` without gradients for evaluation: the folded weights (recomputed when
         the weights changed) and rows padded to ``MIN_INVARIANT_ROWS``, so a row's result
@@ -288,17 +322,9 @@ class MjolnirO(nn.Module):
                           prev_action_probs: torch.Tensor,
                           hidden: tuple[torch.Tensor, torch.Tensor]):
         """The literal computation, one row at a time (same signature as ``forward``)."""
-        n = self.config.num_classes
         h_all, c_all, logits_all, values_all = [], [], [], []
         for row in range(detection.shape[0]):
-            d = detection[row].to(torch.float32)
-            x = torch.cat([d.repeat(n, 1), self.all_glove], dim=1)  # [N, N+E]
-            x = F.relu(self.W0(self.A @ x))
-            x = F.relu(self.W1(self.A @ x))
-            x = F.relu(self.W2(self.A @ x))
-            x = torch.cat([x, context[row].to(torch.float32)], dim=1)
-            x = F.relu(self.W3(self.A @ x)).view(1, n)
-            gcn = self.final_mapping(x)
+            gcn = self.reference_gcn(detection[row], context[row])
             action = F.relu(self.embed_action(prev_action_probs[row:row + 1].to(torch.float32)))
             features = torch.cat([context[row].reshape(1, -1).to(torch.float32), action, gcn], 1)
             h, c = self.lstm(features, (hidden[0][row:row + 1], hidden[1][row:row + 1]))

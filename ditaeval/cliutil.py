@@ -103,6 +103,10 @@ PerScene = Annotated[int, count("--per-scene", help=f"Episodes per scene (1 .. {
                                 high=MAX_PER_SCENE)]
 BatchSize = Annotated[int, count("--batch-size", help="Episodes stepped together (results do not "
                                                       "depend on it).", high=65_536)]
+MAX_PROCESSES = 1024
+Processes = Annotated[int, count("--nproc", help="Training processes on this machine, joined by torch.distributed "
+                                            f"(1 .. {MAX_PROCESSES}; they split the episodes).",
+                                 high=MAX_PROCESSES)]
 Threshold = Annotated[float, number("--threshold", help="dita: Done when detected and p_d + p_lambda "
                                                         ">= this (0 .. 2).", low=0.0, high=2.0)]
 

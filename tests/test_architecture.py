@@ -40,7 +40,7 @@ def layer_of(module: str) -> str | None:
         return None
     if module in SHARED:
         return "shared"
-    if module == "ditaeval.cli":
+    if module in ("ditaeval.cli", "ditaeval.__main__"):  # __main__: python -m ditaeval
         return "cli"
     return parts[1] if parts[1] in LAYERS else "unknown"
 

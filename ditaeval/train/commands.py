@@ -9,7 +9,18 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import SEED_MAX, Address, CacheDir, DataDir, EngineName, Seed, WorldSeed, number, user_errors
+from ditaeval.cliutil import (
+    SEED_MAX,
+    Address,
+    CacheDir,
+    DataDir,
+    EngineName,
+    Processes,
+    Seed,
+    WorldSeed,
+    number,
+    user_errors,
+)
 from ditaeval.errors import DitaevalError
 from ditaeval.train.config import PRESETS, preset
 
@@ -48,7 +59,7 @@ def _command_line(pairs: list[tuple[str, object]]) -> str:
 
 
 def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
-                   train_scenes, val_scenes, data_dir, cache_dir, world_seed):
+                   train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1):
     """The ``TrainOptions`` of ``ditaeval train``'s arguments (checked; the command line the
     checkpoints record)."""
     from ditaeval.train.state import AGENTS, TrainOptions
@@ -74,7 +85,8 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
         ("--focal-gamma", focal_gamma), ("--seed", seed), ("--out", out.as_posix()),
         ("--device", device if device != "cpu" else None), ("--dita-shaping", dita_shaping),
         ("--train-scenes", train_scenes), ("--val-scenes", val_scenes),
-        ("--data-dir", data_dir), ("--world-seed", world_seed or None)])
+        ("--data-dir", data_dir), ("--world-seed", world_seed or None),
+        ("--nproc", processes if processes > 1 else None)])
     return TrainOptions(agent=agent, config=config, out=out, box_rule=box, seed=seed,
                         resume=resume, device=device, command=command,
                         data_dir=data_dir, cache_dir=cache_dir, world_seed=world_seed,
@@ -97,19 +109,38 @@ def train_command(
     train_scenes: TrainScenes = None,
     val_scenes: ValScenes = None,
     data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
+    processes: Processes = 1,
 ) -> None:
-    """Train a policy (and DITA's judge) with batched PPO or A2C; keep the best by validation SR."""
-    from ditaeval.train.trainer import train
+    """Train a policy (and DITA's judge) with batched PPO or A2C; keep the best by validation SR.
+
+    On several processes: --nproc N here, or torchrun --nproc_per_node N -m ditaeval train."""
+    from ditaeval.train.distributed import launched_size, run_processes
 
     options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
-                             train_scenes, val_scenes, data_dir, cache_dir, world_seed)
+                             train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes)
+    if processes > 1 and launched_size() > 1:
+        raise DitaevalError("--nproc under torchrun: torchrun starts the processes; leave --nproc out")
+    if processes > 1:
+        run_processes(processes, _train_with_progress, options, options.device)
+    else:
+        _train_with_progress(options)
+
+
+def _train_with_progress(options) -> None:
+    """``train(options)``; the main process (rank 0) shows its progress and result."""
+    from ditaeval.train.distributed import launched_rank
+    from ditaeval.train.trainer import train
+
+    if launched_rank() != 0:
+        train(options)
+        return
     config = options.config
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]train {task.fields[agent]}"), BarColumn(),
                   MofNCompleteColumn(), TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
                   transient=False) as bar:
-        task = bar.add_task("train", total=config.total_episodes, agent=agent, status="")
+        task = bar.add_task("train", total=config.total_episodes, agent=options.agent, status="")
         best = {"sr": None}
 
         def progress(event: dict) -> None:
@@ -121,7 +152,7 @@ def train_command(
             bar.update(task, completed=min(event["episodes"], config.total_episodes))
 
         result = train(options, progress)
-    typer.echo(f"trained {agent} ({config.preset}): {result.episodes} episodes, "
+    typer.echo(f"trained {options.agent} ({config.preset}): {result.episodes} episodes, "
                f"{result.env_steps} env steps, {result.wall_seconds:.1f} s; best val SR "
                f"{result.best_val_sr:.3f} at {result.best_episodes} episodes -> {result.out}")
 

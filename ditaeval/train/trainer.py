@@ -52,6 +52,7 @@ from ditaeval.errors import DitaevalError
 from ditaeval.io import LOCK_FILE, atomic_write_json, exclusive_folder
 from ditaeval.train import logs
 from ditaeval.train.config import TrainConfig
+from ditaeval.train.distributed import Workers, joined
 from ditaeval.train.forward import Groups, encode
 from ditaeval.train.resume import RESUME_FILE, save_resume
 from ditaeval.train.rewards import step_rewards
@@ -94,8 +95,8 @@ class Rollout:
     [N], context [N, 5], the previous action distribution [6]), the action, its
     log-probability and value under the collecting weights, the reward and whether the
     episode ended there. ``h0, c0`` [B, H]: the memory at the rollout's start.
-    ``judge_samples``: (judge inputs, labels, episodes finished when they were seen) of
-    the effective Done states, in the order they occurred.
+    ``judge_samples``: (judge inputs, labels, episodes finished when they were seen, the
+    step) of the effective Done states, in the order they occurred.
     """
 
     h0: torch.Tensor
@@ -137,7 +138,7 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
                                                              learner.prev_probs, learner.hidden)
         log_prob_all = F.log_softmax(logits, dim=1)
         probs = log_prob_all.exp()
-        actions = sample_categorical(probs.cpu().numpy(), learner.rng.random(len(rows)))
+        actions = sample_categorical(probs.cpu().numpy(), envs.action_uniforms(learner.rng))
         rollout.scene_index.append(env.scene_index.copy())
         rollout.states.append(states)
         rollout.detection.append(detection_t)
@@ -172,7 +173,8 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
             rollout.finished_success.extend(transition.success[finished].tolist())
             rollout.finished_lengths.extend(env.steps[finished].tolist())
             counters.episodes += len(finished)
-            envs.start(finished, learner.rng)
+        envs.start(finished, learner.rng)  # at every step: with several processes, so do the others
+        if len(finished):
             keep = torch.from_numpy(~transition.done).to(device=device, dtype=torch.float32)[:, None]
             learner.hidden = (learner.hidden[0] * keep, learner.hidden[1] * keep)
             learner.prev_probs = learner.prev_probs * keep
@@ -220,7 +222,7 @@ def _collect_judge_samples(setup: Setup, rollout: Rollout, groups: Groups, state
             inputs[mine] = setup.encoder.judge_input(scene, states[picked], targets[picked])
     counters.judge_samples += len(effective)
     rollout.judge_samples.append((inputs, judge_labels(reward[effective], config.judge_positive_reward),
-                                  counters.episodes))
+                                  counters.episodes, len(rollout.actions) - 1))
 
 
 @torch.no_grad()
@@ -305,9 +307,8 @@ def ppo_losses(log_probs_all: torch.Tensor, values: torch.Tensor, actions: torch
                old_log_probs: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor,
                config: TrainConfig) -> dict:
     """PPO's clipped surrogate (Schulman et al. 2017) on replayed steps [T, b], means over
-    the samples; advantages normalised over the minibatch."""
+    the samples; ``advantages`` normalised over the minibatch by the caller."""
     log_probs = log_probs_all.gather(2, actions[..., None]).squeeze(2)
-    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     ratio = torch.exp(log_probs - old_log_probs)
     clipped = torch.clamp(ratio, 1.0 - config.clip_range, 1.0 + config.clip_range)
     policy_loss = torch.max(-advantages * ratio, -advantages * clipped).mean()
@@ -320,17 +321,22 @@ def ppo_losses(log_probs_all: torch.Tensor, values: torch.Tensor, actions: torch
 
 
 def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
-                  config: TrainConfig, device: torch.device) -> dict[str, float]:
+                  config: TrainConfig, device: torch.device, workers: Workers | None = None) -> dict[str, float]:
     """The gradient steps of one rollout; returns the mean of each loss and the grad norm.
 
     ``a2c``: one step on the whole rollout (the original's update). ``ppo``:
     ``ppo_epochs`` passes, each over ``ppo_minibatches`` minibatches of whole episode
-    columns (the LSTM needs its steps in order), of clipped-surrogate steps.
+    columns (the LSTM needs its steps in order), of clipped-surrogate steps. With several
+    processes (``workers``) each replays its columns of a minibatch and the gradients are
+    summed before the step (``distributed``).
     """
     advantages, returns = advantages_and_returns(rollout, next_value, config, device)
     actions = torch.from_numpy(np.stack(rollout.actions)).to(device)
     old_log_probs = torch.stack(rollout.log_probs)
-    num_envs = actions.shape[1]
+    workers = workers or Workers(actions.shape[1])
+    num_envs = workers.num_envs
+    names = ("loss", "policy_loss", "value_loss", "entropy") + (("clip_fraction",) if config.algorithm == "ppo"
+                                                                 else ())
     if config.algorithm == "a2c":
         schedule = [[np.arange(num_envs)]]
     else:
@@ -340,16 +346,22 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
     parameters = [p for p in learner.policy.parameters() if p.requires_grad]
     for epoch in schedule:
         for columns in epoch:
-            log_probs_all, values = replay(learner, rollout, columns)
-            index = torch.from_numpy(columns).to(device)
-            if config.algorithm == "a2c":
-                losses = a2c_losses(log_probs_all, values, actions[:, index], advantages[:, index],
-                                    returns[:, index], config)
-            else:
-                losses = ppo_losses(log_probs_all, values, actions[:, index], old_log_probs[:, index],
-                                    advantages[:, index], returns[:, index], config)
+            mine = workers.own(columns)  # the minibatch's columns this process steps (all, in one)
+            index = torch.from_numpy(mine).to(device)
+            if config.algorithm == "ppo":
+                minibatch_advantages = workers.normalised(advantages[:, index])
             learner.optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
+            losses = None
+            if len(mine):
+                log_probs_all, values = replay(learner, rollout, mine)
+                if config.algorithm == "a2c":
+                    losses = a2c_losses(log_probs_all, values, actions[:, index], advantages[:, index],
+                                        returns[:, index], config)
+                else:
+                    losses = ppo_losses(log_probs_all, values, actions[:, index], old_log_probs[:, index],
+                                        minibatch_advantages, returns[:, index], config)
+                losses["loss"].backward()
+            losses = workers.summed_gradients(parameters, losses, len(mine) / len(columns), names)
             losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
             stop_if_non_finite({name: value.detach() for name, value in losses.items()}, "the policy's")
             learner.optimizer.step()
@@ -372,15 +384,17 @@ def _set_learning_rate(learner: Learner, config: TrainConfig, counters: Counters
 
 
 def update_judge(learner: Learner, rollout: Rollout, counters: Counters, config: TrainConfig,
-                 out: Path, device: torch.device) -> None:
-    """The rollout's judge samples into the buffer; one focal-loss update per full batch."""
-    for inputs, labels, episodes in rollout.judge_samples:
+                 out: Path | None, device: torch.device) -> None:
+    """The rollout's judge samples into the buffer; one focal-loss update per full batch,
+    logged in ``out`` (None: not logged, another process writes the logs)."""
+    for inputs, labels, episodes, _ in rollout.judge_samples:
         for batch_inputs, batch_labels in learner.buffer.add(inputs, labels):
             metrics = judge_update(learner.judge, learner.judge_optimizer, batch_inputs,
                                    batch_labels, config.focal_gamma, device)
             counters.judge_updates += 1
-            logs.judge_line(out, {"judge_update": counters.judge_updates, "update": counters.updates,
-                                  "episodes": episodes, **metrics})
+            if out is not None:
+                    logs.judge_line(out, {"judge_update": counters.judge_updates, "update": counters.updates,
+                                      "episodes": episodes, **metrics})
 
 
 def update_line(counters: Counters, rollout: Rollout, losses: dict[str, float],
@@ -434,32 +448,68 @@ def _check_out_folder(options: TrainOptions) -> None:
 
 
 # -- the trainer --------------------------------------------------------------------------------
+def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, counters: Counters,
+                       validations: list[dict], started: tuple[float, float],
+                       progress: Callable[[dict], None] | None) -> None:
+    """The val line, the best checkpoint by val SR and the resume state; ``started``: the
+    wall and CPU clocks' readings at the training's start."""
+    config, out = options.config, Path(options.out)
+    val = validate(setup.world, setup.val_specs, options.agent, learner.policy, learner.judge,
+                   options.box, config)
+    val.update(update=counters.updates, env_steps=counters.env_steps, episodes=counters.episodes)
+    logs.val_line(out, val)
+    counters.wall_seconds = time.perf_counter() - started[0]
+    counters.cpu_seconds = time.process_time() - started[1]
+    validations.append(val)
+    if val["sr"] > counters.best_val_sr:
+        counters.best_val_sr, counters.best_episodes = val["sr"], counters.episodes
+        save_checkpoint(out, learner.policy, learner.judge, options.box, setup.prior,
+                        setup.embeddings, checkpoint_metadata(options, setup, counters,
+                                                              validations, val))
+    save_resume(out / RESUME_FILE, resume_payload(options, learner, counters, validations))
+    logs.write_tables_and_figures(out)
+    if progress is not None:
+        progress({"validation": val})
+
+
 def train(options: TrainOptions, progress: Callable[[dict], None] | None = None) -> TrainResult:
     """Train ``options.agent`` as configured; write checkpoints and logs under ``out``.
 
     ``progress(event)`` is called after every update (the update's log line) and after
     every validation (``{"validation": ...}``); an exception raised there (e.g. Ctrl-C)
     stops the training, which ``resume=True`` continues from the last checkpoint.
+
+    Started by torchrun or ``--nproc`` (``distributed``), this process is one rank of the
+    training; rank 0 validates and writes, and its result is the training's.
     """
-    with exclusive_folder(options.out, "training"):  # one writer: a second one is refused
-        _check_out_folder(options)
+    with joined(options.device, options.config.num_envs) as workers, contextlib.ExitStack() as claimed:
+        def claim() -> None:  # one writer: a second one is refused
+            claimed.enter_context(exclusive_folder(options.out, "training"))
+            _check_out_folder(options)
+
+        workers.main_first(claim, everyone=False)
         with _deterministic_torch(options.seed):
-            return _train(options, progress)
+            return _train(options, progress, workers)
 
 
-def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> TrainResult:
+def _train(options: TrainOptions, progress: Callable[[dict], None] | None, workers: Workers) -> TrainResult:
     config, out = options.config, Path(options.out)
-    setup = build_setup(options)
+    setup = workers.main_first(lambda: build_setup(options))  # rank 0 builds missing scenes alone
     learner = build_learner(options, setup)
     device = setup.device
     counters, validations = Counters(next_val=config.val_interval_episodes), []
-    out.mkdir(parents=True, exist_ok=True)
+    writes = workers.is_main
+    if writes:
+        out.mkdir(parents=True, exist_ok=True)
     if options.resume:
         counters, validations = restore(options, learner, device)
-        logs.truncate(out, counters.updates)
+        if writes:
+            logs.truncate(out, counters.updates)
     else:
         learner.envs.start(learner.envs.rows, learner.rng)
-        logs.start(out)
+        if writes:
+            logs.start(out)
+    learner = workers.take_block(learner)  # this process's env columns (all of them in one process)
     started = time.perf_counter() - counters.wall_seconds
     cpu_started = time.process_time() - counters.cpu_seconds
     judge_phase_end = config.judge_joint_fraction * config.total_episodes
@@ -467,52 +517,41 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None) -> Tr
     while counters.episodes < config.total_episodes:
         # 1. Rollout with the current weights; the judge learns from its effective Done states.
         judge_active = learner.judge is not None and counters.episodes < judge_phase_end
-        rollout = collect_rollout(setup, learner, counters, config, judge_active)
+        rollout = workers.combined(collect_rollout(setup, learner, counters, config, judge_active), counters)
         if judge_active:
-            update_judge(learner, rollout, counters, config, out, device)
+            update_judge(learner, rollout, counters, config, out if writes else None, device)
 
         # 2. Advantages (GAE, bootstrapped after the rollout); the rollout replayed with
         #    gradients: one A2C step, or PPO's clipped epochs.
         _set_learning_rate(learner, config, counters)
-        losses = update_policy(learner, rollout, bootstrap_value(setup, learner), config, device)
+        losses = update_policy(learner, rollout, bootstrap_value(setup, learner), config, device, workers)
         counters.updates += 1
         line = update_line(counters, rollout, losses, judge_active)
-        logs.train_line(out, line)
+        if writes:
+            logs.train_line(out, line)
         if progress is not None:
             progress({**line, "total_episodes": config.total_episodes})
 
         # 3. Validation at intervals: the best checkpoint by val SR, the resume state.
         last = counters.episodes >= config.total_episodes
         if counters.episodes >= counters.next_val or last:
-            val = validate(setup.world, setup.val_specs, options.agent, learner.policy,
-                           learner.judge, options.box, config)
-            val.update(update=counters.updates, env_steps=counters.env_steps,
-                       episodes=counters.episodes)
-            logs.val_line(out, val)
             while counters.next_val <= counters.episodes:
                 counters.next_val += config.val_interval_episodes
-            counters.wall_seconds = time.perf_counter() - started
-            counters.cpu_seconds = time.process_time() - cpu_started
-            validations.append(val)
-            if val["sr"] > counters.best_val_sr:
-                counters.best_val_sr, counters.best_episodes = val["sr"], counters.episodes
-                save_checkpoint(out, learner.policy, learner.judge, options.box, setup.prior,
-                                setup.embeddings, checkpoint_metadata(options, setup, counters,
-                                                                      validations, val))
-            save_resume(out / RESUME_FILE, resume_payload(options, learner, counters, validations))
-            logs.write_tables_and_figures(out)
-            if progress is not None:
-                progress({"validation": val})
+            whole = workers.whole(learner)  # every process's episodes, for the resume state
+            if writes:
+                _validate_and_save(options, setup, whole, counters, validations, (started, cpu_started),
+                                   progress)
 
     counters.wall_seconds = time.perf_counter() - started
     counters.cpu_seconds = time.process_time() - cpu_started
-    atomic_write_json(out / "training.json", {
-        **checkpoint_metadata(options, setup, counters, validations),
-        "wall_seconds": round(counters.wall_seconds, 1), "cpu_seconds": round(counters.cpu_seconds, 1),
-        "best_val_sr": counters.best_val_sr, "best_episodes": counters.best_episodes,
-        "device": str(device), "threads": TRAIN_THREADS,
-        "gcn_dtype": str(learner.forward.gcn_dtype).removeprefix("torch.")})
-    (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing to resume (and ~60 MB less)
+    if writes:
+        atomic_write_json(out / "training.json", {
+            **checkpoint_metadata(options, setup, counters, validations),
+            "wall_seconds": round(counters.wall_seconds, 1), "cpu_seconds": round(counters.cpu_seconds, 1),
+            "best_val_sr": counters.best_val_sr, "best_episodes": counters.best_episodes,
+            "device": str(device), "threads": TRAIN_THREADS, "processes": workers.size,
+            "gcn_dtype": str(learner.forward.gcn_dtype).removeprefix("torch.")})
+        (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing to resume (and ~60 MB less)
     return TrainResult(out=out, updates=counters.updates, env_steps=counters.env_steps,
                        episodes=counters.episodes, wall_seconds=counters.wall_seconds,
                        best_val_sr=counters.best_val_sr, best_episodes=counters.best_episodes,

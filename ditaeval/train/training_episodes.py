@@ -70,19 +70,29 @@ class TrainingEpisodes:
         """Every row, int64 [B] (all rows run at every step)."""
         return np.arange(self.env.num_envs)
 
+    def action_uniforms(self, rng: np.random.Generator) -> np.ndarray:
+        """float64 [B]: one step's draws for sampling the rows' actions."""
+        return rng.random(self.env.num_envs)
+
     def start(self, rows: np.ndarray, rng: np.random.Generator) -> None:
         """New episodes in ``rows`` (ascending; three draws each, in row order)."""
         for row in np.asarray(rows).tolist():
-            scene_index = int(rng.integers(len(self.env.scenes)))
-            scene = self.env.scenes[scene_index]
-            targets = self.targets_of[scene_index]
-            target = int(targets[int(rng.integers(len(targets)))])
-            starts = valid_starts(scene, target)
-            start = int(starts[int(rng.integers(len(starts)))])
-            self.env.reset(np.array([row]), scene_index, start, target, self.max_steps)
-            self.returns[row] = 0.0
-            self.seen_parents[row] = False
-            self.parent_probs[row] = self.parents[(scene.room, target)]
+            self.begin(row, *self.draw_episode(rng))
+
+    def draw_episode(self, rng: np.random.Generator) -> tuple[int, int, int]:
+        """A new episode's scene index, target class and start state (three draws)."""
+        scene_index = int(rng.integers(len(self.env.scenes)))
+        targets = self.targets_of[scene_index]
+        target = int(targets[int(rng.integers(len(targets)))])
+        starts = valid_starts(self.env.scenes[scene_index], target)
+        return scene_index, target, int(starts[int(rng.integers(len(starts)))])
+
+    def begin(self, row: int, scene_index: int, target: int, start: int) -> None:
+        """Start the drawn episode in ``row``, with its return and parents reset."""
+        self.env.reset(np.array([row]), scene_index, start, target, self.max_steps)
+        self.returns[row] = 0.0
+        self.seen_parents[row] = False
+        self.parent_probs[row] = self.parents[(self.env.scenes[scene_index].room, target)]
 
     def state_dict(self) -> dict:
         arrays = {name: getattr(self.env, name) for name in self.ENV_FIELDS}

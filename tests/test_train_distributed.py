@@ -1,0 +1,57 @@
+"""Training on 2 processes (torch.distributed, gloo): the single process's weights, judge and logs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from ditaeval.errors import DitaevalError
+from ditaeval.io import read_jsonl
+from ditaeval.train.config import SMOKE
+from ditaeval.train.distributed import joined, run_processes
+from ditaeval.train.state import TrainOptions
+from ditaeval.train.trainer import train
+
+# PPO with 4 minibatches of 2 of the 8 columns: some minibatches lie on one process only,
+# so the other adds zeros for them. DITA: the judge learns, from both processes' samples,
+# all along (a buffer of 2 fills within the 2 updates).
+CONFIG = SMOKE.with_overrides(algorithm="ppo", ppo_epochs=1, total_episodes=12, judge_joint_fraction=1.0,
+                              judge_buffer=2)
+
+
+def _options(tiny_data: Path, cache_dir: Path, out: Path, config=CONFIG) -> TrainOptions:
+    return TrainOptions(agent="dita", config=config, out=out, seed=1, command="test", data_dir=tiny_data,
+                        cache_dir=cache_dir, train_scenes=["FloorPlan227"], val_scenes=["FloorPlan231"])
+
+
+def test_two_processes_train_the_single_process_weights(tiny_data, cache_dir, tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    train(_options(tiny_data, cache_dir, one))
+    run_processes(2, train, _options(tiny_data, cache_dir, two), "cpu")
+
+    lines_one, lines_two = read_jsonl(one / "logs" / "train.jsonl"), read_jsonl(two / "logs" / "train.jsonl")
+    assert len(lines_one) == len(lines_two) >= 2  # updates
+    for line_one, line_two in zip(lines_one, lines_two, strict=True):
+        assert line_one.keys() == line_two.keys()
+        for name, value in line_one.items():  # counts exactly, losses to float rounding
+            assert line_two[name] == pytest.approx(value, rel=1e-5, abs=1e-6), name
+    assert read_jsonl(two / "logs" / "judge.jsonl"), "the judge should have learned at least once"
+    assert read_jsonl(one / "logs" / "judge.jsonl") == read_jsonl(two / "logs" / "judge.jsonl")
+    for name in ("policy.safetensors", "judge.safetensors"):
+        weights_one, weights_two = load_file(one / name), load_file(two / name)
+        assert weights_one.keys() == weights_two.keys()
+        for key, tensor in weights_one.items():
+            assert (tensor - weights_two[key]).abs().max() <= 1e-5, (name, key)
+    assert json.loads((two / "training.json").read_text())["processes"] == 2
+
+
+def test_episodes_that_do_not_split_over_the_processes_are_one_error(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")  # as torchrun sets it; refused before joining a group
+    monkeypatch.setenv("RANK", "1")
+    with pytest.raises(DitaevalError, match=r"^7 training episodes do not split evenly over 2 processes: "
+                                            r"use a process count that divides them \(1, 7\)$"):
+        with joined("cpu", 7):
+            pass

@@ -6,8 +6,11 @@ import json
 from pathlib import Path
 
 import pytest
+from cli_checks import one_line_error
 from safetensors.torch import load_file
+from typer.testing import CliRunner
 
+from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.io import read_jsonl
 from ditaeval.train.config import SMOKE
@@ -55,3 +58,11 @@ def test_episodes_that_do_not_split_over_the_processes_are_one_error(monkeypatch
                                             r"use a process count that divides them \(1, 7\)$"):
         with joined("cpu", 7):
             pass
+
+
+def test_nproc_refuses_a_folder_in_use_in_one_line(tmp_path):
+    out = tmp_path / "used"
+    out.mkdir()
+    (out / "notes.txt").write_text("not a training")
+    result = CliRunner().invoke(app, ["train", "--preset", "smoke", "--nproc", "2", "--out", str(out)])
+    one_line_error(result, f"{out} already holds files")

@@ -283,6 +283,9 @@ def joined(device: str, num_envs: int) -> Iterator[Workers]:
         dist.destroy_process_group()
 
 
+STOP_GRACE_SECONDS = 10
+
+
 def run_processes(processes: int, run: Callable, argument, device: str) -> None:
     """``run(argument)`` in ``processes`` local processes joined as one training
     (``ditaeval train --nproc``); a ``DitaevalError`` of theirs is raised here, once.
@@ -295,9 +298,14 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
     from torch.multiprocessing.spawn import ProcessException
 
     with tempfile.TemporaryDirectory(prefix="ditaeval-train-") as errors:
+        started = mp.start_processes(_started, args=(processes, _free_port(), errors, run, argument),
+                                     nprocs=processes, join=False,
+                                     start_method="spawn" if device == "cuda" else "fork")
         try:
-            mp.start_processes(_started, args=(processes, _free_port(), errors, run, argument),
-                               nprocs=processes, start_method="spawn" if device == "cuda" else "fork")
+            # When one stops, the others get time to stop by themselves (an error is met by
+            # every rank at the same point) before they are terminated.
+            while not started.join(grace_period=STOP_GRACE_SECONDS):
+                pass
         except ProcessException:
             reported = sorted(Path(errors).glob("rank-*.txt"))  # the lowest rank's, when several
             if reported:

@@ -36,7 +36,7 @@ def load_resume(path: Path) -> dict:
         raise DitaevalError(f"{path}: the training state is damaged or not ditaeval's (checksum "
                             f"mismatch); start again without --resume in a new --out folder")
     try:
-        return torch.load(io.BytesIO(data), weights_only=True)
+        return torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")  # any device resumes it
     except Exception as err:  # a foreign payload with a valid header
         raise DitaevalError(f"{path}: cannot read the training state ({type(err).__name__}); "
                             f"start again without --resume in a new --out folder") from None

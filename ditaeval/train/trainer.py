@@ -37,6 +37,7 @@ GEMMs run in ``gcn_precision`` (bfloat16 is about 3x faster on CPUs with bf16 un
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -413,18 +414,25 @@ def update_line(counters: Counters, rollout: Rollout, losses: dict[str, float],
 
 
 @contextlib.contextmanager
-def _deterministic_torch(seed: int):
-    """One thread, deterministic kernels, a seeded generator; restored afterwards."""
+def _deterministic_torch(seed: int, device: str):
+    """One thread, deterministic kernels, a seeded generator; restored afterwards.
+
+    On CUDA cuBLAS is deterministic with a fixed workspace only (set before its first
+    use), and a kernel without a deterministic CUDA version warns instead of stopping.
+    """
     threads = torch.get_num_threads()
     deterministic = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    if device == "cuda":
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.set_num_threads(TRAIN_THREADS)
-    torch.use_deterministic_algorithms(True)
+    torch.use_deterministic_algorithms(True, warn_only=device == "cuda")
     torch.manual_seed(seed)
     try:
         yield
     finally:
         torch.set_num_threads(threads)
-        torch.use_deterministic_algorithms(deterministic)
+        torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
 
 
 # What a training writes before its first resume state: a folder holding only these (and no
@@ -488,7 +496,7 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
             _check_out_folder(options)
 
         workers.main_first(claim, everyone=False)
-        with _deterministic_torch(options.seed):
+        with _deterministic_torch(options.seed, options.device):
             return _train(options, progress, workers)
 
 

@@ -191,7 +191,7 @@ def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir
 
 
 def test_generalized_advantages_hand_values():
-    from ditaeval.train.trainer import generalized_advantages
+    from ditaeval.train.losses import generalized_advantages
 
     rewards = torch.tensor([[1.0], [0.0], [2.0]])
     values = torch.tensor([[0.5], [0.2], [0.1]])

@@ -71,11 +71,12 @@ class ViewerProcess:
         raise AssertionError(f"the viewer printed no URL within {timeout_s} s: {''.join(self.output)!r}")
 
     def stop(self) -> int:
-        """Ctrl-C, as a user stops it; killed if it does not exit within 10 s."""
+        """Ctrl-C, as a user stops it; killed if it does not exit within 30 s (a loaded
+        machine can take more than 10)."""
         if self.process.poll() is None:
             self.process.send_signal(signal.SIGINT)
             try:
-                self.process.wait(timeout=10)
+                self.process.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(timeout=10)

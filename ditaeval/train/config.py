@@ -1,7 +1,7 @@
 """Hyper-parameters of ``ditaeval train``, one visible dataclass per preset.
 
 ``paper`` is the original setting (ORIGINAL_SYSTEM.md section 5 and the paper's
-Appendix C). ``reduced`` is what fits about 20 minutes on one CPU core and still learns;
+Appendix C). ``reduced`` is what fits about 80 minutes on one CPU core and still learns;
 it makes the shipped checkpoints. ``smoke`` runs in seconds, for tests.
 
 Units: episodes count finished training episodes (every worker together); steps are
@@ -98,7 +98,7 @@ PAPER = TrainConfig(
 
 REDUCED = TrainConfig(
     preset="reduced",
-    total_episodes=64_000,
+    total_episodes=72_000,
     num_envs=64,
     rollout_steps=32,
     gae_lambda=0.95,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Self
 
 import numpy as np
 import torch
@@ -114,8 +115,19 @@ def config_from_dict(cls, values: dict):
     return cls(**kwargs)
 
 
+class DictConfig:
+    """``to_dict`` / ``from_dict`` of the baselines' config dataclasses (checkpoint metadata)."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> Self:
+        return config_from_dict(cls, values)
+
+
 @dataclass(frozen=True)
-class TargetDrivenConfig:
+class TargetDrivenConfig(DictConfig):
     """Sizes of the Target-driven VN visual stream and head (defaults: the original's)."""
 
     frame: FrameMapSpec = RESNET_FRAME_MAP
@@ -133,16 +145,9 @@ class TargetDrivenConfig:
         """Width of the flattened visual stream: fused_channels H W."""
         return self.fused_channels * self.frame.height * self.frame.width
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> TargetDrivenConfig:
-        return config_from_dict(cls, values)
-
 
 @dataclass(frozen=True)
-class ScenePriorConfig:
+class ScenePriorConfig(DictConfig):
     """Sizes of Scene Prior: the visual stream plus the class-graph GCN."""
 
     visual: TargetDrivenConfig = field(default_factory=TargetDrivenConfig)
@@ -157,16 +162,9 @@ class ScenePriorConfig:
         if self.score_source not in SCORE_SOURCES:
             raise ValueError(f"score_source must be one of {SCORE_SOURCES}, got {self.score_source!r}")
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> ScenePriorConfig:
-        return config_from_dict(cls, values)
-
 
 @dataclass(frozen=True)
-class MjolnirRConfig:
+class MjolnirRConfig(DictConfig):
     """Sizes of MJOLNIR-r: the visual stream plus MJOLNIR's object graph over N classes
     (the graph's class embeddings are as wide as the target embedding)."""
 
@@ -178,13 +176,6 @@ class MjolnirRConfig:
     @property
     def embed_dim(self) -> int:
         return self.visual.embed_dim
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> MjolnirRConfig:
-        return config_from_dict(cls, values)
 
 
 _NESTED_CONFIGS = {"FrameMapSpec": FrameMapSpec, "TargetDrivenConfig": TargetDrivenConfig}

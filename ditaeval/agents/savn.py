@@ -24,7 +24,7 @@ floats, 30 MB, for the original sizes: the LSTM's input weights are most of it).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -32,18 +32,18 @@ from torch import nn
 from torch.func import functional_call, vmap
 
 from ditaeval.agents.baselines import (
+    DictConfig,
     Hidden,
     StepOutput,
     TargetDrivenConfig,
     TargetDrivenVN,
-    config_from_dict,
 )
 
 EpisodeWeights = dict[str, torch.Tensor]  # parameter name -> [B, *parameter shape]
 
 
 @dataclass(frozen=True)
-class SavnConfig:
+class SavnConfig(DictConfig):
     """Sizes and adaptation schedule of SAVN (defaults: the original's)."""
 
     visual: TargetDrivenConfig = field(default_factory=TargetDrivenConfig)
@@ -55,13 +55,6 @@ class SavnConfig:
     @property
     def interaction_width(self) -> int:
         return self.visual.hidden_size + self.visual.num_actions
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> SavnConfig:
-        return config_from_dict(cls, values)
 
 
 class _ReferenceCall(nn.Module):

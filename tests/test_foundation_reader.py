@@ -184,3 +184,9 @@ def test_frame_features_are_kept_as_one_mapped_array_beside_the_cache(tiny_data,
     rebuilt = load_scene(folder, cache)
     assert rebuilt.frame_features.get([7])[0].tolist() == [3.0] * expected.shape[1]
     np.testing.assert_array_equal(rebuilt.frame_features.get([0]), expected[[0]])
+
+    edited_rows = np.load(array)
+    edited_rows[9] = np.nan  # an edited array file: the row read is refused, by its state
+    np.save(array, edited_rows)
+    with pytest.raises(DitaevalError, match=f"features of state {first.state_keys[9]} hold NaN"):
+        load_scene(folder, cache).frame_features.get([0, 9])

@@ -90,9 +90,10 @@ class FrameFeatures:
         if self._rows is None:
             self._rows = self._read_all()
         out = np.array(self._rows[ids], dtype=np.float32)
-        if not np.isfinite(out).all():  # an edited array file; the hdf5 rows were checked
-            raise self._error(f"the features of state {self.state_keys[int(ids[0])]} hold NaN or "
-                              f"infinite values")
+        finite = np.isfinite(out).all(axis=1)
+        if not finite.all():  # an edited array file; the hdf5 rows were checked
+            bad = self.state_keys[int(ids[np.argmin(finite)])]
+            raise self._error(f"the features of state {bad} hold NaN or infinite values")
         return out
 
     def _read_all(self) -> np.ndarray:
@@ -112,7 +113,8 @@ class FrameFeatures:
         buffer = io.BytesIO()
         np.save(buffer, rows)
         atomic_write_bytes(self.array_path, buffer.getvalue())
-        return _map_array(self.array_path, len(self.state_keys)) if self.array_path.is_file() else rows
+        mapped = _map_array(self.array_path, len(self.state_keys))
+        return rows if mapped is None else mapped
 
     def _checked_row(self, handle, key: str) -> np.ndarray:
         try:

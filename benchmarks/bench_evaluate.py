@@ -8,7 +8,7 @@ batched runner took on the whole set (both runners take the same steps: the benc
 checks that they agree on the shared episodes). Scenes are loaded before timing (warm
 world cache).
 
-    python benchmarks/bench_evaluate.py                      # dita and mjolnir-o, built-in world, test
+    python benchmarks/bench_evaluate.py                      # dita, mjolnir-o, the baselines; built-in, test
     python benchmarks/bench_evaluate.py --agent mjolnir-o \
         --data-dir ../shared/reference/thor_v1_offline_data --per-scene 1000
 """
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from ditaeval.agents.shipped import make_agent, resolve_checkpoints
+from ditaeval.agents.shipped import BASELINE_AGENTS, make_agent, resolve_checkpoints
 from ditaeval.evaluate.rollout import (
     evaluate_episodes,
     evaluate_episodes_reference,
@@ -64,8 +64,8 @@ def bench_agent(name: str, world: World, specs: list, args) -> None:
     picked = [int(i * stride) for i in range(count)]
     subset = [specs[i] for i in picked]
     reference_agent = make_agent(name, 1, checkpoints, 1.5)
-    policy = getattr(reference_agent, "policy", None)
-    if policy is not None and args.reference_network == "literal":
+    networked = hasattr(reference_agent, "use_literal_networks")
+    if networked and args.reference_network == "literal":
         reference_agent.use_literal_networks()  # no tables, no folded weights, row by row
     reference, reference_seconds, reference_cpu = timed(
         lambda: evaluate_episodes_reference(world, subset, reference_agent))
@@ -81,7 +81,7 @@ def bench_agent(name: str, world: World, specs: list, args) -> None:
         f"{reference_seconds:.1f} s) at {reference_steps_per_s:.0f} steps/s")
     print(f"batched (B={args.batch_size}): {len(specs)} episodes, {total_steps} steps in "
           f"{batched_seconds:.2f} s = {batched_rate:.1f} episodes/s ({total_steps / batched_seconds:.0f} steps/s)")
-    network = f", {args.reference_network} networks" if policy is not None else ""
+    network = f", {args.reference_network} networks" if networked else ""
     print(f"reference (one episode at a time, batch 1{network}): {reference_full_seconds:.1f} s for the same "
           f"{len(specs)} episodes = {reference_rate:.2f} episodes/s ({measured})")
     print(f"{name} ratio batched / reference: {batched_rate / reference_rate:.1f}x")
@@ -96,7 +96,8 @@ def bench_agent(name: str, world: World, specs: list, args) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--agent", nargs="+", default=["dita", "mjolnir-o"], help="agents, each timed in turn")
+    parser.add_argument("--agent", nargs="+", default=["dita", "mjolnir-o", *BASELINE_AGENTS],
+                        help="agents, each timed in turn")
     parser.add_argument("--policy", type=Path)
     parser.add_argument("--judge", type=Path)
     parser.add_argument("--data-dir", type=Path)

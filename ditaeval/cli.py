@@ -12,7 +12,7 @@ import typer
 from ditaeval.agents.commands import checkpoints_app
 from ditaeval.cliutil import OneLineUsageErrors
 from ditaeval.evaluate.ablate_commands import ablate_app
-from ditaeval.evaluate.commands import compare_command, report_command, run_command
+from ditaeval.evaluate.commands import compare_command, report_command, run_command, table_command
 from ditaeval.evaluate.failure_commands import failures_command
 from ditaeval.train.commands import sweep_app, train_command
 from ditaeval.viewer.commands import view_app
@@ -25,6 +25,7 @@ app = typer.Typer(cls=OneLineUsageErrors, no_args_is_help=True, add_completion=F
 app.command("run")(run_command)
 app.command("compare")(compare_command)
 app.command("report")(report_command)
+app.command("table")(table_command)
 app.command("failures")(failures_command)
 app.add_typer(ablate_app, name="ablate")
 app.command("train")(train_command)

@@ -3,8 +3,29 @@
 # Runs go to runs/ (not committed); the markdown, CSV and figures are copied to reports/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita servo; do
+baselines="tdvn scene-prior savn mjolnir-r"
+for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita servo $baselines; do
   ditaeval run --split test --agent "$agent" --out "runs/$agent-test-s0" --resume
+done
+for agent in $baselines; do
+  ditaeval report "runs/$agent-test-s0" --out "reports/$agent-test"
+done
+# Table 1: every method, the hand-coded reference and the oracle bounds, each paired against
+# DITA; and against random (each baseline must beat it).
+table_runs=""
+for agent in random tdvn scene-prior savn mjolnir-r mjolnir-o dita servo mjolnir-o+oracle-stop oracle; do
+  table_runs="$table_runs runs/$agent-test-s0"
+done
+ditaeval table $table_runs --against runs/dita-test-s0 --out reports/table1.md
+ditaeval table $table_runs --against runs/random-test-s0 --out reports/table1-vs-random.md
+# The paper's ordering TD-VN ~ Scene Prior ~ SAVN < MJOLNIR-r < MJOLNIR-o < DITA, pair by pair.
+mkdir -p reports/ordering
+previous=""
+for agent in tdvn scene-prior savn mjolnir-r mjolnir-o dita; do
+  if [ -n "$previous" ]; then
+    ditaeval compare "runs/$previous-test-s0" "runs/$agent-test-s0" --out "reports/ordering/$agent-vs-$previous.md"
+  fi
+  previous=$agent
 done
 ditaeval report runs/dita-test-s0 --out reports/dita-test
 ditaeval report runs/mjolnir-o-test-s0 --out reports/mjolnir-o-test

@@ -430,3 +430,38 @@ def test_import_refusals(tmp_path):
     torch.save(state, source)
     with pytest.raises(DitaevalError, match="graph has 101 classes, the class embeddings 7"):
         import_baseline("mjolnir-r", source, tmp_path / "x.safetensors", np.zeros((7, 300)))
+
+
+# -- training: the network over a recorded rollout ----------------------------------------------
+@pytest.mark.parametrize("name", ["tdvn", "scene-prior", "mjolnir-r"])
+def test_over_rollout_equals_forward_step_by_step(name):
+    """The trainer's replay (all rows' inputs at once, the LSTM's recurrence over the rollout,
+    memory reset where an episode ended) equals the batched forward called step by step,
+    values and gradients."""
+    model = small_networks(seed=2)[name].train()
+    steps, batch = 5, 3
+    x = row_inputs(batch=steps * batch, seed=7)
+    x["detection"][1::2] = x["detection"][0:-1:2]  # repeated patterns
+    keep = torch.ones(steps, batch)
+    keep[1, 0] = keep[3, 2] = 0.0  # episodes that end there
+    hidden = (x["hidden"][0][:batch], x["hidden"][1][:batch])
+    rows = arguments(name, x)[:-2] + (x["probs"],)
+    logits, values = model.over_rollout(rows, steps, hidden, keep)
+    (logits.square().sum() + values.sum()).backward()
+    fast_grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad()
+    h, c = hidden
+    want_logits, want_values = [], []
+    for t in range(steps):
+        step_rows = tuple(None if r is None else r[t * batch:(t + 1) * batch] for r in rows)
+        out_logits, out_value, (h, c) = model(*step_rows[:-1], step_rows[-1], (h, c))
+        want_logits.append(out_logits)
+        want_values.append(out_value[:, 0])
+        h, c = h * keep[t][:, None], c * keep[t][:, None]
+    want_logits, want_values = torch.stack(want_logits), torch.stack(want_values)
+    (want_logits.square().sum() + want_values.sum()).backward()
+    torch.testing.assert_close(logits, want_logits, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(values, want_values, atol=1e-5, rtol=1e-5)
+    for n, p in model.named_parameters():
+        if p.grad is not None:
+            torch.testing.assert_close(fast_grads[n], p.grad, atol=1e-4, rtol=1e-4, msg=n)

@@ -187,6 +187,24 @@ def test_compare_writes_markdown(runs, tmp_path):
     assert f"+{100 * (1 - random_sr):.1f} [" in text  # oracle minus random
 
 
+def test_table_rows_pair_every_run_against_the_reference(runs, tmp_path):
+    out = tmp_path / "table1.md"
+    result = invoke("table", runs / "random", runs / "oracle", "--against", runs / "random", "--out", out)
+    assert result.exit_code == 0, result.output
+    lines = out.read_text().splitlines()
+    assert lines[0].startswith("| method | SR [95% CI] |") and "SR vs random" in lines[0]
+    random_row, oracle_row = lines[2], lines[3]
+    assert random_row.startswith("| random |") and random_row.endswith("| - | - |")  # the reference itself
+    summary = json.loads((runs / "random" / "summary.json").read_text())["all"]
+    assert f"| {100 * summary['sr']:.1f} [" in random_row
+    assert oracle_row.startswith("| oracle | 100.0 [") and f"+{100 * (1 - summary['sr']):.1f} [" in oracle_row
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert rows[1]["only_this"] == round(40 * (1 - summary["sr"])) and rows[1]["only_reference"] == 0
+    assert rows[1]["holm_p"] == rows[1]["mcnemar_p"]  # one comparison: Holm leaves it
+    missing = invoke("table", runs / "random", tmp_path / "nope")
+    assert missing.exit_code != 0 and "no such run folder" in missing.output
+
+
 def test_report_writes_markdown_and_figures(runs, tmp_path):
     out = tmp_path / "report"
     result = invoke("report", runs / "random", "--out", out)

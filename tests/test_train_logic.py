@@ -181,7 +181,7 @@ def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir
     context = torch.from_numpy(encoder.context(scene, states, targets))
     prev = torch.softmax(torch.randn(len(states), 6), dim=1)
     hidden = (torch.randn(len(states), 512), torch.randn(len(states), 512))
-    logits, value, (h, c) = forward.step([(scene, np.arange(len(states)))], states, detection, context,
+    logits, value, (h, c) = forward.step([(scene, np.arange(len(states)))], states, targets, detection, context,
                                     prev, hidden)
     expected_logits, expected_value, (eh, ec) = policy(detection, context, prev, hidden)
     torch.testing.assert_close(logits, expected_logits, rtol=1e-5, atol=1e-5)

@@ -38,7 +38,7 @@ from ditaeval.agents.control import DEFAULT_THRESHOLD, JUDGE_DRAWS, fused_contro
 from ditaeval.agents.detection_table import DetectionPartTable
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import Judge, MjolnirO, weights_version
-from ditaeval.agents.shipped import AGENT_NAMES
+from ditaeval.agents.shipped import AGENT_NAMES, BASELINE_AGENTS
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.scene import DONE, Scene
@@ -361,6 +361,10 @@ def build_agent(name: str, num_slots: int, policy=None, judge=None,
         return servo_agent(num_slots, judge)
     if name not in AGENT_NAMES:
         raise DitaevalError(f"unknown agent {name!r}: use one of {', '.join(AGENT_NAMES)}")
+    if name in BASELINE_AGENTS:  # policy: a baseline checkpoint (or its path)
+        from ditaeval.agents.baseline_agent import baseline_agent
+
+        return baseline_agent(name, num_slots, policy, box_rule)
     model, encoder = _as_policy(policy, box_rule)
     if name == "mjolnir-o":
         return PolicyAgent(num_slots, model, encoder)

@@ -49,11 +49,12 @@ from ditaeval.agents.embeddings import class_list_hash, embedding_hash
 from ditaeval.agents.encoding import BOX_RULES
 from ditaeval.agents.relations import RelationPrior
 from ditaeval.agents.savn import Savn, SavnConfig
+from ditaeval.agents.shipped import BASELINE_AGENTS
 from ditaeval.errors import DitaevalError
 from ditaeval.io import sha256_file
 from ditaeval.world.classes import NUM_CLASSES
 
-BASELINE_NETWORKS = ("tdvn", "scene-prior", "savn", "mjolnir-r")
+BASELINE_NETWORKS = BASELINE_AGENTS
 TARGET_EMBEDDINGS = "target_embeddings"
 _CONFIGS = {"tdvn": TargetDrivenConfig, "scene-prior": ScenePriorConfig, "savn": SavnConfig,
             "mjolnir-r": MjolnirRConfig}

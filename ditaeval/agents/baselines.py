@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ditaeval.agents.networks import ObjectGraph, normalize_adjacency, pad_rows, propagate
+from ditaeval.agents.recurrence import lstm_over_rollout
 from ditaeval.errors import DitaevalError
 from ditaeval.world.offline import FEATURE_FILES
 from ditaeval.world.scene import NUM_ACTIONS, Scene
@@ -267,6 +268,24 @@ class TargetDrivenVN(nn.Module):
         return _padded_step(lambda *rows: self.step_with(weights, *rows),
                             (frame_features, target_embedding, prev_action_probs), hidden)
 
+    def lstm_input(self, *rows: torch.Tensor) -> torch.Tensor:
+        """The LSTM input [R, in] of R rows: the forward's row inputs, then prev_action_probs."""
+        frame_features, target_embedding, prev_action_probs = rows
+        return self.visual_stream(dict(self.named_parameters()), self.visual_config.frame.to_map(frame_features),
+                                  target_embedding.to(torch.float32), prev_action_probs.to(torch.float32))
+
+    def over_rollout(self, rows: tuple[torch.Tensor, ...], steps: int, hidden: Hidden,
+                     keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network over a recorded rollout, for training: ``rows`` the ``lstm_input``
+        arguments of all T x b rows (step-major, the previous action distributions last),
+        hidden (h0, c0) [b, H] each, keep [T, b] (0 where an episode ended at step t: the
+        memory resets) -> logits [T, b, 6], values [T, b]. Equal to ``forward`` step by step
+        (up to rounding), every GEMM but the recurrent one over all rows at once."""
+        batch = keep.shape[1]
+        features = self.lstm_input(*rows).reshape(steps, batch, -1)
+        h = lstm_over_rollout(self.lstm, features, hidden, keep).reshape(steps * batch, -1)
+        return (self.actor_linear(h).reshape(steps, batch, -1), self.critic_linear(h).reshape(steps, batch))
+
     # -- the literal computation, one row at a time ------------------------------------------
     def reference_visual_stream(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                                 prev_action_probs: torch.Tensor) -> torch.Tensor:
@@ -365,13 +384,24 @@ class ScenePrior(TargetDrivenVN):
         x = F.relu(self.W2(self.A @ x))
         return self.final_mapping(x.view(1, n))
 
-    def _step(self, frame_features, target_embedding, detection, prev_action_probs, hidden) -> StepOutput:
+    def lstm_input(self, frame_features, target_embedding, detection, prev_action_probs) -> torch.Tensor:
         weights = dict(self.named_parameters())
         frame_map = self.visual_config.frame.to_map(frame_features)
         visual = self.visual_stream(weights, frame_map, target_embedding.to(torch.float32),
                                     prev_action_probs.to(torch.float32))
-        features = torch.cat([visual, self.graph(self.class_scores(frame_map, detection))], dim=1)
-        return self.recurrent_head(weights, features, hidden)
+        scores = self.class_scores(frame_map, detection)
+        if self.config.score_source == "detection" and torch.is_grad_enabled():
+            # In training the GCN of a detection pattern is computed once per distinct row
+            # (the gradient of a repeated row is the sum over its rows, as indexing gives).
+            patterns, inverse = torch.unique(scores.detach(), dim=0, return_inverse=True)
+            graph = self.graph(patterns)[inverse]
+        else:
+            graph = self.graph(scores)
+        return torch.cat([visual, graph], dim=1)
+
+    def _step(self, frame_features, target_embedding, detection, prev_action_probs, hidden) -> StepOutput:
+        features = self.lstm_input(frame_features, target_embedding, detection, prev_action_probs)
+        return self.recurrent_head(dict(self.named_parameters()), features, hidden)
 
     def forward(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                 detection: torch.Tensor | None, prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
@@ -402,21 +432,24 @@ class MjolnirR(TargetDrivenVN):
         super().__init__(config.visual, extra_lstm_input=config.gcn_out)
         self.config = config
         self.graph = ObjectGraph(config, embeddings, adjacency)
+        self.gcn_dtype = torch.float32  # the GCN's GEMMs with gradients (the trainer may pick bfloat16)
 
-    def _step(self, frame_features, target_embedding, detection, context, prev_action_probs,
-              hidden) -> StepOutput:
-        weights = dict(self.named_parameters())
-        visual = self.visual_stream(weights, self.visual_config.frame.to_map(frame_features),
+    def lstm_input(self, frame_features, target_embedding, detection, context, prev_action_probs) -> torch.Tensor:
+        visual = self.visual_stream(dict(self.named_parameters()), self.visual_config.frame.to_map(frame_features),
                                     target_embedding.to(torch.float32), prev_action_probs.to(torch.float32))
         # The GCN's detection part depends on the detection vector only: once per distinct row.
         patterns, inverse = torch.unique(detection.to(torch.float32).detach(), dim=0, return_inverse=True)
-        if self.training or torch.is_grad_enabled():
-            part = self.graph.detection_part(patterns)
+        if torch.is_grad_enabled():
+            part = self.graph.training_detection_part(patterns, self.gcn_dtype)
         else:
             part = self.graph.invariant_detection_part(patterns.contiguous())
         nodes = self.graph.gcn_nodes(part[inverse], context.to(torch.float32))
-        features = torch.cat([visual, self.graph.final_mapping(nodes)], dim=1)
-        return self.recurrent_head(weights, features, hidden)
+        return torch.cat([visual, self.graph.final_mapping(nodes)], dim=1)
+
+    def _step(self, frame_features, target_embedding, detection, context, prev_action_probs,
+              hidden) -> StepOutput:
+        features = self.lstm_input(frame_features, target_embedding, detection, context, prev_action_probs)
+        return self.recurrent_head(dict(self.named_parameters()), features, hidden)
 
     def forward(self, frame_features: torch.Tensor, target_embedding: torch.Tensor, detection: torch.Tensor,
                 context: torch.Tensor, prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:

@@ -169,3 +169,193 @@ class Savn(TargetDrivenVN):
         logits, value, h, c = (torch.cat(parts) for parts in zip(
             *[(out[0], out[1], out[2][0], out[2][1]) for out in rows], strict=True))
         return logits, value, (h, c)
+
+
+# -- the fast path: per-episode weights as small tensors plus low-rank LSTM updates ------------
+LSTM_WEIGHTS = ("lstm.weight_ih", "lstm.weight_hh")
+
+
+@dataclass
+class SavnEpisodes:
+    """Every row's adaptation, for B rows: its weights are the shared ones plus these.
+
+    ``small``: name -> [B, *shape], the change of every adapted parameter but the LSTM's
+    two weight matrices. Those are changed by low-rank terms: the learned loss's gradient
+    with respect to a linear map used at the window's steps t is sum_t d_t z_t^T (d_t the
+    gradient at its output, z_t its input), so an inner step adds rank <= T to
+    [W_ih | W_hh]; row b's matrix is the shared one plus sum_r ``up[b, r]``
+    ``down[b, r]``^T, ``up`` [B, R, 4H], ``down`` [B, R, in + H], R = T x max_adaptations
+    (unused ranks zero). Exact, and about 40x smaller than a weight copy per row; as
+    changes, they stay valid when the shared weights move (training).
+    ``steps`` / ``adaptations``: int64 [B], steps taken and inner steps made in the episode.
+    """
+
+    small: dict[str, torch.Tensor]
+    up: torch.Tensor
+    down: torch.Tensor
+    steps: torch.Tensor
+    adaptations: torch.Tensor
+
+    def rows(self, index: torch.Tensor) -> SavnEpisodes:
+        return SavnEpisodes({n: v[index] for n, v in self.small.items()}, self.up[index], self.down[index],
+                            self.steps[index], self.adaptations[index])
+
+    def detached(self) -> SavnEpisodes:
+        return SavnEpisodes({n: v.detach() for n, v in self.small.items()}, self.up.detach(), self.down.detach(),
+                            self.steps.clone(), self.adaptations.clone())
+
+    def merged(self, mask: torch.Tensor, other: SavnEpisodes) -> SavnEpisodes:
+        """``other``'s rows where the bool mask [B] is set, else these."""
+        def pick(mine, theirs):
+            return torch.where(mask.view(-1, *[1] * (mine.dim() - 1)), theirs, mine)
+
+        return SavnEpisodes({n: pick(v, other.small[n]) for n, v in self.small.items()},
+                            pick(self.up, other.up), pick(self.down, other.down),
+                            pick(self.steps, other.steps), pick(self.adaptations, other.adaptations))
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {**{f"small.{n}": v for n, v in self.small.items()}, "up": self.up, "down": self.down,
+                "steps": self.steps, "adaptations": self.adaptations}
+
+    @classmethod
+    def from_state(cls, state: dict[str, torch.Tensor]) -> SavnEpisodes:
+        small = {n.removeprefix("small."): v for n, v in state.items() if n.startswith("small.")}
+        return cls(small, state["up"], state["down"], state["steps"], state["adaptations"])
+
+
+@dataclass
+class StepRecord:
+    """What an inner step differentiates of one step of B rows: the small weights the step
+    read (its own tensors), the LSTM's input z [B, in + H], its gate pre-activations [B, 4H]
+    and the interaction row [B, hidden + 6]."""
+
+    small: dict[str, torch.Tensor]
+    z: torch.Tensor
+    gates: torch.Tensor
+    interaction: torch.Tensor
+
+
+class SavnRows:
+    """SAVN's forward and inner step for B rows on ``SavnEpisodes`` (batched GEMMs for the
+    shared matrices, per-row products for the rest). Equal to ``Savn.forward`` /
+    ``Savn.adapt`` on full per-row weights up to float rounding."""
+
+    def __init__(self, model: Savn):
+        self.model = model
+        self.small_names = tuple(n for n in model.adapted_names if n not in LSTM_WEIGHTS)
+        self.rank = model.config.adapt_every * model.config.max_adaptations
+
+    def start(self, batch: int) -> SavnEpisodes:
+        """B episodes at the shared weights (no change yet)."""
+        parameters = dict(self.model.named_parameters())
+        v = self.model.visual_config
+        lstm_in = self.model.lstm.weight_ih.shape[1] + v.hidden_size
+        device = parameters["lstm.weight_ih"].device
+        return SavnEpisodes(
+            {n: torch.zeros(batch, *parameters[n].shape, device=device) for n in self.small_names},
+            torch.zeros(batch, self.rank, 4 * v.hidden_size, device=device),
+            torch.zeros(batch, self.rank, lstm_in, device=device),
+            torch.zeros(batch, dtype=torch.long, device=device), torch.zeros(batch, dtype=torch.long, device=device))
+
+    def restarted(self, episodes: SavnEpisodes, rows: torch.Tensor) -> SavnEpisodes:
+        """The rows of the bool mask [B] back at the shared weights (their episode restarts)."""
+        return episodes.merged(rows, self.start(rows.shape[0]))
+
+    def weights(self, episodes: SavnEpisodes) -> dict[str, torch.Tensor]:
+        """name -> [B, *shape]: the rows' small weights (shared + change)."""
+        shared = dict(self.model.named_parameters())
+        return {n: shared[n] + change for n, change in episodes.small.items()}
+
+    def shared_lstm(self) -> torch.Tensor:
+        """[W_ih | W_hh] [4H, in + H]: the LSTM's shared matrices side by side."""
+        return torch.cat([self.model.lstm.weight_ih, self.model.lstm.weight_hh], dim=1)
+
+    def step(self, small: dict[str, torch.Tensor], up: torch.Tensor, down: torch.Tensor, frame_features,
+             target_embedding, prev_action_probs, hidden: Hidden, shared: torch.Tensor | None = None):
+        """One step of B rows on their small weights (``weights``) and low-rank terms:
+        logits [B, 6], value [B, 1], (h, c), the LSTM's input z [B, in + H] and gate
+        pre-activations [B, 4H] (what an inner step differentiates). ``shared``:
+        ``shared_lstm()``, when the caller has it."""
+        v = self.model.visual_config
+        frame_map = v.frame.to_map(frame_features)
+        pixels = frame_map.flatten(2).transpose(1, 2)  # [B, HW, C]
+        visual = F.relu(torch.einsum("bpc,boc->bpo", pixels, small["conv1.weight"].flatten(2))
+                        + small["conv1.bias"][:, None])
+        target = F.relu(torch.einsum("be,boe->bo", target_embedding.to(torch.float32), small["embed_glove.weight"])
+                        + small["embed_glove.bias"])
+        action = F.relu(torch.einsum("ba,boa->bo", prev_action_probs.to(torch.float32), small["embed_action.weight"])
+                        + small["embed_action.bias"])
+        w_visual, w_target, w_action = small["pointwise.weight"].flatten(2).split(
+            [v.visual_channels, v.target_channels, v.action_embed], dim=2)
+        tiled = (torch.einsum("bi,boi->bo", target, w_target) + torch.einsum("bi,boi->bo", action, w_action)
+                 + small["pointwise.bias"])
+        fused = F.relu(torch.einsum("bpi,boi->bpo", visual, w_visual) + tiled[:, None, :])
+        z = torch.cat([fused.transpose(1, 2).flatten(1), hidden[0]], dim=1)
+        shared = self.shared_lstm() if shared is None else shared
+        gates = (z @ shared.T + small["lstm.bias_ih"] + small["lstm.bias_hh"]
+                 + torch.einsum("br,brg->bg", torch.einsum("bri,bi->br", down, z), up))
+        in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
+        c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
+        h = torch.sigmoid(out_gate) * torch.tanh(c)
+        logits = torch.einsum("bh,bah->ba", h, small["actor_linear.weight"]) + small["actor_linear.bias"]
+        value = torch.einsum("bh,bah->ba", h, small["critic_linear.weight"]) + small["critic_linear.bias"]
+        return logits, value, (h, c), z, gates
+
+    def adapted(self, episodes: SavnEpisodes, window: list[tuple], hidden: Hidden,
+                create_graph: bool) -> SavnEpisodes:
+        """The rows after one inner step on the learned loss of their last T steps.
+
+        ``window``: T (frame, target, prev_action_probs) row inputs, oldest first, the
+        steps since the rows' last inner step (on ``episodes``' weights); ``hidden``: the
+        memory before the first of them. The T steps are run again with gradients (so
+        the steps between inner steps need none); ``create_graph``: the step stays
+        differentiable (meta-training), except through the LSTM's shared matrices: their
+        second-order term would cost a weight-sized gradient per step of every window,
+        more than the rest of SAVN's training together; the outer loss still reaches them
+        through the steps after the inner step, and the learned loss and the small
+        weights through the inner step itself."""
+        with torch.enable_grad():
+            weights = {n: value if create_graph else value.detach().requires_grad_(True)
+                       for n, value in self.weights(episodes).items()}
+            shared = self.shared_lstm().detach()
+            records = []
+            for frame, target, probs in window:
+                # Each step reads its own view of the weights: their gradient is per step.
+                small = {n: value.view_as(value) for n, value in weights.items()}
+                logits, _, hidden, z, gates = self.step(small, episodes.up, episodes.down, frame, target, probs,
+                                                        hidden, shared)
+                records.append(StepRecord(small, z, gates, self.model.interaction(hidden[0], logits)))
+            mask = torch.ones(len(episodes.steps), dtype=torch.bool, device=episodes.steps.device)
+            return self.inner_step(episodes, records, mask, create_graph)
+
+    def inner_step(self, episodes: SavnEpisodes, records: list[StepRecord], mask: torch.Tensor,
+                   create_graph: bool) -> SavnEpisodes:
+        """The rows of the bool mask [B] after one inner step on the learned loss of the T
+        ``records`` (oldest first: the steps since their last inner step, each with its own
+        small weights); the other rows stay as they are."""
+        cfg, lr = self.model.config, self.model.config.inner_lr
+        with torch.enable_grad():
+            losses = self.model.learned_loss(torch.stack([r.interaction for r in records], 1))
+            loss = torch.where(mask, losses, 0.0).sum()
+            flat = [r.small[n] for r in records for n in self.small_names] + [r.gates for r in records]
+            gradients = torch.autograd.grad(loss, flat, create_graph=create_graph, allow_unused=True)
+        per_step, steps = len(self.small_names), len(records)
+        new_small = {}
+        for i, name in enumerate(self.small_names):
+            total = sum(g for g in gradients[i:steps * per_step:per_step] if g is not None)
+            change = episodes.small[name]
+            new_small[name] = change - lr * total if torch.is_tensor(total) else change
+        deltas = [g if g is not None else torch.zeros_like(r.gates)
+                  for g, r in zip(gradients[steps * per_step:], records, strict=True)]
+        up_new = -lr * torch.stack(deltas, 1)  # [B, T, 4H]
+        down_new = torch.stack([r.z for r in records], 1)  # [B, T, in + H]
+        # Rank block k of a row holds its k-th inner step.
+        block = (torch.arange(self.rank, device=up_new.device) // cfg.adapt_every)[None, :]
+        mine = ((block == episodes.adaptations[:, None]) & mask[:, None])[..., None]
+        repeat = self.rank // steps
+        up = torch.where(mine, up_new.repeat(1, repeat, 1), episodes.up)
+        down = torch.where(mine, down_new.repeat(1, repeat, 1), episodes.down)
+        if not create_graph:
+            new_small = {n: v.detach() for n, v in new_small.items()}
+            up, down = up.detach(), down.detach()
+        return SavnEpisodes(new_small, up, down, episodes.steps.clone(), episodes.adaptations + mask.long())

@@ -12,20 +12,25 @@ import ditaeval
 from ditaeval.errors import DitaevalError
 from ditaeval.world.source import World
 
-AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", "servo", "random", "oracle")
+# The paper's Table 1 baselines that read the frame map (agents/baselines.py, savn.py).
+BASELINE_AGENTS = ("tdvn", "scene-prior", "savn", "mjolnir-r")
+AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", *BASELINE_AGENTS, "servo", "random", "oracle")
 # Checkpoints each agent loads by default, relative to the checkpoints folder.
 DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
     "dita": {"policy": "dita/policy.safetensors", "judge": "dita/judge.safetensors"},
     "mjolnir-o": {"policy": "mjolnir-o/policy.safetensors"},
     "mjolnir-o+oracle-stop": {"policy": "mjolnir-o/policy.safetensors"},
+    **{name: {"policy": f"{name}/policy.safetensors"} for name in BASELINE_AGENTS},
     "servo": {"judge": "servo/stop.safetensors"},  # its calibrated stop thresholds
     "random": {},
     "oracle": {},
 }
-FRAME_FEATURE_AGENTS = ("dita",)  # the judge reads the frame feature map
+FRAME_FEATURE_AGENTS = ("dita", *BASELINE_AGENTS)  # the judge / the network reads the frame map
 TRAIN_HINT = {"dita": "ditaeval train --agent dita --preset reduced --out checkpoints/dita",
               "mjolnir-o": "ditaeval train --agent mjolnir-o --preset reduced "
                            "--out checkpoints/mjolnir-o",
+              **{name: f"ditaeval train --agent {name} --preset reduced --out checkpoints/{name}"
+                 for name in BASELINE_AGENTS},
               "servo": "ditaeval checkpoints calibrate-servo --out checkpoints/servo/stop.safetensors"}
 
 
@@ -79,7 +84,8 @@ def check_frame_features(agent: str, world: World, scene_names: list[str]) -> No
     if lacking:
         others = ", ".join(a for a in AGENT_NAMES if a not in FRAME_FEATURE_AGENTS)
         raise DitaevalError(
-            f"agent {agent} cannot run on {world.describe_short()}: its judge needs frame features "
+            f"agent {agent} cannot run on {world.describe_short()}: its "
+            f"{'judge' if agent == 'dita' else 'network'} needs frame features "
             f"(resnet18_featuremap.hdf5) and {lacking[0]}"
             f"{f' (and {len(lacking) - 1} more)' if len(lacking) > 1 else ''} has none; "
             f"agents that run there: {others}")

@@ -99,3 +99,26 @@ def report_command(
     folder = write_report(run_dir, out if out is not None else Path("reports") / run_dir.resolve().name)
     typer.echo(f"written {folder / 'report.md'}")
 
+
+
+@user_errors
+def table_command(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders, one row each, in this order.")],
+    against: Annotated[Path | None, typer.Option(
+        "--against", help="Reference run: every other row is paired against it (McNemar, Holm).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Also write the markdown (and a .json beside it).")] = None,
+) -> None:
+    """Table 1 of several runs: SR / SPL with intervals, L >= 5, paired tests against --against."""
+    from ditaeval.evaluate.method_table import method_rows, method_table_markdown, run_summary
+    from ditaeval.io import atomic_write_json, atomic_write_text
+
+    for folder in [*runs, *([against] if against else [])]:
+        if not folder.is_dir():
+            raise DitaevalError(f"{folder}: no such run folder")
+    rows = method_rows(runs, against)
+    markdown = method_table_markdown(rows, run_summary(against)["agent"] if against is not None else None)
+    typer.echo(markdown)
+    if out is not None:
+        atomic_write_text(out, markdown)
+        atomic_write_json(out.with_suffix(".json"), {"against": str(against) if against else None, "rows": rows})
+        typer.echo(f"written {out}")

@@ -18,19 +18,23 @@ from ditaeval.cliutil import (
     Processes,
     Seed,
     WorldSeed,
+    count,
     number,
     user_errors,
 )
 from ditaeval.errors import DitaevalError
 from ditaeval.train.config import PRESETS, preset
 
-AgentOption = Annotated[str, typer.Option("--agent", help="mjolnir-o or dita (policy + judge).")]
+AgentOption = Annotated[str, typer.Option(
+    "--agent", help="mjolnir-o, dita (policy + judge), or a baseline: tdvn, scene-prior, savn, mjolnir-r.")]
 PresetOption = Annotated[str, typer.Option("--preset", help=f"One of {', '.join(PRESETS)}.")]
 BoxOption = Annotated[str | None, typer.Option(
     "--box", help="Box rule: largest or mean (default: largest for dita, mean for mjolnir-o).")]
 FocalGamma = Annotated[float | None, number(
     "--focal-gamma", help="Focal loss gamma of the judge (0 .. 10, default 0.7).", low=0.0, high=10.0)]
 DeviceOption = Annotated[str, typer.Option("--device", help="cpu or cuda.")]
+TotalEpisodes = Annotated[int | None, count(
+    "--episodes", help="Training episodes instead of the preset's (its total_episodes).", low=1)]
 DitaShaping = Annotated[bool, typer.Option("--dita-shaping", help="Add DITA's episode shaping to the rewards.")]
 TrainScenes = Annotated[str | None, typer.Option(
     "--train-scenes", help="Comma-separated training scenes (default: the train split).")]
@@ -58,8 +62,13 @@ def _command_line(pairs: list[tuple[str, object]]) -> str:
     return " ".join(shlex.quote(w) for w in words)
 
 
+# The baselines whose originals (allenai/savn) reward success and steps only: MJOLNIR's parent
+# shaping belongs to MJOLNIR-o, DITA and MJOLNIR-r.
+UNSHAPED_AGENTS = ("tdvn", "scene-prior", "savn")
+
+
 def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
-                   train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1):
+                   train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1, total_episodes=None):
     """The ``TrainOptions`` of ``ditaeval train``'s arguments (checked; the command line the
     checkpoints record)."""
     from ditaeval.train.state import AGENTS, TrainOptions
@@ -73,8 +82,12 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
     overrides = {}
     if focal_gamma is not None:
         overrides["focal_gamma"] = focal_gamma
+    if total_episodes is not None:
+        overrides["total_episodes"] = total_episodes
     if dita_shaping:
         overrides["dita_shaping"] = True
+    if agent in UNSHAPED_AGENTS:
+        overrides["parent_shaping"] = False
     config = preset(preset_name).with_overrides(**overrides)
     if out is None:
         if resume:
@@ -82,7 +95,7 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
         out = Path("runs") / f"train-{agent}-{preset_name}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     command = _command_line([
         ("--agent", agent), ("--preset", preset_name), ("--box", box),
-        ("--focal-gamma", focal_gamma), ("--seed", seed), ("--out", out.as_posix()),
+        ("--focal-gamma", focal_gamma), ("--episodes", total_episodes), ("--seed", seed), ("--out", out.as_posix()),
         ("--device", device if device != "cpu" else None), ("--dita-shaping", dita_shaping),
         ("--train-scenes", train_scenes), ("--val-scenes", val_scenes),
         ("--data-dir", data_dir), ("--world-seed", world_seed or None),
@@ -110,6 +123,7 @@ def train_command(
     val_scenes: ValScenes = None,
     data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
     processes: Processes = 1,
+    total_episodes: TotalEpisodes = None,
 ) -> None:
     """Train a policy (and DITA's judge) with batched PPO or A2C; keep the best by validation SR.
 
@@ -117,7 +131,10 @@ def train_command(
     from ditaeval.train.distributed import launched_size, run_processes
 
     options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
-                             train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes)
+                             train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes, total_episodes)
+    if agent == "savn" and (processes > 1 or launched_size() > 1):
+        raise DitaevalError("savn trains in one process (its episodes adapt their own weights); leave out "
+                            "--nproc / torchrun")
     if processes > 1 and launched_size() > 1:
         raise DitaevalError("--nproc under torchrun: torchrun starts the processes; leave --nproc out")
     if processes > 1:

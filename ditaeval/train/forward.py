@@ -13,6 +13,7 @@ import torch
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import MjolnirO
 from ditaeval.world.scene import Scene
+from ditaeval.world.vector_env import group_rows
 
 Groups = list[tuple[Scene, np.ndarray]]  # (scene, rows in it) for the rows of a batch
 
@@ -70,6 +71,9 @@ class PolicyForward:
             out[torch.from_numpy(rows).to(self.device)] = table[index]
         return out
 
+    def end_step(self, done: np.ndarray) -> None:
+        """After the environment's step (``done`` bool [R]): nothing to do here (SAVN adapts)."""
+
     def new_weights(self) -> None:
         """Forget the patterns computed with the previous weights (call after an update)."""
         self._collected = {}
@@ -87,9 +91,31 @@ class PolicyForward:
                 self._collected[key] = part
         return torch.stack([self._collected[k] for k in keys])
 
-    def step(self, groups: Groups, states, detection, context, prev_probs, hidden):
-        """logits [R, 6], value [R, 1], (h, c) of one step of R rows (``MjolnirO.head``)."""
+    def step(self, groups: Groups, states, targets, detection, context, prev_probs, hidden):
+        """logits [R, 6], value [R, 1], (h, c) of one step of R rows (``MjolnirO.head``; the
+        targets are in the context already)."""
         return self.policy.head(self.gcn_part(groups, states, detection), context, prev_probs, hidden)
+
+    def replay(self, rollout, columns: np.ndarray, scenes) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rollout's steps for the episodes ``columns`` (int [b]) under the current
+        weights, with gradients: logits [T, b, 6] and values [T, b].
+
+        The GCN's detection part of all T x b rows is computed at once (each unique
+        detection row once), and so are the LSTM's input gates; only its recurrence runs
+        step by step from the rollout's memory, reset where an episode ended, on the
+        recorded previous action distributions (``MjolnirO.head_over_rollout``).
+        """
+        steps, width = len(rollout.actions), len(columns)
+        index = torch.from_numpy(columns).to(self.device)
+        scene_index = np.stack(rollout.scene_index)[:, columns].reshape(-1)
+        states = np.stack(rollout.states)[:, columns].reshape(-1)
+        detection = torch.stack(rollout.detection)[:, index].reshape(steps * width, -1)
+        groups = [(scenes[key], rows) for key, rows in group_rows(scene_index)]
+        gcn_part = self.gcn_part(groups, states, detection).reshape(steps, width, -1)
+        keep = torch.from_numpy(~np.stack(rollout.dones)[:, columns]).to(self.device, torch.float32)
+        return self.policy.head_over_rollout(
+            gcn_part, torch.stack(rollout.context)[:, index], torch.stack(rollout.prev_probs)[:, index],
+            (rollout.h0[index], rollout.c0[index]), keep)
 
 
 def encode(encoder: ObservationEncoder, groups: Groups, states: np.ndarray, targets: np.ndarray):

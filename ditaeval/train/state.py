@@ -11,26 +11,32 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ditaeval.agents.baseline_agent import BaselineInputs, training_network
+from ditaeval.agents.baselines import TargetDrivenVN
 from ditaeval.agents.embeddings import world_embeddings
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.judge_training import JudgeBuffer
 from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
 from ditaeval.agents.relations import RelationPrior
+from ditaeval.agents.shipped import BASELINE_AGENTS
 from ditaeval.errors import DitaevalError
 from ditaeval.io import dumps_json
+from ditaeval.train.baseline_forward import BaselineForward
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.forward import PolicyForward
 from ditaeval.train.resume import RESUME_FILE, load_resume
 from ditaeval.train.rewards import RewardConfig
+from ditaeval.train.savn_training import SavnForward
 from ditaeval.train.training_episodes import TrainingEpisodes, limit_per_room, parent_table
 from ditaeval.world.build import build_missing
 from ditaeval.world.classes import NUM_CLASSES
 from ditaeval.world.episodes import EpisodeSpec, sample_episodes
-from ditaeval.world.scene import Scene
+from ditaeval.world.scene import NUM_ACTIONS, Scene
 from ditaeval.world.source import World
 
-AGENTS = ("mjolnir-o", "dita")
-DEFAULT_BOX = {"dita": "largest", "mjolnir-o": "mean"}
+AGENTS = ("mjolnir-o", "dita", *BASELINE_AGENTS)
+# The box rule of the context matrices (MJOLNIR-o, DITA, MJOLNIR-r; the other baselines read none).
+DEFAULT_BOX = {"dita": "largest"}
 
 
 @dataclass
@@ -40,7 +46,7 @@ class TrainOptions:
     agent: str
     config: TrainConfig
     out: Path
-    box_rule: str | None = None  # None: largest for dita, mean for mjolnir-o
+    box_rule: str | None = None  # None: largest for dita, mean for the others
     seed: int = 0
     resume: bool = False
     device: str = "cpu"
@@ -53,7 +59,7 @@ class TrainOptions:
 
     @property
     def box(self) -> str:
-        return self.box_rule or DEFAULT_BOX[self.agent]
+        return self.box_rule or DEFAULT_BOX.get(self.agent, "mean")
 
 
 @dataclass
@@ -76,8 +82,8 @@ class Setup:
 class Learner:
     """What changes: the networks, their optimizers, the episodes, the memory, the draws."""
 
-    policy: MjolnirO
-    forward: PolicyForward
+    policy: MjolnirO | TargetDrivenVN
+    forward: PolicyForward | BaselineForward | SavnForward
     optimizer: torch.optim.Optimizer
     envs: TrainingEpisodes
     hidden: tuple[torch.Tensor, torch.Tensor]
@@ -136,9 +142,20 @@ def build_setup(options: TrainOptions) -> Setup:
 def build_learner(options: TrainOptions, setup: Setup) -> Learner:
     """Seeded networks and optimizers, and B fresh memories (episodes start separately)."""
     config, device, embeddings = options.config, setup.device, setup.embeddings
-    policy = MjolnirO(MjolnirConfig(num_classes=NUM_CLASSES, embed_dim=embeddings.shape[1]),
-                      embeddings, setup.prior.adjacency).to(device)
-    forward = PolicyForward(policy, config.train_gcn, device, gcn_dtype(config.gcn_precision))
+    if options.agent in BASELINE_AGENTS:
+        policy = training_network(options.agent, setup.train_scenes[0], embeddings,
+                                  setup.prior.adjacency).to(device)
+        inputs = BaselineInputs.of(policy, embeddings, options.box)
+        if options.agent == "savn":
+            if config.bootstrap_truncated:
+                raise DitaevalError("savn trains without bootstrap_truncated (its columns step together)")
+            forward = SavnForward(policy, inputs, device, config.num_envs)
+        else:
+            forward = BaselineForward(policy, inputs, device, gcn_dtype(config.gcn_precision))
+    else:
+        policy = MjolnirO(MjolnirConfig(num_classes=NUM_CLASSES, embed_dim=embeddings.shape[1]),
+                          embeddings, setup.prior.adjacency).to(device)
+        forward = PolicyForward(policy, config.train_gcn, device, gcn_dtype(config.gcn_precision))
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad],
                                  lr=config.learning_rate, amsgrad=config.amsgrad)
     learner = Learner(
@@ -146,7 +163,7 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
         envs=TrainingEpisodes(setup.train_scenes, parent_table(setup.prior, setup.train_scenes),
                               config.num_envs, config.max_episode_steps),
         hidden=tuple(t.to(device) for t in policy.initial_state(config.num_envs)),
-        prev_probs=torch.zeros(config.num_envs, policy.config.num_actions, device=device),
+        prev_probs=torch.zeros(config.num_envs, NUM_ACTIONS, device=device),
         rng=np.random.default_rng(np.random.SeedSequence([options.seed, 0x7A1])))
     if options.agent == "dita":
         frame_dim = setup.encoder.frame_dim(setup.train_scenes[0])
@@ -168,6 +185,8 @@ def resume_payload(options: TrainOptions, learner: Learner, counters: Counters,
                "counters": json.dumps(asdict(counters)), "validations": json.dumps(validations),
                "config": dumps_json(options.config.to_json()), "agent": options.agent,
                "box_rule": options.box, "seed": options.seed}
+    if isinstance(learner.forward, SavnForward):  # the episodes' adaptations
+        payload["savn"] = learner.forward.state()
     if learner.judge is not None:
         payload.update(judge=learner.judge.state_dict(),
                        judge_optimizer=learner.judge_optimizer.state_dict(),
@@ -188,6 +207,8 @@ def restore(options: TrainOptions, learner: Learner, device: torch.device) -> tu
         learner.judge.load_state_dict(state["judge"])
         learner.judge_optimizer.load_state_dict(state["judge_optimizer"])
         learner.buffer.load_state(state["judge_buffer"])
+    if isinstance(learner.forward, SavnForward):
+        learner.forward.load_state(state["savn"])
     learner.envs.load_state_dict(state["envs"])
     learner.hidden = (state["h"].to(device), state["c"].to(device))
     learner.prev_probs = state["prev_probs"].to(device)

@@ -72,7 +72,7 @@ from ditaeval.train.state import (
 )
 from ditaeval.train.validation import checkpoint_metadata, save_checkpoint, validate
 from ditaeval.world.scene import DONE
-from ditaeval.world.vector_env import Transition, group_rows
+from ditaeval.world.vector_env import Transition
 
 TRAIN_THREADS = 1  # a fixed thread count: results must not depend on the machine's cores
 
@@ -94,7 +94,7 @@ class TrainResult:
 class Rollout:
     """T steps of B episodes, collected without gradients: what the update replays.
 
-    Per step t (arrays [T, B, ...]): the observation (scene index, state, detection
+    Per step t (arrays [T, B, ...]): the observation (scene index, state, target, detection
     [N], context [N, 5], the previous action distribution [6]), the action, its
     log-probability and value under the collecting weights, the reward and whether the
     episode ended there. ``h0, c0`` [B, H]: the memory at the rollout's start.
@@ -106,6 +106,7 @@ class Rollout:
     c0: torch.Tensor
     scene_index: list[np.ndarray] = field(default_factory=list)
     states: list[np.ndarray] = field(default_factory=list)
+    targets: list[np.ndarray] = field(default_factory=list)
     detection: list[torch.Tensor] = field(default_factory=list)
     context: list[torch.Tensor] = field(default_factory=list)
     prev_probs: list[torch.Tensor] = field(default_factory=list)
@@ -137,13 +138,14 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
         states, targets = env.state.copy(), env.target.copy()
         detection, context, target_detected = encode(setup.encoder, groups, states, targets)
         detection_t, context_t = torch.from_numpy(detection).to(device), torch.from_numpy(context).to(device)
-        logits, value, learner.hidden = learner.forward.step(groups, states, detection_t, context_t,
+        logits, value, learner.hidden = learner.forward.step(groups, states, targets, detection_t, context_t,
                                                              learner.prev_probs, learner.hidden)
         log_prob_all = F.log_softmax(logits, dim=1)
         probs = log_prob_all.exp()
         actions = sample_categorical(probs.cpu().numpy(), envs.action_uniforms(learner.rng))
         rollout.scene_index.append(env.scene_index.copy())
         rollout.states.append(states)
+        rollout.targets.append(targets)
         rollout.detection.append(detection_t)
         rollout.context.append(context_t)
         rollout.prev_probs.append(learner.prev_probs)
@@ -153,6 +155,7 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
         rollout.values.append(value.squeeze(1))
 
         transition = env.step(rows, actions)
+        learner.forward.end_step(transition.done)  # SAVN: inner steps, restarts
         area = next_area = None
         if config.dita_shaping:  # the target's box area share (context column 3), before and after
             _, next_context, _ = encode(setup.encoder, groups, transition.next_state, targets)
@@ -202,7 +205,7 @@ def _truncation_bootstrap(setup: Setup, learner: Learner, transition: Transition
     states = transition.next_state[cut]
     detection, context, _ = encode(setup.encoder, groups, states, targets[cut])
     index = torch.from_numpy(cut).to(device)
-    _, value, _ = learner.forward.step(groups, states, torch.from_numpy(detection).to(device),
+    _, value, _ = learner.forward.step(groups, states, targets[cut], torch.from_numpy(detection).to(device),
                                        torch.from_numpy(context).to(device), probs[index],
                                        (learner.hidden[0][index], learner.hidden[1][index]))
     extra[cut] = config.gamma * value.squeeze(1).cpu().numpy()
@@ -234,7 +237,7 @@ def bootstrap_value(setup: Setup, learner: Learner) -> torch.Tensor:
     env, rows = learner.envs.env, learner.envs.rows
     groups = env.groups(rows)
     detection, context, _ = encode(setup.encoder, groups, env.state, env.target)
-    _, value, _ = learner.forward.step(groups, env.state, torch.from_numpy(detection).to(setup.device),
+    _, value, _ = learner.forward.step(groups, env.state, env.target, torch.from_numpy(detection).to(setup.device),
                                        torch.from_numpy(context).to(setup.device),
                                        learner.prev_probs, learner.hidden)
     return value.squeeze(1)
@@ -243,24 +246,9 @@ def bootstrap_value(setup: Setup, learner: Learner) -> torch.Tensor:
 # -- advantages and the replay (the losses: losses.py) ---------------------------------------
 def replay(learner: Learner, rollout: Rollout, columns: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
     """The rollout's steps for the episodes ``columns`` (int [b]) under the current weights,
-    with gradients: log-probabilities [T, b, 6] and values [T, b].
-
-    The GCN's detection part of all T x b rows is computed at once (each unique
-    detection row once), and so are the LSTM's input gates; only its recurrence runs step
-    by step from the rollout's memory, reset where an episode ended, on the recorded
-    previous action distributions (``MjolnirO.head_over_rollout``).
-    """
-    steps, width = len(rollout.actions), len(columns)
-    index = torch.from_numpy(columns).to(rollout.h0.device)
-    scene_index = np.stack(rollout.scene_index)[:, columns].reshape(-1)
-    states = np.stack(rollout.states)[:, columns].reshape(-1)
-    detection = torch.stack(rollout.detection)[:, index].reshape(steps * width, -1)
-    groups = [(learner.envs.env.scenes[key], rows) for key, rows in group_rows(scene_index)]
-    gcn_part = learner.forward.gcn_part(groups, states, detection).reshape(steps, width, -1)
-    keep = torch.from_numpy(~np.stack(rollout.dones)[:, columns]).to(rollout.h0.device, torch.float32)
-    logits, values = learner.policy.head_over_rollout(
-        gcn_part, torch.stack(rollout.context)[:, index], torch.stack(rollout.prev_probs)[:, index],
-        (rollout.h0[index], rollout.c0[index]), keep)
+    with gradients: log-probabilities [T, b, 6] and values [T, b] (the network's forward's
+    ``replay``: all rows' inputs at once, the LSTM's recurrence step by step)."""
+    logits, values = learner.forward.replay(rollout, columns, learner.envs.env.scenes)
     return F.log_softmax(logits, dim=2), values
 
 
@@ -417,7 +405,7 @@ def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, co
     wall and CPU clocks' readings at the training's start."""
     config, out = options.config, Path(options.out)
     val = validate(setup.world, setup.val_specs, options.agent, learner.policy, learner.judge,
-                   options.box, config)
+                   options.box, config, setup.embeddings)
     val.update(update=counters.updates, env_steps=counters.env_steps, episodes=counters.episodes)
     logs.val_line(out, val)
     counters.wall_seconds = time.perf_counter() - started[0]

@@ -15,17 +15,21 @@ import numpy as np
 import torch
 
 from ditaeval.agents.agents import build_agent
+from ditaeval.agents.baseline_checkpoints import BaselineCheckpoint, save_baseline
+from ditaeval.agents.baselines import MjolnirR, ScenePrior, TargetDrivenVN
 from ditaeval.agents.networks import Judge, MjolnirO
 from ditaeval.agents.relations import RelationPrior
+from ditaeval.agents.shipped import BASELINE_AGENTS
 from ditaeval.evaluate.rollout import evaluate_episodes
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.state import Counters, Setup, TrainOptions
 from ditaeval.world.source import World
 
 
-def validate(world: World, specs, agent_name: str, policy: MjolnirO, judge: Judge | None,
-             box_rule: str, config: TrainConfig) -> dict:
-    """SR / SPL of the current weights on the fixed val episodes (evaluation runner)."""
+def validate(world: World, specs, agent_name: str, policy: MjolnirO | TargetDrivenVN, judge: Judge | None,
+             box_rule: str, config: TrainConfig, embeddings: np.ndarray) -> dict:
+    """SR / SPL of the current weights on the fixed val episodes (evaluation runner);
+    ``embeddings`` [N, E]: the class vectors (a baseline's target embeddings)."""
     was_training = policy.training
     if next(policy.parameters()).device.type != "cpu":  # the agents run on the CPU
         policy = copy.deepcopy(policy).cpu()
@@ -34,7 +38,11 @@ def validate(world: World, specs, agent_name: str, policy: MjolnirO, judge: Judg
     if judge is not None:
         judge.eval()
     slots = min(config.val_batch_size, len(specs))
-    agent = build_agent(agent_name, slots, policy=policy, judge=judge,
+    network = policy
+    if agent_name in BASELINE_AGENTS:  # the network with the embeddings it reads its targets from
+        network = BaselineCheckpoint(model=policy, metadata={"network": agent_name}, embeddings=embeddings,
+                                     prior=None)
+    agent = build_agent(agent_name, slots, policy=network, judge=judge,
                         threshold=config.threshold, box_rule=box_rule)
     with torch.no_grad():
         records = evaluate_episodes(world, specs, agent, slots)
@@ -65,14 +73,20 @@ def checkpoint_metadata(options: TrainOptions, setup: Setup, counters: Counters,
             "validation": val or {}}
 
 
-def save_checkpoint(out: Path, policy: MjolnirO, judge: Judge | None, box_rule: str,
+def save_checkpoint(out: Path, policy: MjolnirO | TargetDrivenVN, judge: Judge | None, box_rule: str,
                     prior: RelationPrior, embeddings: np.ndarray, metadata: dict) -> None:
-    """policy.safetensors (+ judge.safetensors for dita) in ``out``, via agents.checkpoints.
+    """policy.safetensors (+ judge.safetensors for dita) in ``out``, via agents.checkpoints
+    (a baseline's: ``baseline_checkpoints.save_baseline``).
 
     ``metadata`` holds only deterministic facts, so the same command gives the same bytes.
     """
     from ditaeval.agents import checkpoints
 
+    if isinstance(policy, TargetDrivenVN):
+        save_baseline(out / "policy.safetensors", policy, embeddings,
+                      prior if isinstance(policy, MjolnirR | ScenePrior) else None,
+                      box_rule if isinstance(policy, MjolnirR) else None, metadata)
+        return
     checkpoints.save_policy(out / "policy.safetensors", policy, box_rule, prior, metadata)
     if judge is not None:
         checkpoints.save_judge(out / "judge.safetensors", judge, embeddings, box_rule, metadata)

@@ -18,14 +18,14 @@ for agent in random tdvn scene-prior savn mjolnir-r mjolnir-o dita servo mjolnir
 done
 ditaeval table $table_runs --against runs/dita-test-s0 --out reports/table1.md
 ditaeval table $table_runs --against runs/random-test-s0 --out reports/table1-vs-random.md
-# The paper's ordering TD-VN ~ Scene Prior ~ SAVN < MJOLNIR-r < MJOLNIR-o < DITA, pair by pair.
-mkdir -p reports/ordering
-previous=""
+# The paper's ordering TD-VN ~ Scene Prior ~ SAVN < MJOLNIR-r < MJOLNIR-o < DITA: the learned
+# methods paired against each of them in turn.
+learned=""
 for agent in tdvn scene-prior savn mjolnir-r mjolnir-o dita; do
-  if [ -n "$previous" ]; then
-    ditaeval compare "runs/$previous-test-s0" "runs/$agent-test-s0" --out "reports/ordering/$agent-vs-$previous.md"
-  fi
-  previous=$agent
+  learned="$learned runs/$agent-test-s0"
+done
+for agent in tdvn scene-prior savn mjolnir-r mjolnir-o; do
+  ditaeval table $learned --against "runs/$agent-test-s0" --out "reports/ordering/against-$agent.md"
 done
 ditaeval report runs/dita-test-s0 --out reports/dita-test
 ditaeval report runs/mjolnir-o-test-s0 --out reports/mjolnir-o-test
@@ -34,7 +34,7 @@ ditaeval report runs/random-test-s0 --out reports/random-test
 ditaeval report runs/servo-test-s0 --out reports/servo-test
 ditaeval compare runs/mjolnir-o-test-s0 runs/dita-test-s0 --out reports/compare-dita-vs-mjolnir-o.md
 ditaeval compare runs/dita-test-s0 runs/servo-test-s0 --out reports/compare-servo-vs-dita.md
-for agent in dita mjolnir-o; do
+for agent in dita mjolnir-o $baselines; do
   ditaeval failures "runs/$agent-test-s0"
   mkdir -p "reports/failures/$agent"
   cp runs/$agent-test-s0/failure* "reports/failures/$agent/"

@@ -245,6 +245,8 @@ def test_build_agent_from_checkpoint_files(scene, episodes, networks, tmp_path):
     with pytest.raises(DitaevalError, match="judge checkpoint"):
         build_agent("dita", 2, policy=policy)
     with pytest.raises(DitaevalError, match="unknown agent"):
+        build_agent("dqn", 2)
+    with pytest.raises(DitaevalError, match="agent savn needs its checkpoint"):
         build_agent("savn", 2)
 
 

@@ -5,6 +5,7 @@ to full weight copies; batched evaluation equal to its batch-1 reference)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -185,3 +186,37 @@ def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_p
     assert batched == actions(0.5, literal=True)
     assert sum(len(a) > 6 for a in batched) >= 5  # episodes that lived past an inner step
     assert batched != actions(0.0, literal=False)  # and the inner steps changed what they did
+
+
+def test_train_episodes_overrides_the_presets_budget(cache_dir, tmp_path):
+    out = tmp_path / "short"
+    result = runner.invoke(app, [*_train_args("tdvn", cache_dir, out), "--episodes", "16"])
+    assert result.exit_code == 0, result.output
+    training = json.loads((out / "training.json").read_text())
+    assert training["training"]["config"]["total_episodes"] == 16
+    assert " --episodes 16 " in training["training"]["command"]
+    assert 16 <= training["steps"]["episodes"] < SMOKE.total_episodes
+
+
+def test_an_interrupted_savn_training_resumes_exactly(cache_dir, tmp_path):
+    """The episodes' adaptations (changes, low-rank terms, the open windows) are part of the
+    resume state: an interrupted SAVN training goes on to the same files."""
+    from ditaeval.train.trainer import train
+
+    def options(out: Path, resume: bool = False) -> TrainOptions:
+        return TrainOptions(agent="savn", config=SMOKE.with_overrides(parent_shaping=False), out=out, seed=2,
+                            resume=resume, command="test", cache_dir=cache_dir, train_scenes=[TRAIN],
+                            val_scenes=[VAL])
+
+    straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
+    train(options(straight))
+
+    def stop_after_first_validation(event: dict) -> None:
+        if "validation" in event:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(options(interrupted), stop_after_first_validation)
+    train(options(interrupted, resume=True))
+    for name in ("policy.safetensors", "logs/train.jsonl", "logs/val.jsonl"):
+        assert (interrupted / name).read_bytes() == (straight / name).read_bytes(), name

@@ -13,9 +13,11 @@ distribution, Done included: none of them has a judge.
 
 SAVN adapts its weights during an episode (``agents/savn.py``): after every 6 steps, at
 most 4 times, one SGD step on its learned loss over the last 6 steps' [h | softmax]
-rows. ``SavnState`` keeps, per slot, the episode's own weights and the graph of its last 6
-steps (gradients on, even under ``torch.no_grad``), so a slot's actions are the ones the
-episode would take alone (the batch-1 reference: ``use_literal_networks``).
+rows. ``SavnSlots`` keeps, per slot, the episode's adaptation (``savn.SavnEpisodes``) and
+its steps since the last inner step, which it runs again with gradients (even under
+``torch.no_grad``), so a slot's actions are the ones the episode would take alone;
+``SavnState`` is the literal reference (``use_literal_networks``): full weight copies and
+the graph of the steps themselves.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from ditaeval.agents.baselines import (
     TargetDrivenConfig,
     TargetDrivenVN,
     frame_map_spec,
+    reads_detection,
 )
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import pad_rows
@@ -67,10 +70,6 @@ def training_network(name: str, scene: Scene, embeddings: np.ndarray, adjacency:
     if name == "mjolnir-r":
         return MjolnirR(MjolnirRConfig(visual=visual, num_classes=NUM_CLASSES), embeddings, adjacency)
     raise DitaevalError(f"unknown baseline {name!r}: use tdvn, scene-prior, savn or mjolnir-r")
-
-
-def reads_detection(model: TargetDrivenVN) -> bool:
-    return isinstance(model, MjolnirR) or (isinstance(model, ScenePrior) and model.config.score_source == "detection")
 
 
 @dataclass
@@ -168,6 +167,23 @@ class SavnState:
         cfg = self.model.config
         return (self.steps[slots] % cfg.adapt_every == 0) & (self.adaptations[slots] < cfg.max_adaptations)
 
+    def step(self, slots: np.ndarray, rows: tuple, prev_probs: torch.Tensor, hidden: Hidden):
+        """logits [B, 6], (h, c) of one literal step of the slots on their own weights, then
+        the inner step of those that reached it. ``hidden`` is the agent's detached copy of
+        the memory; the step reads this state's own, whose graph reaches back to each slot's
+        last inner step (what the next one differentiates); a slot that adapts now goes on
+        from detached memory, as the original."""
+        with torch.enable_grad():
+            stacked = self.step_weights(slots)
+            memory = tuple(torch.stack([self.memory[slot][part] for slot in slots.tolist()]) for part in (0, 1))
+            logits, _, (h, c) = network_step(self.model, rows, prev_probs, memory, literal=True, weights=stacked)
+            due = self.record(slots, stacked, h, logits)
+            if due.any():
+                self.adapt(slots[due])
+            for row, slot in enumerate(slots.tolist()):
+                self.memory[slot] = (h[row].detach(), c[row].detach()) if due[row] else (h[row], c[row])
+        return logits.detach(), h.detach(), c.detach()
+
     def adapt(self, slots: np.ndarray) -> None:
         """One inner SGD step for each slot of ``slots`` on its window's learned loss."""
         windows = [self.window[slot][-self.model.config.adapt_every:] for slot in slots.tolist()]
@@ -223,7 +239,7 @@ class SavnSlots:
         do not depend on the batch)."""
         index = torch.from_numpy(slots)
         count = len(slots)
-        episodes = _padded(self.episodes.rows(index))
+        episodes = self.episodes.rows(index).mapped(pad_rows)
         with torch.no_grad():
             frame, target = rows
             logits, _, (h, c), _, _ = self.rows.step(
@@ -249,23 +265,16 @@ class SavnSlots:
         window = [tuple(pad_rows(torch.stack(parts)) for parts in zip(*steps, strict=True))
                   for steps in zip(*[self.window[slot] for slot in slots.tolist()], strict=True)]
         memory = tuple(pad_rows(part[index]) for part in self.window_memory)
-        adapted = self.rows.adapted(_padded(self.episodes.rows(index)), window, memory, create_graph=False)
+        adapted = self.rows.adapted(self.episodes.rows(index).mapped(pad_rows), window, memory, create_graph=False)
         _assign(self.episodes, index, adapted.rows(torch.arange(count)))
         for slot in slots.tolist():
             self.window[slot] = []
 
 
-def _padded(episodes: SavnEpisodes) -> SavnEpisodes:
-    return SavnEpisodes({n: pad_rows(v) for n, v in episodes.small.items()}, pad_rows(episodes.up),
-                        pad_rows(episodes.down), pad_rows(episodes.steps), pad_rows(episodes.adaptations))
-
-
 def _assign(episodes: SavnEpisodes, index: torch.Tensor, rows: SavnEpisodes) -> None:
     """Write ``rows`` (one per index) into ``episodes`` in place."""
-    for name, value in episodes.small.items():
-        value[index] = rows.small[name]
-    for name in ("up", "down", "steps", "adaptations"):
-        getattr(episodes, name)[index] = getattr(rows, name)
+    for full, part in zip(episodes.tensors(), rows.tensors(), strict=True):
+        full[index] = part
 
 
 class BaselineAgent:
@@ -322,10 +331,8 @@ class BaselineAgent:
         rows = self.inputs.rows(self._groups(slots), states, self.targets[slots])
         index = torch.from_numpy(slots)
         memory = (self.prev_probs[index], (self.h[index], self.c[index]))
-        if isinstance(self.savn, SavnSlots):
+        if self.savn is not None:
             logits, h, c = self.savn.step(slots, rows, *memory)
-        elif isinstance(self.savn, SavnState):
-            logits, h, c = self._savn_step(slots, rows, memory[0])
         else:
             with torch.no_grad():
                 logits, _, (h, c) = network_step(self.model, rows, *memory, literal=self.literal)
@@ -339,23 +346,6 @@ class BaselineAgent:
         return StepResult(action=action, p_lambda=probs[:, DONE].copy(), p_d=np.full(len(slots), np.nan),
                           decision=np.full(len(slots), DECISION_INDEX["policy"], dtype=np.int8),
                           policy_action=action.copy())
-
-    def _savn_step(self, slots: np.ndarray, rows: tuple, prev_probs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """SAVN's literal step (the reference) on every slot's own weights. The slots' memory keeps its graph back to
-        their last adaptation (what the next one differentiates); a slot that adapts now
-        continues from detached memory, as the original."""
-        savn = self.savn
-        with torch.enable_grad():
-            stacked = savn.step_weights(slots)
-            hidden = tuple(torch.stack([savn.memory[slot][part] for slot in slots.tolist()]) for part in (0, 1))
-            logits, _, (h, c) = network_step(self.model, rows, prev_probs, hidden, literal=self.literal,
-                                             weights=stacked)
-            due = savn.record(slots, stacked, h, logits)
-            if due.any():
-                savn.adapt(slots[due])
-            for row, slot in enumerate(slots.tolist()):
-                savn.memory[slot] = (h[row].detach(), c[row].detach()) if due[row] else (h[row], c[row])
-        return logits.detach(), h.detach(), c.detach()
 
 
 def baseline_agent(name: str, num_slots: int, checkpoint, box_rule: str | None = None) -> BaselineAgent:

@@ -34,6 +34,7 @@ from ditaeval.agents.baselines import (
     ScenePriorConfig,
     TargetDrivenConfig,
     TargetDrivenVN,
+    reads_detection,
 )
 from ditaeval.agents.checkpoints import (
     ADJACENCY_TENSOR,
@@ -67,12 +68,6 @@ def network_name(model: TargetDrivenVN) -> str:
         if isinstance(model, cls):
             return name
     raise DitaevalError(f"{type(model).__name__} is not a baseline network")
-
-
-def _reads_class_graph(model: TargetDrivenVN) -> bool:
-    """Whether the network's graph is over our classes (its adjacency a relation prior)."""
-    return isinstance(model, MjolnirR) or (isinstance(model, ScenePrior)
-                                           and model.config.score_source == "detection")
 
 
 @dataclass
@@ -120,7 +115,7 @@ def save_baseline(path: str | Path, model: TargetDrivenVN, embeddings: np.ndarra
     if box_rule is not None:
         header["box_rule"] = box_rule
     if prior is not None:
-        if not _reads_class_graph(model):
+        if not reads_detection(model):
             raise DitaevalError(f"this {network} network has no graph over the classes: no relation prior")
         header["relation_prior"] = prior.to_metadata()
         tensors[ADJACENCY_TENSOR] = torch.as_tensor(np.asarray(prior.adjacency, dtype=np.float32))

@@ -424,6 +424,12 @@ class ScenePrior(TargetDrivenVN):
         return self.reference_rows(frame_features.shape[0], row_features, hidden)
 
 
+def reads_detection(model: TargetDrivenVN) -> bool:
+    """Whether the network reads the detection vector (MJOLNIR-r, Scene Prior on detections):
+    its graph is then over our classes, initialised from our relation prior."""
+    return isinstance(model, MjolnirR) or (isinstance(model, ScenePrior) and model.config.score_source == "detection")
+
+
 class MjolnirR(TargetDrivenVN):
     """MJOLNIR-r: Target-driven VN's visual stream plus MJOLNIR's object graph (``graph``,
     an ``ObjectGraph``: its ``embeddings`` [N, E] and ``adjacency`` [N, N] as there)."""

@@ -196,22 +196,27 @@ class SavnEpisodes:
     steps: torch.Tensor
     adaptations: torch.Tensor
 
+    def tensors(self) -> list[torch.Tensor]:
+        """Every tensor, in a fixed order (``small`` by name, then the others)."""
+        return [*self.small.values(), self.up, self.down, self.steps, self.adaptations]
+
+    def mapped(self, function, *others: SavnEpisodes) -> SavnEpisodes:
+        """``function`` on every tensor (with the same tensor of each of ``others``)."""
+        values = [function(*parts) for parts in zip(self.tensors(), *(o.tensors() for o in others), strict=True)]
+        names = list(self.small)
+        return SavnEpisodes(dict(zip(names, values[:len(names)], strict=True)), *values[len(names):])
+
     def rows(self, index: torch.Tensor) -> SavnEpisodes:
-        return SavnEpisodes({n: v[index] for n, v in self.small.items()}, self.up[index], self.down[index],
-                            self.steps[index], self.adaptations[index])
+        return self.mapped(lambda value: value[index])
 
     def detached(self) -> SavnEpisodes:
-        return SavnEpisodes({n: v.detach() for n, v in self.small.items()}, self.up.detach(), self.down.detach(),
-                            self.steps.clone(), self.adaptations.clone())
+        """Detached; the counters copied (they are stepped in place)."""
+        return self.mapped(lambda value: value.detach() if value.is_floating_point() else value.clone())
 
     def merged(self, mask: torch.Tensor, other: SavnEpisodes) -> SavnEpisodes:
         """``other``'s rows where the bool mask [B] is set, else these."""
-        def pick(mine, theirs):
-            return torch.where(mask.view(-1, *[1] * (mine.dim() - 1)), theirs, mine)
-
-        return SavnEpisodes({n: pick(v, other.small[n]) for n, v in self.small.items()},
-                            pick(self.up, other.up), pick(self.down, other.down),
-                            pick(self.steps, other.steps), pick(self.adaptations, other.adaptations))
+        return self.mapped(lambda mine, theirs: torch.where(mask.view(-1, *[1] * (mine.dim() - 1)), theirs, mine),
+                           other)
 
     def state(self) -> dict[str, torch.Tensor]:
         return {**{f"small.{n}": v for n, v in self.small.items()}, "up": self.up, "down": self.down,
@@ -325,18 +330,14 @@ class SavnRows:
                 logits, _, hidden, z, gates = self.step(small, episodes.up, episodes.down, frame, target, probs,
                                                         hidden, shared)
                 records.append(StepRecord(small, z, gates, self.model.interaction(hidden[0], logits)))
-            mask = torch.ones(len(episodes.steps), dtype=torch.bool, device=episodes.steps.device)
-            return self.inner_step(episodes, records, mask, create_graph)
+            return self._inner_step(episodes, records, create_graph)
 
-    def inner_step(self, episodes: SavnEpisodes, records: list[StepRecord], mask: torch.Tensor,
-                   create_graph: bool) -> SavnEpisodes:
-        """The rows of the bool mask [B] after one inner step on the learned loss of the T
-        ``records`` (oldest first: the steps since their last inner step, each with its own
-        small weights); the other rows stay as they are."""
+    def _inner_step(self, episodes: SavnEpisodes, records: list[StepRecord], create_graph: bool) -> SavnEpisodes:
+        """The rows after one inner step on the learned loss of the T ``records`` (oldest
+        first: the steps since their last inner step, each with its own small weights)."""
         cfg, lr = self.model.config, self.model.config.inner_lr
         with torch.enable_grad():
-            losses = self.model.learned_loss(torch.stack([r.interaction for r in records], 1))
-            loss = torch.where(mask, losses, 0.0).sum()
+            loss = self.model.learned_loss(torch.stack([r.interaction for r in records], 1)).sum()
             flat = [r.small[n] for r in records for n in self.small_names] + [r.gates for r in records]
             gradients = torch.autograd.grad(loss, flat, create_graph=create_graph, allow_unused=True)
         per_step, steps = len(self.small_names), len(records)
@@ -351,11 +352,11 @@ class SavnRows:
         down_new = torch.stack([r.z for r in records], 1)  # [B, T, in + H]
         # Rank block k of a row holds its k-th inner step.
         block = (torch.arange(self.rank, device=up_new.device) // cfg.adapt_every)[None, :]
-        mine = ((block == episodes.adaptations[:, None]) & mask[:, None])[..., None]
+        mine = (block == episodes.adaptations[:, None])[..., None]
         repeat = self.rank // steps
         up = torch.where(mine, up_new.repeat(1, repeat, 1), episodes.up)
         down = torch.where(mine, down_new.repeat(1, repeat, 1), episodes.down)
         if not create_graph:
             new_small = {n: v.detach() for n, v in new_small.items()}
             up, down = up.detach(), down.detach()
-        return SavnEpisodes(new_small, up, down, episodes.steps.clone(), episodes.adaptations + mask.long())
+        return SavnEpisodes(new_small, up, down, episodes.steps.clone(), episodes.adaptations + 1)

@@ -49,7 +49,7 @@ class SavnForward:
     def _begin_rollout(self) -> None:
         self.start_episodes = self.episodes.detached()
         self.rollout_step = 0
-        self.window_start -= self.window_start.max(initial=0) + 10**6  # every open window began before
+        self.window_start.fill(-1)  # every open window began before this rollout
         self.due: list[np.ndarray] = []
         self.straddling: dict[int, tuple[np.ndarray, SavnEpisodes]] = {}
 
@@ -192,9 +192,7 @@ def _scatter(episodes: SavnEpisodes, index: torch.Tensor, rows: SavnEpisodes) ->
         out[index] = part
         return out
 
-    return SavnEpisodes({n: put(v, rows.small[n]) for n, v in episodes.small.items()}, put(episodes.up, rows.up),
-                        put(episodes.down, rows.down), put(episodes.steps, rows.steps),
-                        put(episodes.adaptations, rows.adaptations))
+    return episodes.mapped(put, rows)
 
 
 def _where_rows(mask: np.ndarray, new: tuple, old: tuple, device) -> tuple:

@@ -138,7 +138,7 @@ def test_savn_rows_equal_full_weight_copies():
     window, window_memory, out = [], hidden, []
     with torch.no_grad():
         for t in range(steps):
-            logits, _, hidden, _, _ = fast.step(fast.weights(episodes), episodes.up, episodes.down, frames[:, t],
+            logits, _, hidden = fast.step(fast.weights(episodes), episodes.up, episodes.down, frames[:, t],
                                                 targets, probs, hidden)
             window.append((frames[:, t], targets, probs))
             out.append(logits)
@@ -186,6 +186,39 @@ def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_p
     assert batched == actions(0.5, literal=True)
     assert sum(len(a) > 6 for a in batched) >= 5  # episodes that lived past an inner step
     assert batched != actions(0.0, literal=False)  # and the inner steps changed what they did
+
+
+def test_mjolnir_r_evaluation_computes_each_pattern_once_and_equals_the_reference(cache_dir, monkeypatch):
+    """The batched MJOLNIR-r agent reads its GCN's detection parts from a ``DetectionPartTable``
+    (each pattern computed once) and takes the literal reference's actions on 20 episodes."""
+    from ditaeval.agents.baseline_agent import BaselineAgent, training_network
+    from ditaeval.agents.embeddings import world_embeddings
+    from ditaeval.agents.relations import RelationPrior
+    from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference
+    from ditaeval.world.episodes import sample_episodes
+    from ditaeval.world.source import World
+
+    world = World.open(None, cache_dir)
+    embeddings = world_embeddings(world)
+    torch.manual_seed(4)
+    model = training_network("mjolnir-r", world.load(VAL), embeddings,
+                             RelationPrior.for_world(world, [TRAIN]).adjacency).eval()
+    specs = sample_episodes(world, [VAL], 20, 1)
+    computed = []
+    compute = model.graph.invariant_detection_part
+    monkeypatch.setattr(model.graph, "invariant_detection_part",
+                        lambda patterns: computed.append(patterns.clone()) or compute(patterns))
+    agent = BaselineAgent(8, model, embeddings, "mjolnir-r")
+    batched = evaluate_episodes(world, specs, agent, 8)
+    patterns = torch.cat(computed)
+    assert len(torch.unique(patterns, dim=0)) == len(patterns) > 0  # none computed twice
+    literal_agent = BaselineAgent(1, model, embeddings, "mjolnir-r")
+    literal_agent.use_literal_networks()
+    literal = evaluate_episodes_reference(world, specs, literal_agent)
+    assert [[s["action"] for s in r["steps"]] for r in batched] == [[s["action"] for s in r["steps"]] for r in literal]
+    for a, b in zip(batched, literal, strict=True):
+        np.testing.assert_allclose([s["p_lambda"] for s in a["steps"]], [s["p_lambda"] for s in b["steps"]],
+                                   atol=1e-5)
 
 
 def test_train_episodes_overrides_the_presets_budget(cache_dir, tmp_path):

@@ -38,6 +38,7 @@ from ditaeval.agents.baselines import (
     frame_map_spec,
     reads_detection,
 )
+from ditaeval.agents.detection_table import DetectionPartTable
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import pad_rows
 from ditaeval.agents.savn import Savn, SavnConfig, SavnEpisodes, SavnRows
@@ -242,7 +243,7 @@ class SavnSlots:
         episodes = self.episodes.rows(index).mapped(pad_rows)
         with torch.no_grad():
             frame, target = rows
-            logits, _, (h, c), _, _ = self.rows.step(
+            logits, _, (h, c) = self.rows.step(
                 self.rows.weights(episodes), episodes.up, episodes.down, pad_rows(frame), pad_rows(target),
                 pad_rows(prev_probs), tuple(pad_rows(x) for x in hidden))
         logits, h, c = logits[:count], h[:count], c[:count]
@@ -296,6 +297,10 @@ class BaselineAgent:
         self.scenes: list[Scene | None] = [None] * num_slots
         self.targets = np.full(num_slots, -1, dtype=np.int64)
         self.savn: SavnSlots | SavnState | None = SavnSlots(model, num_slots) if isinstance(model, Savn) else None
+        # MJOLNIR-r: each detection pattern's GCN part computed once (as the MJOLNIR-o agent),
+        # from the pattern id of every state of the scenes seen.
+        self.detection_parts = DetectionPartTable(model.graph) if isinstance(model, MjolnirR) else None
+        self._state_patterns: dict[str, np.ndarray] = {}
         self.literal = False
         self._checked: set[str] = set()
 
@@ -312,6 +317,8 @@ class BaselineAgent:
             if scene.name not in self._checked:
                 self.inputs.check(scene)
                 self._checked.add(scene.name)
+                if self.detection_parts is not None:
+                    self._state_patterns[scene.name] = self.detection_parts.register(scene.detected)
             self.scenes[slot] = scene
             self.targets[slot] = CLASS_INDEX[spec.target]
         index = torch.from_numpy(slots)
@@ -333,6 +340,11 @@ class BaselineAgent:
         memory = (self.prev_probs[index], (self.h[index], self.c[index]))
         if self.savn is not None:
             logits, h, c = self.savn.step(slots, rows, *memory)
+        elif self.detection_parts is not None and not self.literal:
+            frame, target, _, context = rows
+            with torch.no_grad():
+                logits, _, (h, c) = self.model.forward_with_detection_part(
+                    frame, target, self._detection_part(slots, states), context, *memory)
         else:
             with torch.no_grad():
                 logits, _, (h, c) = network_step(self.model, rows, *memory, literal=self.literal)
@@ -346,6 +358,18 @@ class BaselineAgent:
         return StepResult(action=action, p_lambda=probs[:, DONE].copy(), p_d=np.full(len(slots), np.nan),
                           decision=np.full(len(slots), DECISION_INDEX["policy"], dtype=np.int8),
                           policy_action=action.copy())
+
+
+    def _detection_part(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
+        """MJOLNIR-r's GCN detection parts of the rows [B, N] from the table; the patterns one
+        move on fill the free rows of what it computes now."""
+        now = np.empty(len(slots), dtype=np.int64)
+        ahead = np.empty((len(slots), DONE), dtype=np.int64)
+        for scene, rows in self._groups(slots):
+            patterns = self._state_patterns[scene.name]
+            now[rows] = patterns[states[rows]]
+            ahead[rows] = patterns[scene.next_state[states[rows], :DONE]]
+        return self.detection_parts.parts(now, ahead=ahead.reshape(-1))
 
 
 def baseline_agent(name: str, num_slots: int, checkpoint, box_rule: str | None = None) -> BaselineAgent:

@@ -440,16 +440,22 @@ class MjolnirR(TargetDrivenVN):
         self.graph = ObjectGraph(config, embeddings, adjacency)
         self.gcn_dtype = torch.float32  # the GCN's GEMMs with gradients (the trainer may pick bfloat16)
 
-    def lstm_input(self, frame_features, target_embedding, detection, context, prev_action_probs) -> torch.Tensor:
+    def lstm_input(self, frame_features, target_embedding, detection, context, prev_action_probs,
+                   detection_part: torch.Tensor | None = None) -> torch.Tensor:
+        """The LSTM's input [B, visual + gcn_out]; ``detection_part``: the GCN's detection
+        part [B, N] of the rows when the caller has it (evaluation's ``DetectionPartTable``),
+        else it is computed from ``detection``."""
         visual = self.visual_stream(dict(self.named_parameters()), self.visual_config.frame.to_map(frame_features),
                                     target_embedding.to(torch.float32), prev_action_probs.to(torch.float32))
-        # The GCN's detection part depends on the detection vector only: once per distinct row.
-        patterns, inverse = torch.unique(detection.to(torch.float32).detach(), dim=0, return_inverse=True)
-        if torch.is_grad_enabled():
-            part = self.graph.training_detection_part(patterns, self.gcn_dtype)
-        else:
-            part = self.graph.invariant_detection_part(patterns.contiguous())
-        nodes = self.graph.gcn_nodes(part[inverse], context.to(torch.float32))
+        if detection_part is None:
+            # The GCN's detection part depends on the detection vector only: once per distinct row.
+            patterns, inverse = torch.unique(detection.to(torch.float32).detach(), dim=0, return_inverse=True)
+            if torch.is_grad_enabled():
+                part = self.graph.training_detection_part(patterns, self.gcn_dtype)
+            else:
+                part = self.graph.invariant_detection_part(patterns.contiguous())
+            detection_part = part[inverse]
+        nodes = self.graph.gcn_nodes(detection_part, context.to(torch.float32))
         return torch.cat([visual, self.graph.final_mapping(nodes)], dim=1)
 
     def _step(self, frame_features, target_embedding, detection, context, prev_action_probs,
@@ -463,6 +469,18 @@ class MjolnirR(TargetDrivenVN):
         [B, N, 5] (``ObservationEncoder`` with the ``mean`` box rule, as MJOLNIR)."""
         return _padded_step(self._step, (frame_features, target_embedding, detection, context,
                                          prev_action_probs), hidden)
+
+    def forward_with_detection_part(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
+                                    detection_part: torch.Tensor, context: torch.Tensor,
+                                    prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
+        """``forward`` (no gradients) with the GCN's detection part [B, N] of the rows given
+        in place of their detection vectors (``DetectionPartTable``: each pattern once)."""
+        def step(frame, target, part, context_rows, probs, memory):
+            features = self.lstm_input(frame, target, None, context_rows, probs, detection_part=part)
+            return self.recurrent_head(dict(self.named_parameters()), features, memory)
+
+        return _padded_step(step, (frame_features, target_embedding, detection_part, context,
+                                   prev_action_probs), hidden)
 
     def forward_reference(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                           detection: torch.Tensor, context: torch.Tensor, prev_action_probs: torch.Tensor,

@@ -5,7 +5,7 @@ detection vector alone (``networks.py``), and evaluation's weights stay fixed, s
 distinct pattern is computed once and a step only gathers rows. A scene is registered once
 (``register``: the pattern id of each of its states, one dict lookup per distinct pattern
 of the scene, none per step); ``parts(ids)`` computes the patterns among ``ids`` not yet
-computed in one batched call of ``MjolnirO.invariant_detection_part`` (a row's values do not
+computed in one batched call of ``ObjectGraph.invariant_detection_part`` (a row's values do not
 depend on the batch, so neither the order episodes run in nor the batch size can change a
 number) and gathers. That call works in blocks of ``MIN_INVARIANT_ROWS`` patterns; the
 free rows of the last block, padding otherwise, compute patterns met one step ahead
@@ -19,13 +19,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ditaeval.agents.networks import MIN_INVARIANT_ROWS, MjolnirO, weights_version
+from ditaeval.agents.networks import MIN_INVARIANT_ROWS, ObjectGraph, weights_version
 
 
 class DetectionPartTable:
     """Detection patterns met so far (float32 [P, N]) and their detection parts [P, N]."""
 
-    def __init__(self, policy: MjolnirO):
+    def __init__(self, policy: ObjectGraph):
         self.policy = policy
         n = policy.config.num_classes
         self._index: dict[bytes, int] = {}

@@ -83,8 +83,8 @@ class Savn(TargetDrivenVN):
 
     # -- the learned loss and the inner step -------------------------------------------------
     def interaction(self, h: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
-        """One step's interaction row [B, hidden + 6] = [h | softmax(logits)]."""
-        return torch.cat([h, F.softmax(logits, dim=1)], dim=1)
+        """Interaction rows [..., hidden + 6] = [h | softmax(logits)] of h [..., hidden]."""
+        return torch.cat([h, F.softmax(logits, dim=-1)], dim=-1)
 
     def learned_loss(self, interactions: torch.Tensor) -> torch.Tensor:
         """interactions [B, T, hidden + 6] (the last T steps' rows, oldest first) -> [B]."""
@@ -213,11 +213,6 @@ class SavnEpisodes:
         """Detached; the counters copied (they are stepped in place)."""
         return self.mapped(lambda value: value.detach() if value.is_floating_point() else value.clone())
 
-    def merged(self, mask: torch.Tensor, other: SavnEpisodes) -> SavnEpisodes:
-        """``other``'s rows where the bool mask [B] is set, else these."""
-        return self.mapped(lambda mine, theirs: torch.where(mask.view(-1, *[1] * (mine.dim() - 1)), theirs, mine),
-                           other)
-
     def state(self) -> dict[str, torch.Tensor]:
         return {**{f"small.{n}": v for n, v in self.small.items()}, "up": self.up, "down": self.down,
                 "steps": self.steps, "adaptations": self.adaptations}
@@ -226,18 +221,6 @@ class SavnEpisodes:
     def from_state(cls, state: dict[str, torch.Tensor]) -> SavnEpisodes:
         small = {n.removeprefix("small."): v for n, v in state.items() if n.startswith("small.")}
         return cls(small, state["up"], state["down"], state["steps"], state["adaptations"])
-
-
-@dataclass
-class StepRecord:
-    """What an inner step differentiates of one step of B rows: the small weights the step
-    read (its own tensors), the LSTM's input z [B, in + H], its gate pre-activations [B, 4H]
-    and the interaction row [B, hidden + 6]."""
-
-    small: dict[str, torch.Tensor]
-    z: torch.Tensor
-    gates: torch.Tensor
-    interaction: torch.Tensor
 
 
 class SavnRows:
@@ -264,47 +247,80 @@ class SavnRows:
 
     def restarted(self, episodes: SavnEpisodes, rows: torch.Tensor) -> SavnEpisodes:
         """The rows of the bool mask [B] back at the shared weights (their episode restarts)."""
-        return episodes.merged(rows, self.start(rows.shape[0]))
+        return episodes.mapped(lambda value: value.masked_fill(rows.view(-1, *[1] * (value.dim() - 1)), 0))
 
     def weights(self, episodes: SavnEpisodes) -> dict[str, torch.Tensor]:
         """name -> [B, *shape]: the rows' small weights (shared + change)."""
         shared = dict(self.model.named_parameters())
         return {n: shared[n] + change for n, change in episodes.small.items()}
 
-    def shared_lstm(self) -> torch.Tensor:
-        """[W_ih | W_hh] [4H, in + H]: the LSTM's shared matrices side by side."""
-        return torch.cat([self.model.lstm.weight_ih, self.model.lstm.weight_hh], dim=1)
+    def lstm_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The LSTM's shared W_ih [4H, in] and W_hh [4H, H]."""
+        return self.model.lstm.weight_ih, self.model.lstm.weight_hh
 
-    def step(self, small: dict[str, torch.Tensor], up: torch.Tensor, down: torch.Tensor, frame_features,
-             target_embedding, prev_action_probs, hidden: Hidden, shared: torch.Tensor | None = None):
-        """One step of B rows on their small weights (``weights``) and low-rank terms:
-        logits [B, 6], value [B, 1], (h, c), the LSTM's input z [B, in + H] and gate
-        pre-activations [B, 4H] (what an inner step differentiates). ``shared``:
-        ``shared_lstm()``, when the caller has it."""
+    # The step in three parts, each on K steps of every row at once where it can (an inner
+    # step's window: its visual stream and input GEMM do not depend on the memory, and a
+    # window's steps share their weights); ``step`` is the K = 1 case.
+    def visual_input(self, small: dict[str, torch.Tensor], frame_features: torch.Tensor,
+                     target_embedding: torch.Tensor, prev_action_probs: torch.Tensor) -> torch.Tensor:
+        """The LSTM's visual input [B, K, fused H W] (channel-major, as ``TargetDrivenVN``)
+        of K steps per row: frame features [B, K, F], target embedding [B, K, E], previous
+        action probabilities [B, K, 6], on the rows' small weights."""
         v = self.model.visual_config
-        frame_map = v.frame.to_map(frame_features)
-        pixels = frame_map.flatten(2).transpose(1, 2)  # [B, HW, C]
-        visual = F.relu(torch.einsum("bpc,boc->bpo", pixels, small["conv1.weight"].flatten(2))
-                        + small["conv1.bias"][:, None])
-        target = F.relu(torch.einsum("be,boe->bo", target_embedding.to(torch.float32), small["embed_glove.weight"])
-                        + small["embed_glove.bias"])
-        action = F.relu(torch.einsum("ba,boa->bo", prev_action_probs.to(torch.float32), small["embed_action.weight"])
-                        + small["embed_action.bias"])
+        rows, steps = frame_features.shape[:2]
+        frame_map = v.frame.to_map(frame_features.flatten(0, 1))
+        pixels = frame_map.flatten(2).transpose(1, 2).unflatten(0, (rows, steps))  # [B, K, HW, C]
+        visual = F.relu(torch.einsum("bkpc,boc->bkpo", pixels, small["conv1.weight"].flatten(2))
+                        + small["conv1.bias"][:, None, None])
+        target = F.relu(torch.einsum("bke,boe->bko", target_embedding.to(torch.float32),
+                                     small["embed_glove.weight"]) + small["embed_glove.bias"][:, None])
+        action = F.relu(torch.einsum("bka,boa->bko", prev_action_probs.to(torch.float32),
+                                     small["embed_action.weight"]) + small["embed_action.bias"][:, None])
         w_visual, w_target, w_action = small["pointwise.weight"].flatten(2).split(
             [v.visual_channels, v.target_channels, v.action_embed], dim=2)
-        tiled = (torch.einsum("bi,boi->bo", target, w_target) + torch.einsum("bi,boi->bo", action, w_action)
-                 + small["pointwise.bias"])
-        fused = F.relu(torch.einsum("bpi,boi->bpo", visual, w_visual) + tiled[:, None, :])
-        z = torch.cat([fused.transpose(1, 2).flatten(1), hidden[0]], dim=1)
-        shared = self.shared_lstm() if shared is None else shared
-        gates = (z @ shared.T + small["lstm.bias_ih"] + small["lstm.bias_hh"]
-                 + torch.einsum("br,brg->bg", torch.einsum("bri,bi->br", down, z), up))
+        tiled = (torch.einsum("bki,boi->bko", target, w_target) + torch.einsum("bki,boi->bko", action, w_action)
+                 + small["pointwise.bias"][:, None])
+        fused = F.relu(torch.einsum("bkpi,boi->bkpo", visual, w_visual) + tiled[:, :, None, :])
+        return fused.transpose(2, 3).flatten(2)
+
+    def input_gates(self, small: dict[str, torch.Tensor], up: torch.Tensor, down: torch.Tensor,
+                    visual: torch.Tensor, weight_ih: torch.Tensor) -> torch.Tensor:
+        """The gate pre-activations' part from the visual input [B, K, in]: [B, K, 4H]
+        (shared W_ih, the rows' low-rank change of it, both biases)."""
+        width = visual.shape[-1]
+        low_rank = torch.einsum("bkr,brg->bkg", torch.einsum("bri,bki->bkr", down[..., :width], visual), up)
+        return visual @ weight_ih.T + (small["lstm.bias_ih"] + small["lstm.bias_hh"])[:, None] + low_rank
+
+    def recurrent_step(self, up: torch.Tensor, down: torch.Tensor, input_gates: torch.Tensor, hidden: Hidden,
+                       weight_hh: torch.Tensor) -> tuple[torch.Tensor, Hidden]:
+        """One LSTM step from a step's ``input_gates`` [B, 4H] and the memory: the gate
+        pre-activations [B, 4H] (what an inner step differentiates) and the new (h, c)."""
+        width = down.shape[-1] - hidden[0].shape[1]
+        low_rank = torch.einsum("br,brg->bg", torch.einsum("bri,bi->br", down[..., width:], hidden[0]), up)
+        gates = input_gates + hidden[0] @ weight_hh.T + low_rank
         in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
         c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
         h = torch.sigmoid(out_gate) * torch.tanh(c)
-        logits = torch.einsum("bh,bah->ba", h, small["actor_linear.weight"]) + small["actor_linear.bias"]
-        value = torch.einsum("bh,bah->ba", h, small["critic_linear.weight"]) + small["critic_linear.bias"]
-        return logits, value, (h, c), z, gates
+        return gates, (h, c)
+
+    @staticmethod
+    def head(small: dict[str, torch.Tensor], h: torch.Tensor, name: str) -> torch.Tensor:
+        """The ``name`` (actor_linear, critic_linear) head of memories h [B, K, H]: [B, K, out]."""
+        return torch.einsum("bkh,bah->bka", h, small[f"{name}.weight"]) + small[f"{name}.bias"][:, None]
+
+    def step(self, small: dict[str, torch.Tensor], up: torch.Tensor, down: torch.Tensor, frame_features,
+             target_embedding, prev_action_probs, hidden: Hidden,
+             lstm: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """One step of B rows on their small weights (``weights``) and low-rank terms:
+        logits [B, 6], value [B, 1], (h, c). ``lstm``: ``lstm_matrices()``, or other
+        (e.g. detached) versions of them."""
+        weight_ih, weight_hh = self.lstm_matrices() if lstm is None else lstm
+        visual = self.visual_input(small, frame_features[:, None], target_embedding[:, None],
+                                   prev_action_probs[:, None])
+        gates_in = self.input_gates(small, up, down, visual, weight_ih)[:, 0]
+        _, (h, c) = self.recurrent_step(up, down, gates_in, hidden, weight_hh)
+        logits, value = (self.head(small, h[:, None], name)[:, 0] for name in ("actor_linear", "critic_linear"))
+        return logits, value, (h, c)
 
     def adapted(self, episodes: SavnEpisodes, window: list[tuple], hidden: Hidden,
                 create_graph: bool) -> SavnEpisodes:
@@ -322,40 +338,46 @@ class SavnRows:
         with torch.enable_grad():
             weights = {n: value if create_graph else value.detach().requires_grad_(True)
                        for n, value in self.weights(episodes).items()}
-            shared = self.shared_lstm().detach()
-            records = []
-            for frame, target, probs in window:
-                # Each step reads its own view of the weights: their gradient is per step.
-                small = {n: value.view_as(value) for n, value in weights.items()}
-                logits, _, hidden, z, gates = self.step(small, episodes.up, episodes.down, frame, target, probs,
-                                                        hidden, shared)
-                records.append(StepRecord(small, z, gates, self.model.interaction(hidden[0], logits)))
-            return self._inner_step(episodes, records, create_graph)
+            weight_ih, weight_hh = (matrix.detach() for matrix in self.lstm_matrices())
+            frames, targets, probs = (torch.stack(parts, 1) for parts in zip(*window, strict=True))
+            visual = self.visual_input(weights, frames, targets, probs)  # [b, T, in]
+            gates_in = self.input_gates(weights, episodes.up, episodes.down, visual, weight_ih)
+            memories, gates, outputs = [], [], []
+            for t in range(len(window)):
+                memories.append(hidden[0])
+                step_gates, hidden = self.recurrent_step(episodes.up, episodes.down, gates_in[:, t], hidden,
+                                                         weight_hh)
+                gates.append(step_gates)
+                outputs.append(hidden[0])
+            h = torch.stack(outputs, 1)  # [b, T, H]
+            interactions = self.model.interaction(h, self.head(weights, h, "actor_linear"))
+            lstm_inputs = torch.cat([visual, torch.stack(memories, 1)], dim=2)  # z_t = [x_t | h_t-1]
+            return self._inner_step(episodes, weights, lstm_inputs, gates, interactions, create_graph)
 
-    def _inner_step(self, episodes: SavnEpisodes, records: list[StepRecord], create_graph: bool) -> SavnEpisodes:
-        """The rows after one inner step on the learned loss of the T ``records`` (oldest
-        first: the steps since their last inner step, each with its own small weights)."""
+    def _inner_step(self, episodes: SavnEpisodes, weights: dict[str, torch.Tensor], lstm_inputs: torch.Tensor,
+                    gates: list[torch.Tensor], interactions: torch.Tensor, create_graph: bool) -> SavnEpisodes:
+        """The rows after one inner step on the learned loss of their T steps since their
+        last one: the small weights the steps read, the LSTM's inputs z [b, T, in + H],
+        its gate pre-activations (T of [b, 4H]) and the interaction rows [b, T, hidden + 6]."""
         cfg, lr = self.model.config, self.model.config.inner_lr
         with torch.enable_grad():
-            loss = self.model.learned_loss(torch.stack([r.interaction for r in records], 1)).sum()
-            flat = [r.small[n] for r in records for n in self.small_names] + [r.gates for r in records]
-            gradients = torch.autograd.grad(loss, flat, create_graph=create_graph, allow_unused=True)
-        per_step, steps = len(self.small_names), len(records)
+            loss = self.model.learned_loss(interactions).sum()
+            gradients = torch.autograd.grad(loss, [weights[n] for n in self.small_names] + gates,
+                                            create_graph=create_graph, allow_unused=True)
         new_small = {}
-        for i, name in enumerate(self.small_names):
-            total = sum(g for g in gradients[i:steps * per_step:per_step] if g is not None)
+        for name, gradient in zip(self.small_names, gradients, strict=False):
             change = episodes.small[name]
-            new_small[name] = change - lr * total if torch.is_tensor(total) else change
-        deltas = [g if g is not None else torch.zeros_like(r.gates)
-                  for g, r in zip(gradients[steps * per_step:], records, strict=True)]
+            new_small[name] = change if gradient is None else change - lr * gradient
+        deltas = [g if g is not None else torch.zeros_like(step_gates)
+                  for g, step_gates in zip(gradients[len(self.small_names):], gates, strict=True)]
+        steps = len(gates)
         up_new = -lr * torch.stack(deltas, 1)  # [B, T, 4H]
-        down_new = torch.stack([r.z for r in records], 1)  # [B, T, in + H]
         # Rank block k of a row holds its k-th inner step.
         block = (torch.arange(self.rank, device=up_new.device) // cfg.adapt_every)[None, :]
         mine = (block == episodes.adaptations[:, None])[..., None]
         repeat = self.rank // steps
         up = torch.where(mine, up_new.repeat(1, repeat, 1), episodes.up)
-        down = torch.where(mine, down_new.repeat(1, repeat, 1), episodes.down)
+        down = torch.where(mine, lstm_inputs.repeat(1, repeat, 1), episodes.down)
         if not create_graph:
             new_small = {n: v.detach() for n, v in new_small.items()}
             up, down = up.detach(), down.detach()

@@ -68,7 +68,7 @@ class SavnForward:
             raise DitaevalError("SAVN steps every training column together (bootstrap_truncated is not "
                                 "supported for savn)")
         frame, target = self._rows(groups, states, targets)
-        logits, value, (h, c), _, _ = self.rows.step(self.rows.weights(self.episodes), self.episodes.up,
+        logits, value, (h, c) = self.rows.step(self.rows.weights(self.episodes), self.episodes.up,
                                                      self.episodes.down, frame, target, prev_probs, hidden)
         self._last = (frame, target, prev_probs, (h, c))
         return logits, value, (h, c)
@@ -120,14 +120,14 @@ class SavnForward:
         window: deque = deque(maxlen=self.policy.config.adapt_every)
         window_start = np.full(width, -1, dtype=np.int64)
         logits_out, values_out = [], []
-        shared = self.rows.shared_lstm()
+        lstm = self.rows.lstm_matrices()
         for t in range(steps):
             scene_index = rollout.scene_index[t][columns]
             groups = [(scenes[key], rows) for key, rows in group_rows(scene_index)]
             frame, target = self._rows(groups, rollout.states[t][columns], rollout.targets[t][columns])
             probs = rollout.prev_probs[t][index]
-            logits, value, hidden, _, _ = self.rows.step(self.rows.weights(episodes), episodes.up, episodes.down,
-                                                         frame, target, probs, hidden, shared)
+            logits, value, hidden = self.rows.step(self.rows.weights(episodes), episodes.up, episodes.down,
+                                                   frame, target, probs, hidden, lstm)
             logits_out.append(logits)
             values_out.append(value[:, 0])
             window.append((frame, target, probs))

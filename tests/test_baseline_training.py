@@ -188,9 +188,11 @@ def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_p
     assert batched != actions(0.0, literal=False)  # and the inner steps changed what they did
 
 
-def test_mjolnir_r_evaluation_computes_each_pattern_once_and_equals_the_reference(cache_dir, monkeypatch):
-    """The batched MJOLNIR-r agent reads its GCN's detection parts from a ``DetectionPartTable``
-    (each pattern computed once) and takes the literal reference's actions on 20 episodes."""
+@pytest.mark.parametrize("agent", ["mjolnir-r", "scene-prior"])
+def test_evaluation_computes_each_detection_pattern_once_and_equals_the_reference(agent, cache_dir, monkeypatch):
+    """The batched MJOLNIR-r / Scene Prior agent reads what its GCN takes from a detection
+    pattern from a ``DetectionPartTable`` (each pattern computed once) and takes the literal
+    reference's actions on 20 episodes."""
     from ditaeval.agents.baseline_agent import BaselineAgent, training_network
     from ditaeval.agents.embeddings import world_embeddings
     from ditaeval.agents.relations import RelationPrior
@@ -201,18 +203,18 @@ def test_mjolnir_r_evaluation_computes_each_pattern_once_and_equals_the_referenc
     world = World.open(None, cache_dir)
     embeddings = world_embeddings(world)
     torch.manual_seed(4)
-    model = training_network("mjolnir-r", world.load(VAL), embeddings,
+    model = training_network(agent, world.load(VAL), embeddings,
                              RelationPrior.for_world(world, [TRAIN]).adjacency).eval()
     specs = sample_episodes(world, [VAL], 20, 1)
     computed = []
-    compute = model.graph.invariant_detection_part
-    monkeypatch.setattr(model.graph, "invariant_detection_part",
-                        lambda patterns: computed.append(patterns.clone()) or compute(patterns))
-    agent = BaselineAgent(8, model, embeddings, "mjolnir-r")
-    batched = evaluate_episodes(world, specs, agent, 8)
+    owner, name = (model.graph, "invariant_detection_part") if agent == "mjolnir-r" else (model, "invariant_graph")
+    compute = getattr(owner, name)
+    monkeypatch.setattr(owner, name, lambda patterns: computed.append(patterns.clone()) or compute(patterns))
+    batched_agent = BaselineAgent(8, model, embeddings, agent)
+    batched = evaluate_episodes(world, specs, batched_agent, 8)
     patterns = torch.cat(computed)
     assert len(torch.unique(patterns, dim=0)) == len(patterns) > 0  # none computed twice
-    literal_agent = BaselineAgent(1, model, embeddings, "mjolnir-r")
+    literal_agent = BaselineAgent(1, model, embeddings, agent)
     literal_agent.use_literal_networks()
     literal = evaluate_episodes_reference(world, specs, literal_agent)
     assert [[s["action"] for s in r["steps"]] for r in batched] == [[s["action"] for s in r["steps"]] for r in literal]

@@ -38,7 +38,6 @@ from ditaeval.agents.baselines import (
     frame_map_spec,
     reads_detection,
 )
-from ditaeval.agents.detection_table import DetectionPartTable
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.networks import pad_rows
 from ditaeval.agents.savn import Savn, SavnConfig, SavnEpisodes, SavnRows
@@ -297,9 +296,10 @@ class BaselineAgent:
         self.scenes: list[Scene | None] = [None] * num_slots
         self.targets = np.full(num_slots, -1, dtype=np.int64)
         self.savn: SavnSlots | SavnState | None = SavnSlots(model, num_slots) if isinstance(model, Savn) else None
-        # MJOLNIR-r: each detection pattern's GCN part computed once (as the MJOLNIR-o agent),
-        # from the pattern id of every state of the scenes seen.
-        self.detection_parts = DetectionPartTable(model.graph) if isinstance(model, MjolnirR) else None
+        # Scene Prior on detections, MJOLNIR-r: what their GCN takes from a detection pattern
+        # computed once per pattern (as the MJOLNIR-o agent), from the pattern id of every
+        # state of the scenes seen.
+        self.detection_parts = model.pattern_table() if reads_detection(model) else None
         self._state_patterns: dict[str, np.ndarray] = {}
         self.literal = False
         self._checked: set[str] = set()
@@ -341,10 +341,10 @@ class BaselineAgent:
         if self.savn is not None:
             logits, h, c = self.savn.step(slots, rows, *memory)
         elif self.detection_parts is not None and not self.literal:
-            frame, target, _, context = rows
+            frame, target, _, *context = rows  # the detection vectors' place: their table rows
             with torch.no_grad():
-                logits, _, (h, c) = self.model.forward_with_detection_part(
-                    frame, target, self._detection_part(slots, states), context, *memory)
+                logits, _, (h, c) = self.model.forward_from_table(
+                    frame, target, self._table_rows(slots, states), *context, *memory)
         else:
             with torch.no_grad():
                 logits, _, (h, c) = network_step(self.model, rows, *memory, literal=self.literal)
@@ -360,9 +360,9 @@ class BaselineAgent:
                           policy_action=action.copy())
 
 
-    def _detection_part(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
-        """MJOLNIR-r's GCN detection parts of the rows [B, N] from the table; the patterns one
-        move on fill the free rows of what it computes now."""
+    def _table_rows(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
+        """The rows' ``detection_parts`` rows [B, width]; the patterns one move on fill the
+        free rows of what the table computes now."""
         now = np.empty(len(slots), dtype=np.int64)
         ahead = np.empty((len(slots), DONE), dtype=np.int64)
         for scene, rows in self._groups(slots):

@@ -39,7 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ditaeval.agents.networks import ObjectGraph, normalize_adjacency, pad_rows, propagate
+from ditaeval.agents.detection_table import DetectionPartTable
+from ditaeval.agents.networks import MIN_INVARIANT_ROWS, ObjectGraph, normalize_adjacency, pad_rows, propagate
 from ditaeval.agents.recurrence import lstm_over_rollout
 from ditaeval.errors import DitaevalError
 from ditaeval.world.offline import FEATURE_FILES
@@ -384,11 +385,24 @@ class ScenePrior(TargetDrivenVN):
         x = F.relu(self.W2(self.A @ x))
         return self.final_mapping(x.view(1, n))
 
-    def lstm_input(self, frame_features, target_embedding, detection, prev_action_probs) -> torch.Tensor:
+    def invariant_graph(self, patterns: torch.Tensor) -> torch.Tensor:
+        """``graph`` for evaluation (no gradients): detection patterns [U, N] -> [U, gcn_out],
+        in blocks of ``MIN_INVARIANT_ROWS`` (the last one padded), so a row is bitwise the
+        same whatever other rows share the call (``DetectionPartTable``)."""
+        blocks = [self.graph(pad_rows(patterns[low:low + MIN_INVARIANT_ROWS]))
+                  for low in range(0, patterns.shape[0], MIN_INVARIANT_ROWS)]
+        return torch.cat(blocks)[:patterns.shape[0]]
+
+    def lstm_input(self, frame_features, target_embedding, detection, prev_action_probs,
+                   graph: torch.Tensor | None = None) -> torch.Tensor:
+        """The LSTM's input [B, visual + gcn_out]; ``graph``: the GCN's output [B, gcn_out]
+        of the rows when the caller has it (evaluation's ``DetectionPartTable``)."""
         weights = dict(self.named_parameters())
         frame_map = self.visual_config.frame.to_map(frame_features)
         visual = self.visual_stream(weights, frame_map, target_embedding.to(torch.float32),
                                     prev_action_probs.to(torch.float32))
+        if graph is not None:
+            return torch.cat([visual, graph], dim=1)
         scores = self.class_scores(frame_map, detection)
         if self.config.score_source == "detection" and torch.is_grad_enabled():
             # In training the GCN of a detection pattern is computed once per distinct row
@@ -408,6 +422,21 @@ class ScenePrior(TargetDrivenVN):
         """As ``TargetDrivenVN.forward`` plus detection [B, N] (the class scores of
         ``score_source="detection"``; None for ``"frame-classifier"``)."""
         return _padded_step(self._step, (frame_features, target_embedding, detection, prev_action_probs), hidden)
+
+    def pattern_table(self) -> DetectionPartTable:
+        """Evaluation's table of the GCN's output per detection pattern (score_source
+        ``detection``: the GCN reads nothing else)."""
+        return DetectionPartTable(self, self.invariant_graph, self.config.gcn_out)
+
+    def forward_from_table(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
+                           graph: torch.Tensor, prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
+        """``forward`` (no gradients) with the rows' GCN output [B, gcn_out] from
+        ``pattern_table`` in place of their detection vectors."""
+        def step(frame, target, graph_rows, probs, memory):
+            features = self.lstm_input(frame, target, None, probs, graph=graph_rows)
+            return self.recurrent_head(dict(self.named_parameters()), features, memory)
+
+        return _padded_step(step, (frame_features, target_embedding, graph, prev_action_probs), hidden)
 
     def forward_reference(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                           detection: torch.Tensor | None, prev_action_probs: torch.Tensor,
@@ -470,11 +499,15 @@ class MjolnirR(TargetDrivenVN):
         return _padded_step(self._step, (frame_features, target_embedding, detection, context,
                                          prev_action_probs), hidden)
 
-    def forward_with_detection_part(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
-                                    detection_part: torch.Tensor, context: torch.Tensor,
-                                    prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
-        """``forward`` (no gradients) with the GCN's detection part [B, N] of the rows given
-        in place of their detection vectors (``DetectionPartTable``: each pattern once)."""
+    def pattern_table(self) -> DetectionPartTable:
+        """Evaluation's table of the GCN's detection part per detection pattern."""
+        return DetectionPartTable(self.graph)
+
+    def forward_from_table(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
+                           detection_part: torch.Tensor, context: torch.Tensor,
+                           prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
+        """``forward`` (no gradients) with the rows' GCN detection part [B, N] from
+        ``pattern_table`` in place of their detection vectors."""
         def step(frame, target, part, context_rows, probs, memory):
             features = self.lstm_input(frame, target, None, context_rows, probs, detection_part=part)
             return self.recurrent_head(dict(self.named_parameters()), features, memory)

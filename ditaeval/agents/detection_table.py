@@ -1,5 +1,8 @@
 """Evaluation's table of the GCN's detection-only term, one row per detection pattern.
 
+(Of MJOLNIR-o's and MJOLNIR-r's ``ObjectGraph``; Scene Prior's whole GCN, which reads the
+detections alone, uses the same table with its own ``compute``.)
+
 The first three GCN layers and the detection-only part of the last one depend on the
 detection vector alone (``networks.py``), and evaluation's weights stay fixed, so every
 distinct pattern is computed once and a step only gathers rows. A scene is registered once
@@ -16,21 +19,31 @@ optimiser steps).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
+from torch import nn
 
 from ditaeval.agents.networks import MIN_INVARIANT_ROWS, ObjectGraph, weights_version
 
 
 class DetectionPartTable:
-    """Detection patterns met so far (float32 [P, N]) and their detection parts [P, N]."""
+    """Detection patterns met so far (float32 [P, N]) and their rows [P, width].
 
-    def __init__(self, policy: ObjectGraph):
-        self.policy = policy
-        n = policy.config.num_classes
+    ``module``: the network whose weights the rows come from (they are recomputed when
+    they change); ``compute``: patterns [U, N] -> rows [U, width], each row bitwise the
+    same whatever other rows share the call (default: ``module.invariant_detection_part``,
+    width N)."""
+
+    def __init__(self, module: ObjectGraph | nn.Module,
+                 compute: Callable[[torch.Tensor], torch.Tensor] | None = None, width: int | None = None):
+        self.policy = module
+        # Looked up at each call, not bound now: a replaced method (tests) is the one used.
+        self._compute = compute or (lambda patterns: self.policy.invariant_detection_part(patterns))
         self._index: dict[bytes, int] = {}
-        self._patterns = np.zeros((0, n), dtype=np.float32)
-        self._parts = torch.zeros(0, n, device=policy.A.device)
+        self._patterns: np.ndarray | None = None  # [P, N], N from the first scene registered
+        self._parts = torch.zeros(0, module.config.num_classes if width is None else width, device=module.A.device)
         self._computed = np.zeros(0, dtype=bool)
         self._version: tuple | None = None
 
@@ -38,6 +51,8 @@ class DetectionPartTable:
         """int64 [S]: the pattern id of each row of ``detected`` (bool [S, N]), adding the
         patterns not seen before (a dict over the rows' bytes: faster than sorting them)."""
         known = len(self._index)
+        if self._patterns is None:
+            self._patterns = np.zeros((0, detected.shape[1]), dtype=np.float32)
         ids = np.array([self._index.setdefault(row.tobytes(), len(self._index))
                         for row in np.ascontiguousarray(detected, dtype=bool)], dtype=np.int64)
         added, first_row = np.unique(ids[ids >= known], return_index=True)
@@ -49,7 +64,7 @@ class DetectionPartTable:
         return ids
 
     def parts(self, ids: np.ndarray, ahead: np.ndarray | None = None) -> torch.Tensor:
-        """float32 [B, N]: the detection parts of the pattern ids [B] (no gradients).
+        """float32 [B, width]: the rows of the pattern ids [B] (no gradients).
 
         ahead: pattern ids likely needed soon; those not computed yet fill the free rows of
         the last block of patterns computed now (lowest ids first).
@@ -67,6 +82,6 @@ class DetectionPartTable:
         if len(missing):
             with torch.no_grad():
                 patterns = torch.from_numpy(self._patterns[missing]).to(device)
-                self._parts[torch.from_numpy(missing).to(device)] = self.policy.invariant_detection_part(patterns)
+                self._parts[torch.from_numpy(missing).to(device)] = self._compute(patterns)
             self._computed[missing] = True
         return self._parts[torch.from_numpy(ids).to(device)]

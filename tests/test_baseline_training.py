@@ -67,8 +67,6 @@ def test_baseline_agents_refuse_what_they_cannot_read(cache_dir, tmp_path):
                                 "--out", str(tmp_path / "run")])
     assert wrong.exit_code != 0 and "holds a tdvn network, not savn" in wrong.output
     assert "Traceback" not in wrong.output
-    nproc = runner.invoke(app, [*_train_args("savn", cache_dir, tmp_path / "savn"), "--nproc", "2"])
-    assert nproc.exit_code != 0 and "savn trains in one process" in nproc.output
 
 
 # -- the trainer's replay equals the collection ------------------------------------------------

@@ -66,3 +66,55 @@ def test_nproc_refuses_a_folder_in_use_in_one_line(tmp_path):
     (out / "notes.txt").write_text("not a training")
     result = CliRunner().invoke(app, ["train", "--preset", "smoke", "--nproc", "2", "--out", str(out)])
     one_line_error(result, f"{out} already holds files")
+
+
+# SAVN: every column adapts its own weights; PPO over 12-step rollouts (inner steps at 6 and
+# 12 steps into an episode, so some windows straddle two rollouts).
+SAVN_CONFIG = SMOKE.with_overrides(algorithm="ppo", ppo_epochs=1, rollout_steps=12, total_episodes=40,
+                                   parent_shaping=False)
+
+
+def _savn_options(cache_dir: Path, out: Path) -> TrainOptions:
+    return TrainOptions(agent="savn", config=SAVN_CONFIG, out=out, seed=2, command="test", cache_dir=cache_dir,
+                        train_scenes=["FloorPlan1"], val_scenes=["FloorPlan21"])
+
+
+def test_savn_trains_on_two_processes_as_on_one(cache_dir, tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    train(_savn_options(cache_dir, one))
+    run_processes(2, train, _savn_options(cache_dir, two), "cpu")
+    lines_one, lines_two = read_jsonl(one / "logs" / "train.jsonl"), read_jsonl(two / "logs" / "train.jsonl")
+    assert len(lines_one) == len(lines_two) >= 2
+    for line_one, line_two in zip(lines_one, lines_two, strict=True):
+        for name, value in line_one.items():
+            assert line_two[name] == pytest.approx(value, rel=1e-5, abs=1e-6), name
+    weights_one, weights_two = load_file(one / "policy.safetensors"), load_file(two / "policy.safetensors")
+    for key, tensor in weights_one.items():
+        assert (tensor - weights_two[key]).abs().max() <= 1e-5, key
+
+
+def test_savn_columns_split_into_blocks_and_join_back(cache_dir):
+    import torch
+
+    from ditaeval.train.state import Counters, build_learner, build_setup
+    from ditaeval.train.trainer import collect_rollout
+
+    options = _savn_options(cache_dir, Path("unused"))
+    torch.manual_seed(0)
+    setup = build_setup(options)
+    learner = build_learner(options, setup)
+    learner.envs.start(learner.envs.rows, learner.rng)
+    collect_rollout(setup, learner, Counters(), SAVN_CONFIG, False)  # adaptations and windows to split
+    forward = learner.forward
+    assert forward.episodes.adaptations.any()
+    blocks = [forward.block(0, 3), forward.block(3, 8)]
+    assert [block.num_envs for block in blocks] == [3, 5]
+    joined = forward.joined([block.state() for block in blocks])
+    want, got = forward.state(), joined.state()
+    assert len(want["window"]) == len(got["window"]) > 0
+    for a, b in zip(want["episodes"].values(), got["episodes"].values(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip([t for step in want["window"] for t in step], [t for step in got["window"] for t in step],
+                    strict=True):
+        assert torch.equal(a, b)
+    assert all(torch.equal(a, b) for a, b in zip(want["window_memory"], got["window_memory"], strict=True))

@@ -132,9 +132,6 @@ def train_command(
 
     options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
                              train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes, total_episodes)
-    if agent == "savn" and (processes > 1 or launched_size() > 1):
-        raise DitaevalError("savn trains in one process (its episodes adapt their own weights); leave out "
-                            "--nproc / torchrun")
     if processes > 1 and launched_size() > 1:
         raise DitaevalError("--nproc under torchrun: torchrun starts the processes; leave --nproc out")
     if processes > 1:

@@ -110,7 +110,10 @@ class Workers:
         if self.size == 1:
             return learner
         end = self.first + self.width
-        return dataclasses.replace(learner, envs=BlockEpisodes(learner.envs, self),
+        forward = learner.forward
+        if hasattr(forward, "block"):  # SAVN: every column's own adaptation
+            forward = forward.block(self.first, end)
+        return dataclasses.replace(learner, envs=BlockEpisodes(learner.envs, self), forward=forward,
                                    hidden=tuple(t[self.first:end].clone() for t in learner.hidden),
                                    prev_probs=learner.prev_probs[self.first:end].clone())
 
@@ -127,7 +130,10 @@ class Workers:
                                     for name in parts[0][0]})
         device = learner.prev_probs.device
         h, c, prev_probs = (torch.cat([part[i] for part in parts]).to(device) for i in (1, 2, 3))
-        return dataclasses.replace(learner, envs=whole_envs, hidden=(h, c), prev_probs=prev_probs)
+        forward = learner.forward
+        if hasattr(forward, "joined"):  # SAVN: every column's own adaptation
+            forward = forward.joined(self._gather_objects(_on_cpu(forward.state())))
+        return dataclasses.replace(learner, envs=whole_envs, forward=forward, hidden=(h, c), prev_probs=prev_probs)
 
     # -- the rollout --------------------------------------------------------------------------
     def every_rank_rows(self, rows: np.ndarray) -> np.ndarray:
@@ -239,6 +245,15 @@ class BlockEpisodes(TrainingEpisodes):
             drawn = self.draw_episode(rng)
             if first <= row < first + width:
                 self.begin(row - first, *drawn)
+
+
+def _on_cpu(state):
+    """Nested dicts / lists of tensors, every tensor on the CPU (to gather them over gloo)."""
+    if isinstance(state, dict):
+        return {name: _on_cpu(value) for name, value in state.items()}
+    if isinstance(state, list):
+        return [_on_cpu(value) for value in state]
+    return state.cpu()
 
 
 def _by_step(lists: list[list], counts: list[np.ndarray]) -> list:

@@ -171,6 +171,19 @@ class SavnForward:
                 episodes = _scatter(episodes, index, recorded.rows(torch.tensor(picked, device=self.device)))
         return episodes
 
+    # -- one process's columns ---------------------------------------------------------------
+    def block(self, first: int, end: int) -> SavnForward:
+        """This forward cut to the columns [first, end) (a process's block: ``distributed``)."""
+        part = SavnForward(self.policy, self.inputs, self.device, end - first)
+        part.load_state(_rows_of(self.state(), slice(first, end)))
+        return part
+
+    def joined(self, states: list[dict]) -> SavnForward:
+        """The forward of every process's columns from their ``state()``, in rank order."""
+        whole = SavnForward(self.policy, self.inputs, self.device, sum(len(s["window_memory"][0]) for s in states))
+        whole.load_state(_concatenated(states))
+        return whole
+
     # -- resume --------------------------------------------------------------------------------
     def state(self) -> dict:
         """What a resumed training needs to go on with the same episodes."""
@@ -199,3 +212,22 @@ def _where_rows(mask: np.ndarray, new: tuple, old: tuple, device) -> tuple:
     """(h, c) with ``new``'s rows where the bool mask [B] is set."""
     chosen = torch.from_numpy(mask).to(device)[:, None]
     return tuple(torch.where(chosen, n, o) for n, o in zip(new, old, strict=True))
+
+
+def _rows_of(state, rows: slice):
+    """A ``SavnForward.state()`` (nested dicts / lists of tensors [B, ...]) cut to ``rows``."""
+    if isinstance(state, dict):
+        return {name: _rows_of(value, rows) for name, value in state.items()}
+    if isinstance(state, list):
+        return [_rows_of(value, rows) for value in state]
+    return state[rows].clone()
+
+
+def _concatenated(states: list):
+    """``SavnForward.state()`` of several blocks of columns joined along the columns."""
+    first = states[0]
+    if isinstance(first, dict):
+        return {name: _concatenated([state[name] for state in states]) for name in first}
+    if isinstance(first, list):
+        return [_concatenated([state[i] for state in states]) for i in range(len(first))]
+    return torch.cat(states)

@@ -359,7 +359,6 @@ class BaselineAgent:
                           decision=np.full(len(slots), DECISION_INDEX["policy"], dtype=np.int8),
                           policy_action=action.copy())
 
-
     def _table_rows(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
         """The rows' ``detection_parts`` rows [B, width]; the patterns one move on fill the
         free rows of what the table computes now."""

@@ -426,6 +426,9 @@ class ScenePrior(TargetDrivenVN):
     def pattern_table(self) -> DetectionPartTable:
         """Evaluation's table of the GCN's output per detection pattern (score_source
         ``detection``: the GCN reads nothing else)."""
+        if self.config.score_source != "detection":
+            raise DitaevalError(f"a Scene Prior on {self.config.score_source} scores has no table of detection "
+                                f"patterns")
         return DetectionPartTable(self, self.invariant_graph, self.config.gcn_out)
 
     def forward_from_table(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,

@@ -38,12 +38,13 @@ class DetectionPartTable:
 
     def __init__(self, module: ObjectGraph | nn.Module,
                  compute: Callable[[torch.Tensor], torch.Tensor] | None = None, width: int | None = None):
-        self.policy = module
-        # Looked up at each call, not bound now: a replaced method (tests) is the one used.
-        self._compute = compute or (lambda patterns: self.policy.invariant_detection_part(patterns))
+        self.module = module
+        # The default looks the method up at each call: a replaced one (tests) is the one used.
+        self._compute = compute or (lambda patterns: self.module.invariant_detection_part(patterns))
         self._index: dict[bytes, int] = {}
-        self._patterns: np.ndarray | None = None  # [P, N], N from the first scene registered
-        self._parts = torch.zeros(0, module.config.num_classes if width is None else width, device=module.A.device)
+        self._patterns = np.zeros((0, 0), dtype=np.float32)  # [P, N], N from the first scene registered
+        device = next(module.parameters()).device
+        self._parts = torch.zeros(0, module.config.num_classes if width is None else width, device=device)
         self._computed = np.zeros(0, dtype=bool)
         self._version: tuple | None = None
 
@@ -51,7 +52,7 @@ class DetectionPartTable:
         """int64 [S]: the pattern id of each row of ``detected`` (bool [S, N]), adding the
         patterns not seen before (a dict over the rows' bytes: faster than sorting them)."""
         known = len(self._index)
-        if self._patterns is None:
+        if not len(self._patterns):
             self._patterns = np.zeros((0, detected.shape[1]), dtype=np.float32)
         ids = np.array([self._index.setdefault(row.tobytes(), len(self._index))
                         for row in np.ascontiguousarray(detected, dtype=bool)], dtype=np.int64)
@@ -69,7 +70,7 @@ class DetectionPartTable:
         ahead: pattern ids likely needed soon; those not computed yet fill the free rows of
         the last block of patterns computed now (lowest ids first).
         """
-        version = weights_version(self.policy)
+        version = weights_version(self.module)
         if version != self._version:
             self._computed[:] = False
             self._version = version

@@ -43,6 +43,7 @@ import torch
 import torch.distributed as dist
 
 from ditaeval.errors import DitaevalError
+from ditaeval.train.savn_training import SavnForward
 from ditaeval.train.state import Counters, Learner
 from ditaeval.train.training_episodes import TrainingEpisodes
 
@@ -111,7 +112,7 @@ class Workers:
             return learner
         end = self.first + self.width
         forward = learner.forward
-        if hasattr(forward, "block"):  # SAVN: every column's own adaptation
+        if isinstance(forward, SavnForward):  # every column's own adaptation
             forward = forward.block(self.first, end)
         return dataclasses.replace(learner, envs=BlockEpisodes(learner.envs, self), forward=forward,
                                    hidden=tuple(t[self.first:end].clone() for t in learner.hidden),
@@ -131,8 +132,8 @@ class Workers:
         device = learner.prev_probs.device
         h, c, prev_probs = (torch.cat([part[i] for part in parts]).to(device) for i in (1, 2, 3))
         forward = learner.forward
-        if hasattr(forward, "joined"):  # SAVN: every column's own adaptation
-            forward = forward.joined(self._gather_objects(_on_cpu(forward.state())))
+        if isinstance(forward, SavnForward):  # every column's own adaptation
+            forward = forward.joined(self._gather_objects(forward.cpu_state()))
         return dataclasses.replace(learner, envs=whole_envs, forward=forward, hidden=(h, c), prev_probs=prev_probs)
 
     # -- the rollout --------------------------------------------------------------------------
@@ -245,15 +246,6 @@ class BlockEpisodes(TrainingEpisodes):
             drawn = self.draw_episode(rng)
             if first <= row < first + width:
                 self.begin(row - first, *drawn)
-
-
-def _on_cpu(state):
-    """Nested dicts / lists of tensors, every tensor on the CPU (to gather them over gloo)."""
-    if isinstance(state, dict):
-        return {name: _on_cpu(value) for name, value in state.items()}
-    if isinstance(state, list):
-        return [_on_cpu(value) for value in state]
-    return state.cpu()
 
 
 def _by_step(lists: list[list], counts: list[np.ndarray]) -> list:

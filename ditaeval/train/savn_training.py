@@ -175,7 +175,7 @@ class SavnForward:
     def block(self, first: int, end: int) -> SavnForward:
         """This forward cut to the columns [first, end) (a process's block: ``distributed``)."""
         part = SavnForward(self.policy, self.inputs, self.device, end - first)
-        part.load_state(_rows_of(self.state(), slice(first, end)))
+        part.load_state(_mapped(self.state(), lambda tensor: tensor[first:end].clone()))
         return part
 
     def joined(self, states: list[dict]) -> SavnForward:
@@ -191,7 +191,12 @@ class SavnForward:
                 "window": [list(step) for step in self.window],
                 "window_memory": list(self.window_memory)}
 
+    def cpu_state(self) -> dict:
+        """``state()`` with every tensor on the CPU (to gather it from other processes)."""
+        return _mapped(self.state(), lambda tensor: tensor.cpu())
+
     def load_state(self, state: dict) -> None:
+        state = _mapped(state, lambda tensor: tensor.to(self.device))  # a resume file loads on the CPU
         self.episodes = SavnEpisodes.from_state(state["episodes"])
         self.window = deque((tuple(step) for step in state["window"]), maxlen=self.policy.config.adapt_every)
         self.window_memory = tuple(state["window_memory"])
@@ -214,13 +219,13 @@ def _where_rows(mask: np.ndarray, new: tuple, old: tuple, device) -> tuple:
     return tuple(torch.where(chosen, n, o) for n, o in zip(new, old, strict=True))
 
 
-def _rows_of(state, rows: slice):
-    """A ``SavnForward.state()`` (nested dicts / lists of tensors [B, ...]) cut to ``rows``."""
+def _mapped(state, function):
+    """``function`` on every tensor of a ``SavnForward.state()`` (nested dicts / lists)."""
     if isinstance(state, dict):
-        return {name: _rows_of(value, rows) for name, value in state.items()}
+        return {name: _mapped(value, function) for name, value in state.items()}
     if isinstance(state, list):
-        return [_rows_of(value, rows) for value in state]
-    return state[rows].clone()
+        return [_mapped(value, function) for value in state]
+    return function(state)
 
 
 def _concatenated(states: list):

@@ -104,6 +104,51 @@ def test_the_replay_of_a_rollout_equals_its_collection(agent, cache_dir):
 
 
 # -- SAVN's adaptation ------------------------------------------------------------------------
+def test_savn_rows_meta_gradient_equals_full_weight_copies():
+    """An inner step with ``create_graph`` in the per-row form passes the outer loss's
+    gradient to every weight but the LSTM's two matrices as ``Savn.adapt`` on full per-row
+    copies does (the matrices' second-order term is the one left out)."""
+    from ditaeval.agents.savn import SavnConfig, SavnEpisodes, SavnRows
+
+    model = small_networks(seed=4)["savn"].train()
+    model.config = SavnConfig(visual=model.visual_config, inner_lr=0.5)
+    rows, g = 3, torch.Generator().manual_seed(6)
+    frames, targets = torch.rand(rows, 9, SPEC.dim, generator=g), torch.randn(rows, E, generator=g)
+    probs = torch.softmax(torch.randn(rows, 9, 6, generator=g), dim=2)
+
+    def gradients(loss):
+        model.zero_grad()
+        loss.backward()
+        return {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+
+    weights, hidden, interactions, loss = model.episode_weights(rows), model.initial_state(rows), [], 0.0
+    for t in range(9):
+        if t == 6:
+            weights = model.adapt(weights, torch.stack(interactions, 1), torch.ones(rows, dtype=torch.bool), True)
+        logits, value, hidden = model(frames[:, t], targets, probs[:, t], hidden, weights)
+        interactions.append(model.interaction(hidden[0], logits))
+        loss = loss + logits.sum() + value.sum()
+    literal = gradients(loss)
+
+    fast = SavnRows(model)
+    episodes, memory, loss = fast.start(rows), model.initial_state(rows), 0.0
+    hidden = memory
+    for t in range(9):
+        if t == 6:
+            window = [(frames[:, s], targets, probs[:, s]) for s in range(6)]
+            episodes = fast.adapted(episodes, window, memory, create_graph=True)
+        logits, value, hidden = fast.step(fast.weights(episodes), episodes.up, episodes.down, frames[:, t], targets,
+                                          probs[:, t], hidden)
+        loss = loss + logits.sum() + value.sum()
+        episodes = SavnEpisodes(episodes.small, episodes.up, episodes.down, episodes.steps + 1, episodes.adaptations)
+    per_row = gradients(loss)
+    assert per_row["learned_loss_conv.0.weight"].abs().sum() > 0
+    assert set(per_row) == set(literal)
+    for name, value in literal.items():
+        if name not in ("lstm.weight_ih", "lstm.weight_hh"):
+            torch.testing.assert_close(per_row[name], value, atol=1e-5, rtol=1e-4, msg=name)
+
+
 def test_savn_rows_equal_full_weight_copies():
     """The per-row form (small tensors + low-rank LSTM updates) gives what ``Savn.forward``
     on full per-row weights with ``Savn.adapt`` gives."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -118,3 +120,36 @@ def test_savn_columns_split_into_blocks_and_join_back(cache_dir):
                     strict=True):
         assert torch.equal(a, b)
     assert all(torch.equal(a, b) for a, b in zip(want["window_memory"], got["window_memory"], strict=True))
+
+
+def test_savn_stopped_on_two_processes_resumes_on_one_as_if_never_stopped(cache_dir, tmp_path):
+    """The resume state of a 2-process SAVN run joins both processes' adaptations: resumed on
+    one process, the training ends where an uninterrupted one does."""
+    config = SAVN_CONFIG.with_overrides(total_episodes=60, val_interval_episodes=20)
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+
+    def options(out: Path, resume: bool = False) -> TrainOptions:
+        return dataclasses.replace(_savn_options(cache_dir, out), config=config, resume=resume)
+
+    train(options(whole))
+    seen = []
+
+    def stop_after_the_first_validation(event: dict) -> None:
+        # Every process gets the update lines (rank 0 also the validations'); the first
+        # validation ran after the update that reached 20 episodes, so the next line comes
+        # after it.
+        if "validation" in event:
+            return
+        seen.append(event["episodes"] >= 20)
+        if sum(seen) == 2:
+            raise DitaevalError("stopped by the test")
+
+    with pytest.raises(DitaevalError, match="stopped by the test"):
+        run_processes(2, functools.partial(train, progress=stop_after_the_first_validation), options(stopped),
+                      "cpu")
+    assert (stopped / "resume.pt").is_file()
+    train(options(stopped, resume=True))
+    weights_whole, weights_stopped = load_file(whole / "policy.safetensors"), load_file(stopped / "policy.safetensors")
+    for key, tensor in weights_whole.items():
+        assert (tensor - weights_stopped[key]).abs().max() <= 1e-5, key
+    assert len(read_jsonl(whole / "logs" / "train.jsonl")) == len(read_jsonl(stopped / "logs" / "train.jsonl"))

@@ -95,15 +95,17 @@ class BaselineInputs:
                                 f"checkpoint trained on this data")
 
     def rows(self, groups: list[tuple[Scene, np.ndarray]], states: np.ndarray,
-             targets: np.ndarray) -> tuple[torch.Tensor, ...]:
+             targets: np.ndarray, detection_vectors: bool = True) -> tuple[torch.Tensor | None, ...]:
         """The forward's row inputs for R rows (``groups``: (scene, positions) covering them):
         frame [R, C H W], target embedding [R, E], then detection [R, N] (Scene Prior on
-        detections, MJOLNIR-r) and context [R, N, 5] (MJOLNIR-r)."""
+        detections, MJOLNIR-r; None without ``detection_vectors``: a caller with their
+        table rows) and context [R, N, 5] (MJOLNIR-r)."""
         count = len(states)
         frame = np.empty((count, self.model.visual_config.frame.dim), dtype=np.float32)
         detection = np.empty((count, self.encoder.num_classes), dtype=np.float32)
         context = np.empty((count, self.encoder.num_classes, 5), dtype=np.float32)
-        wants_detection, wants_context = reads_detection(self.model), isinstance(self.model, MjolnirR)
+        wants_detection = reads_detection(self.model) and detection_vectors
+        wants_context = isinstance(self.model, MjolnirR)
         for scene, rows in groups:
             frame[rows] = scene.frame_features.get(states[rows])
             if wants_detection:
@@ -114,7 +116,7 @@ class BaselineInputs:
         if isinstance(self.model, ScenePrior):
             out.append(torch.from_numpy(detection) if wants_detection else None)
         if wants_context:
-            out += [torch.from_numpy(detection), torch.from_numpy(context)]
+            out += [torch.from_numpy(detection) if wants_detection else None, torch.from_numpy(context)]
         return tuple(out)
 
 
@@ -335,12 +337,13 @@ class BaselineAgent:
     def act(self, slots, states, uniforms) -> StepResult:
         slots = np.asarray(slots, dtype=np.int64)
         states = np.asarray(states, dtype=np.int64)
-        rows = self.inputs.rows(self._groups(slots), states, self.targets[slots])
+        from_table = self.detection_parts is not None and not self.literal
+        rows = self.inputs.rows(self._groups(slots), states, self.targets[slots], detection_vectors=not from_table)
         index = torch.from_numpy(slots)
         memory = (self.prev_probs[index], (self.h[index], self.c[index]))
         if self.savn is not None:
             logits, h, c = self.savn.step(slots, rows, *memory)
-        elif self.detection_parts is not None and not self.literal:
+        elif from_table:
             frame, target, _, *context = rows  # the detection vectors' place: their table rows
             with torch.no_grad():
                 logits, _, (h, c) = self.model.forward_from_table(

@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ditaeval.agents.detection_table import DetectionPartTable
-from ditaeval.agents.networks import MIN_INVARIANT_ROWS, ObjectGraph, normalize_adjacency, pad_rows, propagate
+from ditaeval.agents.networks import ObjectGraph, in_invariant_blocks, normalize_adjacency, pad_rows, propagate
 from ditaeval.agents.recurrence import lstm_over_rollout
 from ditaeval.errors import DitaevalError
 from ditaeval.world.offline import FEATURE_FILES
@@ -389,9 +389,7 @@ class ScenePrior(TargetDrivenVN):
         """``graph`` for evaluation (no gradients): detection patterns [U, N] -> [U, gcn_out],
         in blocks of ``MIN_INVARIANT_ROWS`` (the last one padded), so a row is bitwise the
         same whatever other rows share the call (``DetectionPartTable``)."""
-        blocks = [self.graph(pad_rows(patterns[low:low + MIN_INVARIANT_ROWS]))
-                  for low in range(0, patterns.shape[0], MIN_INVARIANT_ROWS)]
-        return torch.cat(blocks)[:patterns.shape[0]]
+        return in_invariant_blocks(self.graph, patterns)
 
     def lstm_input(self, frame_features, target_embedding, detection, prev_action_probs,
                    graph: torch.Tensor | None = None) -> torch.Tensor:

@@ -34,6 +34,7 @@ Two ways to compute the same forward pass:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -57,6 +58,15 @@ def pad_rows(x: torch.Tensor, minimum: int = MIN_INVARIANT_ROWS) -> torch.Tensor
     if missing <= 0:
         return x
     return torch.cat([x, x.new_zeros((missing, *x.shape[1:]))])
+
+
+def in_invariant_blocks(function: Callable[[torch.Tensor], torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
+    """``function`` over ``rows`` [U, ...] in blocks of ``MIN_INVARIANT_ROWS`` (the last one
+    padded), cut back to U rows: every call has the same shape whatever U is, so a row's
+    result cannot depend on its neighbours or on the number of rows."""
+    blocks = [function(pad_rows(rows[low:low + MIN_INVARIANT_ROWS]))
+              for low in range(0, rows.shape[0], MIN_INVARIANT_ROWS)]
+    return torch.cat(blocks)[:rows.shape[0]]
 
 
 def weights_version(module: nn.Module) -> tuple:
@@ -186,9 +196,7 @@ class ObjectGraph(nn.Module):
         its neighbours or on the number of patterns (``_detection_block``).
         """
         terms = self._first_layer_terms()  # once per call, not per block
-        blocks = [self._detection_block(pad_rows(patterns[low:low + MIN_INVARIANT_ROWS]), *terms)
-                  for low in range(0, patterns.shape[0], MIN_INVARIANT_ROWS)]
-        return torch.cat(blocks)[:patterns.shape[0]]
+        return in_invariant_blocks(lambda block: self._detection_block(block, *terms), patterns)
 
     def _detection_block(self, patterns: torch.Tensor, ones_term: torch.Tensor,
                          w0_detection: torch.Tensor, constant: torch.Tensor) -> torch.Tensor:

@@ -123,17 +123,17 @@ class Workers:
         resume state); every rank must call it."""
         if self.size == 1:
             return learner
-        envs = learner.envs
+        envs, forward = learner.envs, learner.forward
+        savn = isinstance(forward, SavnForward)  # every column's own adaptation, gathered too
         parts = self._gather_objects((envs.state_dict(), learner.hidden[0].cpu(), learner.hidden[1].cpu(),
-                                      learner.prev_probs.cpu()))
+                                      learner.prev_probs.cpu(), forward.cpu_state() if savn else None))
         whole_envs = TrainingEpisodes(envs.env.scenes, envs.parents, self.num_envs, envs.max_steps)
         whole_envs.load_state_dict({name: torch.cat([part[0][name] for part in parts])
                                     for name in parts[0][0]})
         device = learner.prev_probs.device
         h, c, prev_probs = (torch.cat([part[i] for part in parts]).to(device) for i in (1, 2, 3))
-        forward = learner.forward
-        if isinstance(forward, SavnForward):  # every column's own adaptation
-            forward = forward.joined(self._gather_objects(forward.cpu_state()))
+        if savn:
+            forward = forward.joined([part[4] for part in parts])
         return dataclasses.replace(learner, envs=whole_envs, forward=forward, hidden=(h, c), prev_probs=prev_probs)
 
     # -- the rollout --------------------------------------------------------------------------

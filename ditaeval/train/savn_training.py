@@ -175,13 +175,13 @@ class SavnForward:
     def block(self, first: int, end: int) -> SavnForward:
         """This forward cut to the columns [first, end) (a process's block: ``distributed``)."""
         part = SavnForward(self.policy, self.inputs, self.device, end - first)
-        part.load_state(_mapped(self.state(), lambda tensor: tensor[first:end].clone()))
+        part.load_state(_mapped(lambda tensor: tensor[first:end].clone(), self.state()))
         return part
 
     def joined(self, states: list[dict]) -> SavnForward:
         """The forward of every process's columns from their ``state()``, in rank order."""
         whole = SavnForward(self.policy, self.inputs, self.device, sum(len(s["window_memory"][0]) for s in states))
-        whole.load_state(_concatenated(states))
+        whole.load_state(_mapped(lambda *blocks: torch.cat(blocks), *states))
         return whole
 
     # -- resume --------------------------------------------------------------------------------
@@ -193,10 +193,10 @@ class SavnForward:
 
     def cpu_state(self) -> dict:
         """``state()`` with every tensor on the CPU (to gather it from other processes)."""
-        return _mapped(self.state(), lambda tensor: tensor.cpu())
+        return _mapped(lambda tensor: tensor.cpu(), self.state())
 
     def load_state(self, state: dict) -> None:
-        state = _mapped(state, lambda tensor: tensor.to(self.device))  # a resume file loads on the CPU
+        state = _mapped(lambda tensor: tensor.to(self.device), state)  # a resume file loads on the CPU
         self.episodes = SavnEpisodes.from_state(state["episodes"])
         self.window = deque((tuple(step) for step in state["window"]), maxlen=self.policy.config.adapt_every)
         self.window_memory = tuple(state["window_memory"])
@@ -219,20 +219,12 @@ def _where_rows(mask: np.ndarray, new: tuple, old: tuple, device) -> tuple:
     return tuple(torch.where(chosen, n, o) for n, o in zip(new, old, strict=True))
 
 
-def _mapped(state, function):
-    """``function`` on every tensor of a ``SavnForward.state()`` (nested dicts / lists)."""
-    if isinstance(state, dict):
-        return {name: _mapped(value, function) for name, value in state.items()}
-    if isinstance(state, list):
-        return [_mapped(value, function) for value in state]
-    return function(state)
-
-
-def _concatenated(states: list):
-    """``SavnForward.state()`` of several blocks of columns joined along the columns."""
+def _mapped(function, *states):
+    """``function`` on every tensor of a ``SavnForward.state()`` (nested dicts / lists), or
+    on the same tensor of each of several such states."""
     first = states[0]
     if isinstance(first, dict):
-        return {name: _concatenated([state[name] for state in states]) for name in first}
+        return {name: _mapped(function, *(state[name] for state in states)) for name in first}
     if isinstance(first, list):
-        return [_concatenated([state[i] for state in states]) for i in range(len(first))]
-    return torch.cat(states)
+        return [_mapped(function, *(state[i] for state in states)) for i in range(len(first))]
+    return function(*states)

@@ -28,6 +28,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from training_marks import rates, update_marks  # noqa: E402
 
 from ditaeval.agents.base import sample_categorical  # noqa: E402
 from ditaeval.agents.embeddings import world_embeddings  # noqa: E402
@@ -37,8 +38,6 @@ from ditaeval.agents.relations import RelationPrior  # noqa: E402
 from ditaeval.train.config import REDUCED  # noqa: E402
 from ditaeval.train.forward import encode  # noqa: E402
 from ditaeval.train.rewards import RewardConfig, step_rewards  # noqa: E402
-from ditaeval.train.state import TrainOptions  # noqa: E402
-from ditaeval.train.trainer import train  # noqa: E402
 from ditaeval.train.training_episodes import TrainingEpisodes, parent_table  # noqa: E402
 from ditaeval.world.classes import NUM_CLASSES  # noqa: E402
 from ditaeval.world.scene import DONE  # noqa: E402
@@ -122,18 +121,8 @@ def batched(data_dir: Path | None, cache: Path, scene_name: str, episodes: int,
     """env-steps/s of the trainer between its first and last update (no validation)."""
     config = REDUCED.with_overrides(total_episodes=episodes, val_interval_episodes=10**9,
                                     val_per_scene=1, **overrides)
-    marks: list[tuple[float, int]] = []
-
-    def progress(event: dict) -> None:
-        if "env_steps" in event:
-            marks.append((time.perf_counter(), event["env_steps"]))
-
-    with tempfile.TemporaryDirectory() as out:
-        train(TrainOptions(agent="mjolnir-o", config=config, out=Path(out) / "run",
-                           data_dir=data_dir, cache_dir=cache, train_scenes=[scene_name],
-                           val_scenes=[scene_name], command="bench"), progress)
-    (t0, s0), (t1, s1) = marks[0], marks[-1]
-    return (s1 - s0) / (t1 - t0)
+    return rates(update_marks(agent="mjolnir-o", config=config, data_dir=data_dir, cache_dir=cache,
+                              train_scenes=[scene_name], val_scenes=[scene_name]))[0]
 
 
 def main() -> None:

@@ -15,18 +15,16 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
-import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
+from training_marks import rates, update_marks  # noqa: E402
 
 from ditaeval.agents.shipped import BASELINE_AGENTS  # noqa: E402
 from ditaeval.train.commands import UNSHAPED_AGENTS  # noqa: E402
 from ditaeval.train.config import REDUCED  # noqa: E402
-from ditaeval.train.state import TrainOptions  # noqa: E402
-from ditaeval.train.trainer import train  # noqa: E402
 from ditaeval.world.source import World  # noqa: E402
 
 
@@ -35,25 +33,8 @@ def per_update(agent: str, cache: Path, scene: str, updates: int) -> tuple[float
     last of ``updates + 1`` updates."""
     config = REDUCED.with_overrides(total_episodes=10**9, val_interval_episodes=10**9, val_per_scene=1,
                                     parent_shaping=agent not in UNSHAPED_AGENTS)
-    marks: list[tuple[float, float, int]] = []
-
-    class Enough(Exception):
-        pass
-
-    def progress(event: dict) -> None:
-        if "env_steps" in event:
-            marks.append((time.perf_counter(), time.process_time(), event["env_steps"]))
-            if len(marks) > updates:
-                raise Enough
-
-    with tempfile.TemporaryDirectory() as out:
-        try:
-            train(TrainOptions(agent=agent, config=config, out=Path(out) / "run", cache_dir=cache,
-                               train_scenes=[scene], val_scenes=[scene], command="bench"), progress)
-        except Enough:
-            pass
-    (wall0, cpu0, steps0), (wall1, cpu1, steps1) = marks[0], marks[-1]
-    return (steps1 - steps0) / (wall1 - wall0), (cpu1 - cpu0) / (len(marks) - 1)
+    return rates(update_marks(updates, agent=agent, config=config, cache_dir=cache, train_scenes=[scene],
+                              val_scenes=[scene]))
 
 
 def main() -> None:

@@ -80,24 +80,16 @@ class PolicyAgent:
         self.h, self.c = policy.initial_state(num_slots)
         self.prev_probs = torch.zeros(num_slots, policy.config.num_actions, device=self.device)
         self.scenes: list[Scene | None] = [None] * num_slots
-        self.scene_key = np.full(num_slots, -1, dtype=np.int64)  # one key per scene seen
-        self._keys: dict[str, int] = {}
-        self.targets = np.full(num_slots, -1, dtype=np.int64)
         self.detection_parts = DetectionPartTable(policy)
-        # The pattern id and the five moves' next states (local ids) of every state of the
-        # scenes seen, stacked in key order: a slot's row is _state_offset[its key] + its state.
-        self._state_pattern = np.zeros(0, dtype=np.int64)
-        self._state_moves = np.zeros((0, DONE), dtype=np.int64)
-        self._state_offset: list[int] = []
+        self.scene_key = np.full(num_slots, -1, dtype=np.int64)  # the table's key of the slot's scene
+        self.targets = np.full(num_slots, -1, dtype=np.int64)
         self.literal = False
 
     def reset(self, slots, episodes, scenes) -> None:
         slots = np.asarray(slots, dtype=np.int64)
         for slot, spec, scene in zip(slots.tolist(), episodes, scenes, strict=True):
-            if scene.name not in self._keys:
-                self._add_scene(scene)
             self.scenes[slot] = scene
-            self.scene_key[slot] = self._keys[scene.name]
+            self.scene_key[slot] = self.detection_parts.add_scene(scene)
             self.targets[slot] = CLASS_INDEX[spec.target]
         index = torch.from_numpy(slots).to(self.device)
         self.h[index] = 0.0
@@ -107,13 +99,6 @@ class PolicyAgent:
     def use_literal_networks(self) -> None:
         """Run the policy as written (``forward_reference``, one row at a time)."""
         self.literal = True
-
-    def _add_scene(self, scene: Scene) -> None:
-        self._keys[scene.name] = len(self._keys)
-        self._state_offset.append(len(self._state_pattern))
-        self._state_pattern = np.concatenate([self._state_pattern,
-                                              self.detection_parts.register(scene.detected)])
-        self._state_moves = np.concatenate([self._state_moves, scene.next_state[:, :DONE]])
 
     def _groups(self, slots: np.ndarray) -> list[tuple[Scene, np.ndarray]]:
         """(scene, positions within ``slots``) for each scene among the slots."""
@@ -136,21 +121,13 @@ class PolicyAgent:
                 logits, _, (h, c) = self.policy.forward_reference(
                     torch.from_numpy(detection).to(self.device), context_tensor, *memory)
             else:
-                logits, _, (h, c) = self.policy.eval_head(self._gcn_part(slots, states), context_tensor,
-                                                          *memory)
+                gcn_part = self.detection_parts.scene_parts(self.scene_key[slots], states)
+                logits, _, (h, c) = self.policy.eval_head(gcn_part, context_tensor, *memory)
             probs = torch.softmax(logits, dim=1)
         self.h[index] = h
         self.c[index] = c
         self.prev_probs[index] = probs
         return probs.double().cpu().numpy()
-
-    def _gcn_part(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
-        """The GCN's detection parts of the rows [B, N], from the table (the patterns one
-        step on fill the free rows of what it computes now)."""
-        offsets = np.asarray(self._state_offset, dtype=np.int64)[self.scene_key[slots]]
-        one_step_on = offsets[:, None] + self._state_moves[offsets + states]  # [B, 5]
-        return self.detection_parts.parts(self._state_pattern[offsets + states],
-                                          ahead=self._state_pattern[one_step_on.reshape(-1)])
 
     def _detected(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         detected = np.empty(len(slots), dtype=bool)

@@ -299,10 +299,9 @@ class BaselineAgent:
         self.targets = np.full(num_slots, -1, dtype=np.int64)
         self.savn: SavnSlots | SavnState | None = SavnSlots(model, num_slots) if isinstance(model, Savn) else None
         # Scene Prior on detections, MJOLNIR-r: what their GCN takes from a detection pattern
-        # computed once per pattern (as the MJOLNIR-o agent), from the pattern id of every
-        # state of the scenes seen.
+        # computed once per pattern (as the MJOLNIR-o agent).
         self.detection_parts = model.pattern_table() if reads_detection(model) else None
-        self._state_patterns: dict[str, np.ndarray] = {}
+        self.scene_key = np.full(num_slots, -1, dtype=np.int64)  # the table's key of the slot's scene
         self.literal = False
         self._checked: set[str] = set()
 
@@ -319,9 +318,9 @@ class BaselineAgent:
             if scene.name not in self._checked:
                 self.inputs.check(scene)
                 self._checked.add(scene.name)
-                if self.detection_parts is not None:
-                    self._state_patterns[scene.name] = self.detection_parts.register(scene.detected)
             self.scenes[slot] = scene
+            if self.detection_parts is not None:
+                self.scene_key[slot] = self.detection_parts.add_scene(scene)
             self.targets[slot] = CLASS_INDEX[spec.target]
         index = torch.from_numpy(slots)
         self.h[index] = 0.0
@@ -345,9 +344,9 @@ class BaselineAgent:
             logits, h, c = self.savn.step(slots, rows, *memory)
         elif from_table:
             frame, target, _, *context = rows  # the detection vectors' place: their table rows
+            table_rows = self.detection_parts.scene_parts(self.scene_key[slots], states)
             with torch.no_grad():
-                logits, _, (h, c) = self.model.forward_from_table(
-                    frame, target, self._table_rows(slots, states), *context, *memory)
+                logits, _, (h, c) = self.model.forward_from_table(frame, target, table_rows, *context, *memory)
         else:
             with torch.no_grad():
                 logits, _, (h, c) = network_step(self.model, rows, *memory, literal=self.literal)
@@ -361,17 +360,6 @@ class BaselineAgent:
         return StepResult(action=action, p_lambda=probs[:, DONE].copy(), p_d=np.full(len(slots), np.nan),
                           decision=np.full(len(slots), DECISION_INDEX["policy"], dtype=np.int8),
                           policy_action=action.copy())
-
-    def _table_rows(self, slots: np.ndarray, states: np.ndarray) -> torch.Tensor:
-        """The rows' ``detection_parts`` rows [B, width]; the patterns one move on fill the
-        free rows of what the table computes now."""
-        now = np.empty(len(slots), dtype=np.int64)
-        ahead = np.empty((len(slots), DONE), dtype=np.int64)
-        for scene, rows in self._groups(slots):
-            patterns = self._state_patterns[scene.name]
-            now[rows] = patterns[states[rows]]
-            ahead[rows] = patterns[scene.next_state[states[rows], :DONE]]
-        return self.detection_parts.parts(now, ahead=ahead.reshape(-1))
 
 
 def baseline_agent(name: str, num_slots: int, checkpoint, box_rule: str | None = None) -> BaselineAgent:

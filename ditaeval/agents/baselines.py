@@ -269,6 +269,15 @@ class TargetDrivenVN(nn.Module):
         return _padded_step(lambda *rows: self.step_with(weights, *rows),
                             (frame_features, target_embedding, prev_action_probs), hidden)
 
+    def step_on(self, lstm_input: Callable[..., torch.Tensor], inputs: tuple, hidden: Hidden) -> StepOutput:
+        """One step of the rows ``inputs`` (tensors [B, ...]) whose LSTM input [B, in] is
+        ``lstm_input(*inputs)``: the subclasses' ``forward`` and ``forward_from_table``."""
+        def step(*rows_and_memory):
+            *rows, memory = rows_and_memory
+            return self.recurrent_head(dict(self.named_parameters()), lstm_input(*rows), memory)
+
+        return _padded_step(step, inputs, hidden)
+
     def lstm_input(self, *rows: torch.Tensor) -> torch.Tensor:
         """The LSTM input [R, in] of R rows: the forward's row inputs, then prev_action_probs."""
         frame_features, target_embedding, prev_action_probs = rows
@@ -411,15 +420,11 @@ class ScenePrior(TargetDrivenVN):
             graph = self.graph(scores)
         return torch.cat([visual, graph], dim=1)
 
-    def _step(self, frame_features, target_embedding, detection, prev_action_probs, hidden) -> StepOutput:
-        features = self.lstm_input(frame_features, target_embedding, detection, prev_action_probs)
-        return self.recurrent_head(dict(self.named_parameters()), features, hidden)
-
     def forward(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                 detection: torch.Tensor | None, prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
         """As ``TargetDrivenVN.forward`` plus detection [B, N] (the class scores of
         ``score_source="detection"``; None for ``"frame-classifier"``)."""
-        return _padded_step(self._step, (frame_features, target_embedding, detection, prev_action_probs), hidden)
+        return self.step_on(self.lstm_input, (frame_features, target_embedding, detection, prev_action_probs), hidden)
 
     def pattern_table(self) -> DetectionPartTable:
         """Evaluation's table of the GCN's output per detection pattern (score_source
@@ -433,11 +438,10 @@ class ScenePrior(TargetDrivenVN):
                            graph: torch.Tensor, prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
         """``forward`` (no gradients) with the rows' GCN output [B, gcn_out] from
         ``pattern_table`` in place of their detection vectors."""
-        def step(frame, target, graph_rows, probs, memory):
-            features = self.lstm_input(frame, target, None, probs, graph=graph_rows)
-            return self.recurrent_head(dict(self.named_parameters()), features, memory)
+        def table_input(frame, target, graph_rows, probs):
+            return self.lstm_input(frame, target, None, probs, graph=graph_rows)
 
-        return _padded_step(step, (frame_features, target_embedding, graph, prev_action_probs), hidden)
+        return self.step_on(table_input, (frame_features, target_embedding, graph, prev_action_probs), hidden)
 
     def forward_reference(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                           detection: torch.Tensor | None, prev_action_probs: torch.Tensor,
@@ -488,17 +492,12 @@ class MjolnirR(TargetDrivenVN):
         nodes = self.graph.gcn_nodes(detection_part, context.to(torch.float32))
         return torch.cat([visual, self.graph.final_mapping(nodes)], dim=1)
 
-    def _step(self, frame_features, target_embedding, detection, context, prev_action_probs,
-              hidden) -> StepOutput:
-        features = self.lstm_input(frame_features, target_embedding, detection, context, prev_action_probs)
-        return self.recurrent_head(dict(self.named_parameters()), features, hidden)
-
     def forward(self, frame_features: torch.Tensor, target_embedding: torch.Tensor, detection: torch.Tensor,
                 context: torch.Tensor, prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
         """As ``TargetDrivenVN.forward`` plus detection [B, N] and the context matrices
         [B, N, 5] (``ObservationEncoder`` with the ``mean`` box rule, as MJOLNIR)."""
-        return _padded_step(self._step, (frame_features, target_embedding, detection, context,
-                                         prev_action_probs), hidden)
+        return self.step_on(self.lstm_input, (frame_features, target_embedding, detection, context,
+                                              prev_action_probs), hidden)
 
     def pattern_table(self) -> DetectionPartTable:
         """Evaluation's table of the GCN's detection part per detection pattern."""
@@ -509,12 +508,11 @@ class MjolnirR(TargetDrivenVN):
                            prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
         """``forward`` (no gradients) with the rows' GCN detection part [B, N] from
         ``pattern_table`` in place of their detection vectors."""
-        def step(frame, target, part, context_rows, probs, memory):
-            features = self.lstm_input(frame, target, None, context_rows, probs, detection_part=part)
-            return self.recurrent_head(dict(self.named_parameters()), features, memory)
+        def table_input(frame, target, part, context_rows, probs):
+            return self.lstm_input(frame, target, None, context_rows, probs, detection_part=part)
 
-        return _padded_step(step, (frame_features, target_embedding, detection_part, context,
-                                   prev_action_probs), hidden)
+        return self.step_on(table_input, (frame_features, target_embedding, detection_part, context,
+                                          prev_action_probs), hidden)
 
     def forward_reference(self, frame_features: torch.Tensor, target_embedding: torch.Tensor,
                           detection: torch.Tensor, context: torch.Tensor, prev_action_probs: torch.Tensor,

@@ -6,9 +6,10 @@ detections alone, uses the same table with its own ``compute``.)
 The first three GCN layers and the detection-only part of the last one depend on the
 detection vector alone (``networks.py``), and evaluation's weights stay fixed, so every
 distinct pattern is computed once and a step only gathers rows. A scene is registered once
-(``register``: the pattern id of each of its states, one dict lookup per distinct pattern
-of the scene, none per step); ``parts(ids)`` computes the patterns among ``ids`` not yet
-computed in one batched call of ``ObjectGraph.invariant_detection_part`` (a row's values do not
+(``add_scene``: the pattern id of each of its states and of the states its five moves lead
+to, one dict lookup per state of the scene, none per step); ``scene_parts(keys, states)``
+(or ``parts(ids)`` for pattern ids) computes the patterns among the rows' not yet computed
+in one batched call of ``ObjectGraph.invariant_detection_part`` (a row's values do not
 depend on the batch, so neither the order episodes run in nor the batch size can change a
 number) and gathers. That call works in blocks of ``MIN_INVARIANT_ROWS`` patterns; the
 free rows of the last block, padding otherwise, compute patterns met one step ahead
@@ -26,6 +27,7 @@ import torch
 from torch import nn
 
 from ditaeval.agents.networks import MIN_INVARIANT_ROWS, ObjectGraph, weights_version
+from ditaeval.world.scene import DONE, Scene
 
 
 class DetectionPartTable:
@@ -47,6 +49,30 @@ class DetectionPartTable:
         self._parts = torch.zeros(0, module.config.num_classes if width is None else width, device=device)
         self._computed = np.zeros(0, dtype=bool)
         self._version: tuple | None = None
+        # Per scene registered (in key order, stacked): the pattern id of each state and of
+        # the five moves' next states; a state's row is _state_offset[its key] + its id.
+        self._scene_keys: dict[str, int] = {}
+        self._state_offset: list[int] = []
+        self._state_pattern = np.zeros(0, dtype=np.int64)  # [sum S]
+        self._state_moves = np.zeros((0, DONE), dtype=np.int64)  # [sum S, 5] local next-state ids
+
+    def add_scene(self, scene: Scene) -> int:
+        """The scene's key for ``scene_parts`` (by name), registering its states' detection
+        patterns (``scene.detected``) and moves (``scene.next_state``) the first time."""
+        if scene.name not in self._scene_keys:
+            self._scene_keys[scene.name] = len(self._scene_keys)
+            self._state_offset.append(len(self._state_pattern))
+            self._state_pattern = np.concatenate([self._state_pattern, self.register(scene.detected)])
+            self._state_moves = np.concatenate([self._state_moves, scene.next_state[:, :DONE]])
+        return self._scene_keys[scene.name]
+
+    def scene_parts(self, keys: np.ndarray, states: np.ndarray) -> torch.Tensor:
+        """float32 [B, width]: the rows of states [B] (int64 ids) of the scenes ``keys`` [B]
+        (from ``add_scene``); the patterns one move on fill the free rows of what is
+        computed now."""
+        offsets = np.asarray(self._state_offset, dtype=np.int64)[keys]
+        one_move_on = offsets[:, None] + self._state_moves[offsets + states]  # [B, 5]
+        return self.parts(self._state_pattern[offsets + states], ahead=self._state_pattern[one_move_on.reshape(-1)])
 
     def register(self, detected: np.ndarray) -> np.ndarray:
         """int64 [S]: the pattern id of each row of ``detected`` (bool [S, N]), adding the

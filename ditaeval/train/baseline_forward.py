@@ -13,10 +13,11 @@ import torch
 
 from ditaeval.agents.baseline_agent import BaselineInputs, network_step
 from ditaeval.agents.baselines import TargetDrivenVN
+from ditaeval.train.forward import NoColumnState
 from ditaeval.world.vector_env import group_rows
 
 
-class BaselineForward:
+class BaselineForward(NoColumnState):
     """Collection steps and the rollout's replay of a baseline network.
 
     ``step`` takes the trainer's arguments (the MJOLNIR-o encoder's detection and context

@@ -43,7 +43,6 @@ import torch
 import torch.distributed as dist
 
 from ditaeval.errors import DitaevalError
-from ditaeval.train.savn_training import SavnForward
 from ditaeval.train.state import Counters, Learner
 from ditaeval.train.training_episodes import TrainingEpisodes
 
@@ -111,9 +110,7 @@ class Workers:
         if self.size == 1:
             return learner
         end = self.first + self.width
-        forward = learner.forward
-        if isinstance(forward, SavnForward):  # every column's own adaptation
-            forward = forward.block(self.first, end)
+        forward = learner.forward.block(self.first, end)  # SAVN: every column's own adaptation
         return dataclasses.replace(learner, envs=BlockEpisodes(learner.envs, self), forward=forward,
                                    hidden=tuple(t[self.first:end].clone() for t in learner.hidden),
                                    prev_probs=learner.prev_probs[self.first:end].clone())
@@ -124,16 +121,15 @@ class Workers:
         if self.size == 1:
             return learner
         envs, forward = learner.envs, learner.forward
-        savn = isinstance(forward, SavnForward)  # every column's own adaptation, gathered too
+        # SAVN's forward keeps every column's own adaptation: gathered too.
         parts = self._gather_objects((envs.state_dict(), learner.hidden[0].cpu(), learner.hidden[1].cpu(),
-                                      learner.prev_probs.cpu(), forward.cpu_state() if savn else None))
+                                      learner.prev_probs.cpu(), forward.cpu_state()))
         whole_envs = TrainingEpisodes(envs.env.scenes, envs.parents, self.num_envs, envs.max_steps)
         whole_envs.load_state_dict({name: torch.cat([part[0][name] for part in parts])
                                     for name in parts[0][0]})
         device = learner.prev_probs.device
         h, c, prev_probs = (torch.cat([part[i] for part in parts]).to(device) for i in (1, 2, 3))
-        if savn:
-            forward = forward.joined([part[4] for part in parts])
+        forward = forward.joined([part[4] for part in parts])
         return dataclasses.replace(learner, envs=whole_envs, forward=forward, hidden=(h, c), prev_probs=prev_probs)
 
     # -- the rollout --------------------------------------------------------------------------

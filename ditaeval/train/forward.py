@@ -18,7 +18,24 @@ from ditaeval.world.vector_env import group_rows
 Groups = list[tuple[Scene, np.ndarray]]  # (scene, rows in it) for the rows of a batch
 
 
-class PolicyForward:
+class NoColumnState:
+    """The process-splitting protocol of a forward that keeps nothing per column (the
+    environment's episodes): ``distributed`` cuts and joins ``SavnForward``'s episode
+    adaptations through the same three calls."""
+
+    def block(self, first: int, end: int):
+        """This forward for the columns [first, end) of a process: itself."""
+        return self
+
+    def cpu_state(self) -> None:
+        """No per-column state to gather."""
+
+    def joined(self, states: list):
+        """This forward for every process's columns: itself."""
+        return self
+
+
+class PolicyForward(NoColumnState):
     """The policy's forward for R rows, fast for training.
 
     ``gcn_part`` is the GCN's detection-only term [R, N]: with ``train_gcn`` computed by

@@ -45,8 +45,11 @@ class ViewerProcess:
 
     def __init__(self, args: list[str]):
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # Ctrl-C in a terminal: a shell starts background jobs (a CI step run with `&`, nohup)
+        # with SIGINT ignored, which the viewer would inherit; restore the default first.
         self.process = subprocess.Popen([sys.executable, "-m", "ditaeval.cli", "view", "episode", *args],
-                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                                        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         self.lines: queue.Queue[str] = queue.Queue()
         self.output: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()

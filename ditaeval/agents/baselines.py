@@ -265,9 +265,7 @@ class TargetDrivenVN(nn.Module):
                 prev_action_probs: torch.Tensor, hidden: Hidden) -> StepOutput:
         """frame_features [B, C H W], target_embedding [B, E], prev_action_probs [B, 6],
         hidden (h, c) [B, hidden] each -> logits [B, 6], value [B, 1], (h, c)."""
-        weights = dict(self.named_parameters())
-        return _padded_step(lambda *rows: self.step_with(weights, *rows),
-                            (frame_features, target_embedding, prev_action_probs), hidden)
+        return self.step_on(self.lstm_input, (frame_features, target_embedding, prev_action_probs), hidden)
 
     def step_on(self, lstm_input: Callable[..., torch.Tensor], inputs: tuple, hidden: Hidden) -> StepOutput:
         """One step of the rows ``inputs`` (tensors [B, ...]) whose LSTM input [B, in] is

@@ -2,7 +2,9 @@
 
 ``paper`` is the original setting (ORIGINAL_SYSTEM.md section 5 and the paper's
 Appendix C). ``reduced`` is what fits about 80 minutes on one CPU core and still learns;
-it makes the shipped checkpoints. ``smoke`` runs in seconds, for tests.
+it makes the shipped MJOLNIR-o and DITA checkpoints. ``reduced-72k`` is the previous
+``reduced`` (4 PPO epochs, 72k episodes), which made the shipped baselines.
+``smoke`` runs in seconds, for tests.
 
 Units: episodes count finished training episodes (every worker together); steps are
 environment steps of one episode; ``rollout_steps`` is the n of the n-step return.
@@ -98,7 +100,7 @@ PAPER = TrainConfig(
 
 REDUCED = TrainConfig(
     preset="reduced",
-    total_episodes=72_000,
+    total_episodes=120_000,
     num_envs=64,
     rollout_steps=32,
     gae_lambda=0.95,
@@ -106,7 +108,7 @@ REDUCED = TrainConfig(
     amsgrad=False,
     max_grad_norm=0.5,
     algorithm="ppo",
-    ppo_epochs=4,
+    ppo_epochs=2,  # 4 learned no more per episode and cost ~1.9x the CPU (reports/training)
     ppo_minibatches=4,
     train_gcn=True,
     gcn_precision="auto",
@@ -114,6 +116,9 @@ REDUCED = TrainConfig(
     val_interval_episodes=4_000,
     val_per_scene=20,
 )
+
+# The shipped baselines' preset (their training.json): twice the gradient passes per sample.
+REDUCED_72K = replace(REDUCED, preset="reduced-72k", total_episodes=72_000, ppo_epochs=4)
 
 SMOKE = TrainConfig(
     preset="smoke",
@@ -129,7 +134,7 @@ SMOKE = TrainConfig(
     val_batch_size=32,
 )
 
-PRESETS: dict[str, TrainConfig] = {c.preset: c for c in (REDUCED, PAPER, SMOKE)}
+PRESETS: dict[str, TrainConfig] = {c.preset: c for c in (REDUCED, REDUCED_72K, PAPER, SMOKE)}
 
 
 def preset(name: str) -> TrainConfig:

@@ -1,0 +1,108 @@
+"""Does the judge's training data limit it? Judges retrained on a frozen DITA policy's states.
+
+``python scripts/judge_data_probe.py CHECKPOINT_DIR OUT [--per-scene 25] [--epochs 20]``
+
+The frozen policy (CHECKPOINT_DIR/policy.safetensors) runs training-style episodes (30
+actions, P_con sampled, no judge) in the train and val scenes. Two judge data sets come
+from the same episodes, labelled as the trainer labels them (``stop`` where a Done
+succeeds: the target visible):
+
+- ``done``: the paper's effective states, where the policy chose Done with the target
+  detected (what ``ditaeval train`` feeds the judge);
+- ``detected``: every step with the target detected (where eq. 2 consults the judge at
+  evaluation).
+
+One judge is trained on each (``ablate_gamma.train_judge``: focal gamma 0.7, buffers of 64,
+Adam 1e-4, log box area; the larger set gets proportionally fewer whole epochs, rounded),
+both are scored on the val scenes' states of both kinds (precision and recall of ``stop``
+at P(stop) >= 0.5, ROC AUC, ECE) and saved as OUT/judge-{done,detected}.safetensors, to be
+evaluated with ``ditaeval run --split test --agent dita --judge ...``.
+Writes OUT/summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from ditaeval.agents.agents import build_agent  # noqa: E402
+from ditaeval.agents.checkpoints import load_policy, save_judge  # noqa: E402
+from ditaeval.agents.encoding import ObservationEncoder  # noqa: E402
+from ditaeval.agents.judge_training import GO_ON, STOP  # noqa: E402
+from ditaeval.evaluate.ablate_gamma import JudgeTraining, judge_quality, train_judge  # noqa: E402
+from ditaeval.evaluate.rollout import evaluate_episodes  # noqa: E402
+from ditaeval.world.classes import CLASS_INDEX  # noqa: E402
+from ditaeval.world.episodes import sample_episodes  # noqa: E402
+from ditaeval.world.source import World  # noqa: E402
+
+SEEDS = {"train": 777, "val": 778}  # episode seeds of the collections (not the val split's 12345)
+METRICS = ("samples", "positives", "precision", "recall", "auc", "ece")
+
+
+def collect(world: World, policy, encoder: ObservationEncoder, split: str, per_scene: int) -> dict:
+    """{"done": (inputs, labels), "detected": (inputs, labels)} of the policy's episodes in ``split``."""
+    specs = [replace(spec, max_steps=30)
+             for spec in sample_episodes(world, world.scene_names(split), per_scene, SEEDS[split])]
+    records = evaluate_episodes(world, specs, build_agent("mjolnir-o", 128, policy=policy), 128)
+    sets: dict[str, tuple[list, list]] = {"done": ([], []), "detected": ([], [])}
+    for record in records:
+        scene = world.load(record["scene"])
+        target = CLASS_INDEX[record["target"]]
+        last = len(record["steps"]) - 1
+        for index, step in enumerate(record["steps"]):
+            if not step["detected"]:
+                continue
+            row = encoder.judge_input(scene, [scene.state_id(step["state"])], [target])
+            label = STOP if step["visible"] else GO_ON
+            names = ["detected"] + (["done"] if index == last and record["ended_by"] == "done" else [])
+            for name in names:
+                sets[name][0].append(row)
+                sets[name][1].append(label)
+    return {name: (np.concatenate(rows), np.asarray(labels, dtype=np.int64))
+            for name, (rows, labels) in sets.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--per-scene", type=int, default=25)
+    parser.add_argument("--epochs", type=int, default=20, help="epochs over the done set")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    world = World.open(None)  # the built-in world, in the default cache (DITAEVAL_CACHE)
+    policy = load_policy(args.checkpoint / "policy.safetensors")
+    encoder = ObservationEncoder(policy.embeddings, policy.box_rule)
+    data = {split: collect(world, policy, encoder, split, args.per_scene) for split in SEEDS}
+    frame_dim = world.load(world.scene_names("train")[0]).frame_features.dim
+    done_samples = len(data["train"]["done"][1])
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary = {"policy": str(args.checkpoint / "policy.safetensors"), "per_scene": args.per_scene}
+    for name in ("done", "detected"):
+        inputs, labels = data["train"][name]
+        epochs = max(1, round(args.epochs * done_samples / len(labels)))
+        start = time.process_time()
+        judge, losses = train_judge(inputs, labels, policy.embeddings.shape[1], frame_dim, 0.7,
+                                    JudgeTraining(epochs=epochs, area_scale="log"))
+        val = {kind: {key: judge_quality(judge, *data["val"][kind])[key] for key in METRICS}
+               for kind in ("done", "detected")}
+        summary[name] = {"train_samples": int(len(labels)), "train_positives": int((labels == STOP).sum()),
+                         "epochs": epochs, "updates": len(losses),
+                         "cpu_seconds": round(time.process_time() - start, 1), "val": val}
+        save_judge(args.out / f"judge-{name}.safetensors", judge, policy.embeddings, policy.box_rule,
+                   metadata={"judge_data_probe": summary[name]})
+        print(name, json.dumps(summary[name]), flush=True)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -34,14 +33,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ditaeval.agents.agents import build_agent  # noqa: E402
 from ditaeval.agents.checkpoints import load_policy, save_judge  # noqa: E402
 from ditaeval.agents.encoding import ObservationEncoder  # noqa: E402
 from ditaeval.agents.judge_training import GO_ON, STOP  # noqa: E402
-from ditaeval.evaluate.ablate_gamma import JudgeTraining, judge_quality, train_judge  # noqa: E402
-from ditaeval.evaluate.rollout import evaluate_episodes  # noqa: E402
+from ditaeval.evaluate.ablate_gamma import (  # noqa: E402
+    JudgeTraining,
+    frozen_policy_episodes,
+    judge_quality,
+    train_judge,
+)
 from ditaeval.world.classes import CLASS_INDEX  # noqa: E402
-from ditaeval.world.episodes import sample_episodes  # noqa: E402
 from ditaeval.world.source import World  # noqa: E402
 
 SEEDS = {"train": 777, "val": 778}  # episode seeds of the collections (not the val split's 12345)
@@ -50,9 +51,8 @@ METRICS = ("samples", "positives", "precision", "recall", "auc", "ece")
 
 def collect(world: World, policy, encoder: ObservationEncoder, split: str, per_scene: int) -> dict:
     """{"done": (inputs, labels), "detected": (inputs, labels)} of the policy's episodes in ``split``."""
-    specs = [replace(spec, max_steps=30)
-             for spec in sample_episodes(world, world.scene_names(split), per_scene, SEEDS[split])]
-    records = evaluate_episodes(world, specs, build_agent("mjolnir-o", 128, policy=policy), 128)
+    records = frozen_policy_episodes(world, world.scene_names(split), policy, per_scene, SEEDS[split],
+                                     max_steps=30, batch_size=128)
     sets: dict[str, tuple[list, list]] = {"done": ([], []), "detected": ([], [])}
     for record in records:
         scene = world.load(record["scene"])

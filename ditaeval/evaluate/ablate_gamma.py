@@ -83,23 +83,32 @@ class JudgeTraining:
         return sha256_bytes(dumps_json(self.judge_settings()).encode())[:8]
 
 
+def frozen_policy_episodes(world, names: list[str], policy: PolicyCheckpoint, per_scene: int,
+                           seed: int, max_steps: int, batch_size: int,
+                           on_record: Callable[[dict], None] | None = None) -> list[dict]:
+    """The records of training-style episodes of a frozen policy in ``names``: valid starts
+    (``per_scene`` per scene from ``seed``), ``max_steps`` actions, the policy alone sampling
+    P_con, as in training."""
+    specs = [replace(spec, max_steps=max_steps)
+             for spec in sample_episodes(world, names, per_scene, seed)]
+    slots = max(1, min(batch_size, len(specs)))
+    return evaluate_episodes(world, specs, build_agent("mjolnir-o", slots, policy=policy), slots,
+                             on_record)
+
+
 def collect_effective_states(world, names: list[str], policy_path: Path, per_scene: int,
                              seed: int, max_steps: int, batch_size: int,
                              on_record: Callable[[dict], None]) -> dict[str, np.ndarray]:
-    """Effective states of the frozen policy in ``names``: where it chose Done with the target
-    detected (training episodes: valid starts, ``max_steps`` actions, the policy alone
-    sampling P_con, as in training). Label 0 ("stop") where the Done succeeded (target
-    visible: the reward >= 4.0 of training), else 1 ("go on").
+    """Effective states of the frozen policy in ``names`` (``frozen_policy_episodes``): where
+    it chose Done with the target detected. Label 0 ("stop") where the Done succeeded
+    (target visible: the reward >= 4.0 of training), else 1 ("go on").
 
     Returns inputs float32 [n, 5 + E + F + 1], labels int64 [n], and the (scene, state,
     target) of each sample as strings.
     """
-    specs = [replace(spec, max_steps=max_steps)
-             for spec in sample_episodes(world, names, per_scene, seed)]
     policy = load_policy(policy_path)
-    slots = max(1, min(batch_size, len(specs)))
-    records = evaluate_episodes(world, specs, build_agent("mjolnir-o", slots, policy=policy), slots,
-                                on_record)
+    records = frozen_policy_episodes(world, names, policy, per_scene, seed, max_steps, batch_size,
+                                     on_record)
     encoder = ObservationEncoder(policy.embeddings, policy.box_rule)
     width = 5 + encoder.embed_dim + encoder.frame_dim(world.load(names[0])) + 1
     chosen = [r for r in records if r["ended_by"] == "done" and r["steps"][-1]["detected"]]

@@ -42,10 +42,14 @@ done
 ditaeval ablate threshold --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-threshold
 ditaeval ablate box --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box
 ditaeval ablate box --agent dita --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box-dita
-# The retrained judges read the box area as the shipped judge does (its config's area_scale).
-area_scale=$(python -c "from ditaeval.agents.checkpoints import load_judge; \
-print(load_judge('checkpoints/dita/judge.safetensors').model.config.area_scale)")
-ditaeval ablate gamma --area-scale "$area_scale" --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-gamma
+# The retrained judges read their inputs and learn as the shipped judge did (its config's
+# area_scale and box_geometry, its training's judge learning rate).
+judge_reading=$(python -c "from ditaeval.agents.checkpoints import load_judge; \
+j = load_judge('checkpoints/dita/judge.safetensors'); c = j.model.config; \
+print('--area-scale', c.area_scale, '--box-geometry' if c.box_geometry else '--no-box-geometry', \
+'--learning-rate', j.metadata['training']['config']['judge_learning_rate'])")
+# shellcheck disable=SC2086  # several options, split on purpose
+ditaeval ablate gamma $judge_reading --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-gamma
 ditaeval ablate judge --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-judge --resume
 # The judge against the gate on all 1000 test episodes (the acceptance test of the judge).
 ditaeval ablate judge --per-scene 25 --out runs/ablate-judge-1000 --resume

@@ -173,3 +173,16 @@ def test_gamma_judges_are_trained_with_the_area_scale_asked_for(area_scale):
     assert judge.config.area_scale == area_scale and len(losses) == 2
     assert training.judge_key() != JudgeTraining(epochs=1, batch=4, area_scale="log" if area_scale == "linear"
                                                  else "linear").judge_key()
+
+
+def test_gamma_judges_read_box_geometry_when_asked():
+    from ditaeval.evaluate.ablate_gamma import JudgeTraining, train_judge
+
+    rng = np.random.default_rng(0)
+    inputs = rng.random((8, 9 + 3 + 4 + 1)).astype(np.float32)  # row 5 + geometry 4 | E 3 | F 4 | count
+    training = JudgeTraining(epochs=1, batch=4, area_scale="log", box_geometry=True)
+    judge, losses = train_judge(inputs, np.array([0, 1] * 4), embed_dim=3, frame_dim=4, gamma=0.7, training=training)
+    assert judge.config.box_geometry and judge.config.input_dim == inputs.shape[1] and len(losses) == 2
+    plain = JudgeTraining(epochs=1, batch=4, area_scale="log")
+    assert training.judge_key() != plain.judge_key()
+    assert training.collect_settings() != plain.collect_settings()  # other judge inputs: other states cache

@@ -119,6 +119,34 @@ def test_judge_input_layout(scene_with_frames):
     assert encoder.target_detected(scene, [state], [target])[0]
 
 
+@pytest.mark.parametrize("box_rule", ["largest", "mean"])
+def test_judge_input_box_geometry_columns(scene_with_frames, box_rule):
+    """With box_geometry the row gains the chosen box's width, height, bottom edge and the
+    horizon; the other columns are those without it, shifted by four."""
+    scene = scene_with_frames
+    encoder = ObservationEncoder(builtin_embeddings(), box_rule)
+    target = CLASS_INDEX["Vase"]
+    states = np.flatnonzero(scene.detected[:, target])[:40]
+    several = [s for s in states if len(scene.boxes_of(s)[target]) > 1]
+    assert several, "the fixture has states with several vases"
+    plain = encoder.judge_input(scene, states, np.full(len(states), target))
+    wide = encoder.judge_input(scene, states, np.full(len(states), target), box_geometry=True)
+    assert wide.shape == (len(states), plain.shape[1] + 4)
+    np.testing.assert_array_equal(wide[:, :5], plain[:, :5])
+    np.testing.assert_array_equal(wide[:, 9:], plain[:, 5:])
+    for row, state in enumerate(states):
+        boxes = scene.boxes_of(state)[target].astype(np.float64)
+        if box_rule == "largest":
+            x1, y1, x2, y2 = boxes[np.argmax((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))]
+        else:  # the union box
+            x1, y1, x2, y2 = boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()
+        np.testing.assert_allclose(wide[row, 5:8], np.array([x2 - x1, y2 - y1, y2]) / 300, rtol=1e-6)
+        assert wide[row, 8] == scene.state_horizon[state] / 30
+        np.testing.assert_allclose(wide[row, 3], (x2 - x1) * (y2 - y1) / 300 ** 2, rtol=1e-6)
+    undetected = int(np.flatnonzero(~scene.detected[:, target])[0])
+    np.testing.assert_array_equal(encoder.judge_input(scene, [undetected], [target], True)[0, 5:8], 0.0)
+
+
 def test_judge_input_without_frame_features_is_one_line_error(scene):
     encoder = ObservationEncoder(builtin_embeddings(), "largest")
     with pytest.raises(DitaevalError, match="no frame features"):

@@ -198,6 +198,19 @@ def test_training_detection_part_equals_detection_part(dtype, tolerance):
                                    atol=10 * tolerance, rtol=0, msg=name)
 
 
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 0.7, 2.0])
+def test_focal_loss_gradient_is_finite_on_a_certain_row(gamma):
+    """A row whose true-class probability is exactly 1 in float32 (a confident judge) has loss
+    0 and gradient 0; with gamma < 1 the raw (1 - p)^gamma has an infinite derivative there."""
+    logits = torch.tensor([[40.0, -40.0], [0.3, -0.2]], requires_grad=True)
+    probs = torch.softmax(logits, dim=1)
+    assert probs[0, 0].item() == 1.0
+    loss = focal_loss(probs, torch.tensor([0, 1]), gamma)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(logits.grad).all()
+    assert logits.grad[0].abs().max() < 1e-20 and logits.grad[1].abs().max() > 1e-3
+
+
 def test_judge_log_area_scale_changes_only_how_the_area_is_read():
     torch.manual_seed(0)
     linear = Judge(JudgeConfig(embed_dim=8, frame_dim=4))
@@ -214,6 +227,34 @@ def test_judge_log_area_scale_changes_only_how_the_area_is_read():
     assert JudgeConfig.from_dict(log.config.to_dict()) == log.config
     with pytest.raises(ValueError, match="area_scale"):
         JudgeConfig(area_scale="cubic")
+
+
+def test_judge_box_geometry_reads_four_more_context_columns():
+    torch.manual_seed(0)
+    plain = Judge(JudgeConfig(embed_dim=8, frame_dim=4, area_scale="log"))
+    wide = Judge(JudgeConfig(embed_dim=8, frame_dim=4, area_scale="log", box_geometry=True))
+    assert wide.config.input_dim == plain.config.input_dim + 4
+    assert wide.context_branch[0].in_features == 9
+    x = torch.rand(6, wide.config.input_dim)
+    x[:, 5:7] = torch.tensor([1e-4, 0.01, 0.1, 0.3, 0.6, 1.0]).view(6, 1)
+    with torch.no_grad():
+        base = wide(x)
+        # The geometry columns matter, and width / height are read on a log scale.
+        changed = x.clone()
+        changed[:, 8] += 1.0
+        assert not torch.allclose(wide(changed), base)
+        floor = x.clone()
+        floor[:, 5] = 1e-9  # below one pixel: clamped to one pixel
+        at_pixel = x.clone()
+        at_pixel[:, 5] = 1.0 / 300
+        torch.testing.assert_close(wide(floor), wide(at_pixel))
+        # Without geometry weights on the extra columns, the wide judge is the plain one.
+        wide.load_state_dict({**plain.state_dict(), "context_branch.0.weight": torch.cat(
+            [plain.context_branch[0].weight, torch.zeros(32, 4)], dim=1)})
+        without = torch.cat([x[:, :5], x[:, 9:]], dim=1)
+        torch.testing.assert_close(wide(x), plain(without))
+    assert JudgeConfig.from_dict(wide.config.to_dict()) == wide.config
+    assert not JudgeConfig.from_dict({"embed_dim": 8, "frame_dim": 4}).box_geometry  # older files
 
 
 def test_head_over_rollout_equals_head_step_by_step_with_resets():

@@ -44,3 +44,25 @@ def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_pa
                                     "--out", str(run_out)])
     assert evaluated.exit_code == 0, evaluated.output
     assert len(read_jsonl(run_out / "episodes.jsonl")) == 2
+
+
+def test_dita_judge_with_box_geometry_trains_saves_and_evaluates(cache_dir, tmp_path):
+    """judge_box_geometry: the trainer feeds the judge the 4 geometry columns, the checkpoint
+    records it, and evaluation reads the judge the same way."""
+    from ditaeval.agents.checkpoints import load_judge
+    from ditaeval.train.state import TrainOptions
+    from ditaeval.train.trainer import train
+
+    out = tmp_path / "dita-geometry"
+    config = SMOKE.with_overrides(judge_box_geometry=True, judge_area_scale="log", judge_joint_fraction=1.0)
+    train(TrainOptions(agent="dita", config=config, out=out, seed=1, command="test", cache_dir=cache_dir,
+                       train_scenes=["FloorPlan1"], val_scenes=["FloorPlan31"]))
+    judge = load_judge(out / "judge.safetensors").model
+    assert judge.config.box_geometry and judge.context_branch[0].in_features == 9
+    assert read_jsonl(out / "logs" / "judge.jsonl"), "the judge should have learned from its samples"
+    run_out = tmp_path / "run"
+    evaluated = runner.invoke(app, ["run", "--agent", "dita", "--policy", str(out / "policy.safetensors"),
+                                    "--judge", str(out / "judge.safetensors"), "--scenes", "FloorPlan31",
+                                    "--per-scene", "2", "--cache-dir", str(cache_dir), "--out", str(run_out)])
+    assert evaluated.exit_code == 0, evaluated.output
+    assert len(read_jsonl(run_out / "episodes.jsonl")) == 2

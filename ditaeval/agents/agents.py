@@ -198,7 +198,7 @@ class NetworkJudge:
         if self.literal:
             inputs = np.empty((count, self.judge.config.input_dim), dtype=np.float32)
             for scene, positions, states, targets in groups:
-                inputs[positions] = self.encoder.judge_input(scene, states, targets)
+                inputs[positions] = self.encoder.judge_input(scene, states, targets, self.judge.config.box_geometry)
             return self._judge(inputs).astype(np.float64)
         version = weights_version(self.judge)
         if version != self._version:
@@ -212,7 +212,7 @@ class NetworkJudge:
             new_cells.append((cells[:, 0], cells[:, 1]))
         if sum(len(states) for states, _ in new_cells):
             stop = self._judge(np.concatenate([
-                self.encoder.judge_input(scene, states, targets)
+                self.encoder.judge_input(scene, states, targets, self.judge.config.box_geometry)
                 for (scene, *_), (states, targets) in zip(groups, new_cells, strict=True)]))
             low = 0
             for table, (states, targets) in zip(tables, new_cells, strict=True):

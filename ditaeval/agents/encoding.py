@@ -11,7 +11,10 @@ For a scene, states [B] (int state ids) and targets [B] (class indices):
   union box (max x2 - min x1) * (max y2 - min y1). Undetected rows are 0 but the cosine;
 - ``judge_input``: float32 [B, 5 + E + F + 1] = [target row of the context matrix (the
   first row whose cosine to the target is >= 0.9, as the original picks it) | target
-  embedding | frame feature | number of target instances detected / 10];
+  embedding | frame feature | number of target instances detected / 10]; with
+  ``box_geometry`` [B, 9 + E + F + 1]: 4 more columns after the row, the box's width /
+  300, height / 300, bottom edge y_2 / 300 (the box of ``box_rule``: the largest
+  instance's, or the union box for ``mean``) and the camera horizon / 30 degrees;
 - ``target_detected``: bool [B].
 
 Per-scene box arrays are computed once, vectorised over all boxes, and cached in
@@ -29,6 +32,8 @@ from ditaeval.world.scene import FRAME_SIZE, Scene
 BOX_RULES = ("largest", "mean")
 TARGET_ROW_COSINE = 0.9  # the original's test for "this row is the target's"
 COUNT_SCALE = 10.0
+GEOMETRY_WIDTH = 4  # judge_input's geometry columns: box width, height, bottom edge, horizon
+HORIZON_STEP = 30.0  # degrees: the camera's look-up / look-down step
 
 
 def cosine_matrix(embeddings: np.ndarray) -> np.ndarray:
@@ -44,19 +49,24 @@ class SceneBoxes:
 
     Only (state, class) cells with a box hold values: ``cell`` int32 [S, N] is 0 for an
     empty cell, else 1 + the row in ``values`` float32 [K + 1, 4] = [b, x_c/300, y_c/300,
-    area/300^2] and ``counts`` int16 [K + 1] (boxes of the class in the state); row 0 is
-    the empty cell (zeros).
+    area/300^2], ``shapes`` float32 [K + 1, 3] = [width/300, height/300, y_2/300] of the
+    same box and ``counts`` int16 [K + 1] (boxes of the class in the state); row 0 is the
+    empty cell (zeros).
     """
 
-    def __init__(self, cell: np.ndarray, values: np.ndarray, counts: np.ndarray):
-        self.cell, self.values, self.counts = cell, values, counts
-        for array in (cell, values, counts):
+    def __init__(self, cell: np.ndarray, values: np.ndarray, shapes: np.ndarray, counts: np.ndarray):
+        self.cell, self.values, self.shapes, self.counts = cell, values, shapes, counts
+        for array in (cell, values, shapes, counts):
             array.setflags(write=False)
 
     def features(self, states: np.ndarray, classes: np.ndarray | None = None) -> np.ndarray:
         """float32 [B, N, 4] for all classes, or [B, 4] for one class per row."""
         cells = self.cell[states] if classes is None else self.cell[states, classes]
         return np.take(self.values, cells, axis=0)
+
+    def box_shapes(self, states: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        """float32 [B, 3]: width, height, bottom edge (frame shares) of one class's box per row."""
+        return np.take(self.shapes, self.cell[states, classes], axis=0)
 
     def instance_counts(self, states: np.ndarray, classes: np.ndarray) -> np.ndarray:
         return self.counts[self.cell[states, classes]]
@@ -76,6 +86,7 @@ def scene_box_features(scene: Scene, box_rule: str) -> SceneBoxes:
     k = len(cells)
     x1, y1, x2, y2 = scene.box_xyxy.astype(np.float64).T
     values = np.zeros((k + 1, 4), dtype=np.float64)
+    shapes = np.zeros((k + 1, 3), dtype=np.float64)
     values[1:, 0] = 1.0
     if box_rule == "largest":
         area = (x2 - x1) * (y2 - y1)
@@ -85,6 +96,7 @@ def scene_box_features(scene: Scene, box_rule: str) -> SceneBoxes:
         values[rows, 1] = (x1[first] + x2[first]) / 2.0
         values[rows, 2] = (y1[first] + y2[first]) / 2.0
         values[rows, 3] = area[first]
+        shapes[rows] = np.stack([x2[first] - x1[first], y2[first] - y1[first], y2[first]], axis=1)
     elif k:
         values[1:, 1] = np.bincount(box_cell, (x1 + x2) / 2.0, minlength=k) / counts
         values[1:, 2] = np.bincount(box_cell, (y1 + y2) / 2.0, minlength=k) / counts
@@ -96,12 +108,15 @@ def scene_box_features(scene: Scene, box_rule: str) -> SceneBoxes:
             extremes[name] = out
         values[1:, 3] = ((extremes["high_x"] - extremes["low_x"])
                          * (extremes["high_y"] - extremes["low_y"]))
+        shapes[1:] = np.stack([extremes["high_x"] - extremes["low_x"], extremes["high_y"] - extremes["low_y"],
+                               extremes["high_y"]], axis=1)
     values[:, 1:3] /= FRAME_SIZE
     values[:, 3] /= FRAME_SIZE * FRAME_SIZE
+    shapes /= FRAME_SIZE
     cell = np.zeros(scene.num_states * num_classes, dtype=np.int32)
     cell[cells] = np.arange(1, k + 1, dtype=np.int32)
     result = SceneBoxes(cell.reshape(scene.num_states, num_classes), values.astype(np.float32),
-                        np.r_[0, counts].astype(np.int16))
+                        shapes.astype(np.float32), np.r_[0, counts].astype(np.int16))
     scene._cache[key] = result
     return result
 
@@ -165,8 +180,9 @@ class ObservationEncoder:
                                 f"frame_features.hdf5): the judge needs them")
         return scene.frame_features.dim
 
-    def judge_input(self, scene: Scene, states, targets) -> np.ndarray:
-        """float32 [B, 5 + E + F + 1]: the judge's view of each (state, target) row."""
+    def judge_input(self, scene: Scene, states, targets, box_geometry: bool = False) -> np.ndarray:
+        """float32 [B, C + E + F + 1]: the judge's view of each (state, target) row; C = 5, or
+        9 with ``box_geometry`` (``JudgeConfig.box_geometry``: see the module docstring)."""
         self._check(scene)
         frame_dim = self.frame_dim(scene)
         states = np.asarray(states, dtype=np.int64)
@@ -174,10 +190,14 @@ class ObservationEncoder:
         boxes = scene_box_features(scene, self.box_rule)
         rows = self.target_row[targets]
         e = self.embed_dim
-        out = np.empty((len(states), 5 + e + frame_dim + 1), dtype=np.float32)
+        c = 5 + (GEOMETRY_WIDTH if box_geometry else 0)
+        out = np.empty((len(states), c + e + frame_dim + 1), dtype=np.float32)
         out[:, :4] = boxes.features(states, rows)
         out[:, 4] = self.cosine[targets, rows]
-        out[:, 5:5 + e] = self.embeddings[targets]
-        out[:, 5 + e:5 + e + frame_dim] = scene.frame_features.get(states)
+        if box_geometry:
+            out[:, 5:8] = boxes.box_shapes(states, rows)
+            out[:, 8] = scene.state_horizon[states] / HORIZON_STEP
+        out[:, c:c + e] = self.embeddings[targets]
+        out[:, c + e:c + e + frame_dim] = scene.frame_features.get(states)
         out[:, -1] = boxes.instance_counts(states, targets) / COUNT_SCALE
         return out

@@ -118,6 +118,10 @@ def gamma_command(
     area_scale: Annotated[str, typer.Option(
         "--area-scale", help="How the retrained judges read the box area: linear (the original) or "
                              "log (as judges trained with judge_area_scale=log).")] = "linear",
+    box_geometry: Annotated[bool, typer.Option(
+        "--box-geometry/--no-box-geometry", help="The retrained judges also read the box's width, height, "
+                                                 "bottom edge and the horizon (as judges trained with "
+                                                 "judge_box_geometry=true).")] = False,
     collect_per_scene: Annotated[int, count(
         "--collect-per-scene", help="Training episodes per scene run with the frozen policy.",
         high=MAX_PER_SCENE)] = 50,
@@ -138,7 +142,8 @@ def gamma_command(
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes,
                    engine=engine, address=address)
     training = JudgeTraining(epochs=epochs, batch=judge_batch, learning_rate=learning_rate, seed=seed,
-                             area_scale=area_scale, collect_per_scene=collect_per_scene)
+                             area_scale=area_scale, box_geometry=box_geometry,
+                             collect_per_scene=collect_per_scene)
     out = out or Path("runs") / f"ablate-gamma-s{seed}"
     gamma_ablation(parse_values(values), setup, out, training, policy, cache_dir)
     typer.echo((Path(out) / "gamma.md").read_text(encoding="utf-8"))

@@ -68,15 +68,17 @@ class JudgeTraining:
     collect_per_scene: int = 50  # episodes per scene collected with the frozen policy
     collect_max_steps: int = 30  # the original training episode length
     area_scale: str = "linear"  # how the judges read the box area (JudgeConfig.area_scale)
+    box_geometry: bool = False  # the judges also read the box's shape and the horizon (JudgeConfig)
 
     def collect_settings(self) -> dict:
-        """What the cached effective states depend on."""
-        return {"collect_per_scene": self.collect_per_scene, "collect_max_steps": self.collect_max_steps}
+        """What the cached effective states depend on (their judge inputs: box_geometry)."""
+        return {"collect_per_scene": self.collect_per_scene, "collect_max_steps": self.collect_max_steps,
+                "box_geometry": self.box_geometry}
 
     def judge_settings(self) -> dict:
         """What a trained judge depends on besides gamma and the states."""
         return {"epochs": self.epochs, "batch": self.batch, "learning_rate": self.learning_rate,
-                "seed": self.seed, "area_scale": self.area_scale}
+                "seed": self.seed, "area_scale": self.area_scale, "box_geometry": self.box_geometry}
 
     def judge_key(self) -> str:
         """8 hex digits naming the judge settings: other settings, other judges and cells."""
@@ -98,25 +100,27 @@ def frozen_policy_episodes(world, names: list[str], policy: PolicyCheckpoint, pe
 
 def collect_effective_states(world, names: list[str], policy_path: Path, per_scene: int,
                              seed: int, max_steps: int, batch_size: int,
-                             on_record: Callable[[dict], None]) -> dict[str, np.ndarray]:
+                             on_record: Callable[[dict], None], box_geometry: bool = False) -> dict[str, np.ndarray]:
     """Effective states of the frozen policy in ``names`` (``frozen_policy_episodes``): where
     it chose Done with the target detected. Label 0 ("stop") where the Done succeeded
     (target visible: the reward >= 4.0 of training), else 1 ("go on").
 
-    Returns inputs float32 [n, 5 + E + F + 1], labels int64 [n], and the (scene, state,
-    target) of each sample as strings.
+    Returns inputs float32 [n, C + E + F + 1] (``ObservationEncoder.judge_input`` with
+    ``box_geometry``), labels int64 [n], and the (scene, state, target) of each sample as
+    strings.
     """
     policy = load_policy(policy_path)
     records = frozen_policy_episodes(world, names, policy, per_scene, seed, max_steps, batch_size,
                                      on_record)
     encoder = ObservationEncoder(policy.embeddings, policy.box_rule)
-    width = 5 + encoder.embed_dim + encoder.frame_dim(world.load(names[0])) + 1
+    width = JudgeConfig(embed_dim=encoder.embed_dim, frame_dim=encoder.frame_dim(world.load(names[0])),
+                        box_geometry=box_geometry).input_dim
     chosen = [r for r in records if r["ended_by"] == "done" and r["steps"][-1]["detected"]]
     inputs, labels, where = [], [], []
     for record in chosen:
         scene = world.load(record["scene"])
         state = scene.state_id(record["steps"][-1]["state"])
-        inputs.append(encoder.judge_input(scene, [state], [CLASS_INDEX[record["target"]]]))
+        inputs.append(encoder.judge_input(scene, [state], [CLASS_INDEX[record["target"]]], box_geometry))
         labels.append(STOP if record["steps"][-1]["visible"] else GO_ON)
         where.append(f"{record['scene']}|{record['steps'][-1]['state']}|{record['target']}")
     return {"inputs": np.concatenate(inputs) if inputs else np.zeros((0, width), np.float32),
@@ -134,7 +138,8 @@ def train_judge(inputs: np.ndarray, labels: np.ndarray, embed_dim: int, frame_di
                 training: JudgeTraining) -> tuple[Judge, list[float]]:
     """A judge trained from scratch on (inputs, labels) with focal gamma; (judge, losses)."""
     torch.manual_seed(training.seed)
-    judge = Judge(JudgeConfig(embed_dim=embed_dim, frame_dim=frame_dim, area_scale=training.area_scale))
+    judge = Judge(JudgeConfig(embed_dim=embed_dim, frame_dim=frame_dim, area_scale=training.area_scale,
+                              box_geometry=training.box_geometry))
     optimizer = torch.optim.Adam(judge.parameters(), lr=training.learning_rate)
     rng = np.random.default_rng(training.seed)
     losses = []
@@ -176,7 +181,7 @@ def _effective_states(out: Path, world, collect: dict[str, list[str]], policy_pa
             arrays = collect_effective_states(
                 world, names, policy_path, training.collect_per_scene,
                 setup.seed + (0 if split == "train" else 1), training.collect_max_steps,
-                setup.batch_size, lambda _r, task=task: bar.advance(task))
+                setup.batch_size, lambda _r, task=task: bar.advance(task), training.box_geometry)
             _save_npz(path, arrays)
         with np.load(path) as data:
             samples[split] = {name: data[name] for name in data.files}

@@ -2,8 +2,9 @@
 
 ``paper`` is the original setting (ORIGINAL_SYSTEM.md section 5 and the paper's
 Appendix C). ``reduced`` is what fits about 80 minutes on one CPU core and still learns;
-it makes the shipped MJOLNIR-o and DITA checkpoints. ``reduced-72k`` is the previous
-``reduced`` (4 PPO epochs, 72k episodes), which made the shipped baselines.
+it makes the shipped MJOLNIR-o and DITA checkpoints. ``reduced-72k`` is an earlier
+``reduced`` (4 PPO epochs, 72k episodes, judge learning rate 1e-4), which made the shipped
+baselines.
 ``smoke`` runs in seconds, for tests.
 
 Units: episodes count finished training episodes (every worker together); steps are
@@ -60,6 +61,7 @@ class TrainConfig:
     judge_joint_fraction: float = PAPER_JOINT_FRACTION  # then the judge is frozen
     focal_gamma: float = 0.7
     judge_area_scale: str = "linear"  # log: the judge sees standardised log box area (networks.py)
+    judge_box_geometry: bool = False  # True: and the box's width, height, bottom edge and the horizon
     # -- validation and checkpoints --------------------------------------------------------
     val_interval_episodes: int = 100_000  # validate and checkpoint this often
     val_per_scene: int = 4  # fixed val episodes per val scene
@@ -113,12 +115,15 @@ REDUCED = TrainConfig(
     train_gcn=True,
     gcn_precision="auto",
     judge_area_scale="log",
+    # 10x the original's 1e-4: the judge gets ~500 updates here against the original's
+    # thousands, and at 1e-4 it stays far below what its inputs allow (reports/training).
+    judge_learning_rate=1e-3,
     val_interval_episodes=4_000,
     val_per_scene=20,
 )
 
 # The shipped baselines' preset (their training.json): twice the gradient passes per sample.
-REDUCED_72K = replace(REDUCED, preset="reduced-72k", total_episodes=72_000, ppo_epochs=4)
+REDUCED_72K = replace(REDUCED, preset="reduced-72k", total_episodes=72_000, ppo_epochs=4, judge_learning_rate=1e-4)
 
 SMOKE = TrainConfig(
     preset="smoke",

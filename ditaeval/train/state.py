@@ -168,7 +168,8 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
     if options.agent == "dita":
         frame_dim = setup.encoder.frame_dim(setup.train_scenes[0])
         learner.judge = Judge(JudgeConfig(embed_dim=embeddings.shape[1], frame_dim=frame_dim,
-                                          area_scale=config.judge_area_scale)).to(device)
+                                          area_scale=config.judge_area_scale,
+                                          box_geometry=config.judge_box_geometry)).to(device)
         learner.judge_optimizer = torch.optim.Adam(learner.judge.parameters(),
                                                    lr=config.judge_learning_rate)
         learner.buffer = JudgeBuffer(config.judge_buffer, learner.judge.config.input_dim)

@@ -49,6 +49,7 @@ import torch.nn.functional as F
 
 from ditaeval.agents.base import sample_categorical
 from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update, stop_if_non_finite
+from ditaeval.agents.networks import JudgeConfig
 from ditaeval.errors import DitaevalError
 from ditaeval.io import LOCK_FILE, atomic_write_json, exclusive_folder
 from ditaeval.native_memory import release_freed_memory
@@ -165,7 +166,7 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
                               setup.rewards, area, next_area)
         if judge_active:
             _collect_judge_samples(setup, rollout, groups, states, targets, actions, target_detected,
-                                   reward, learner.judge.config.input_dim, counters, config)
+                                   reward, learner.judge.config, counters, config)
 
         envs.returns += reward
         rollout.rewards.append(reward + _truncation_bootstrap(setup, learner, transition, targets, probs,
@@ -214,18 +215,19 @@ def _truncation_bootstrap(setup: Setup, learner: Learner, transition: Transition
 
 def _collect_judge_samples(setup: Setup, rollout: Rollout, groups: Groups, states: np.ndarray,
                            targets: np.ndarray, actions: np.ndarray, target_detected: np.ndarray,
-                           reward: np.ndarray, input_dim: int, counters: Counters,
+                           reward: np.ndarray, judge_config: JudgeConfig, counters: Counters,
                            config: TrainConfig) -> None:
     """The step's effective Done states (Done with the target detected) for the judge."""
     effective = np.flatnonzero(effective_done(actions, target_detected))
     if not len(effective):
         return
-    inputs = np.empty((len(effective), input_dim), dtype=np.float32)
+    inputs = np.empty((len(effective), judge_config.input_dim), dtype=np.float32)
     for scene, rows in groups:
         mine = np.isin(effective, rows)
         if mine.any():
             picked = effective[mine]
-            inputs[mine] = setup.encoder.judge_input(scene, states[picked], targets[picked])
+            inputs[mine] = setup.encoder.judge_input(scene, states[picked], targets[picked],
+                                                      judge_config.box_geometry)
     counters.judge_samples += len(effective)
     rollout.judge_samples.append((inputs, judge_labels(reward[effective], config.judge_positive_reward),
                                   counters.episodes, len(rollout.actions) - 1))

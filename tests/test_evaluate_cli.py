@@ -12,8 +12,11 @@ from typer.testing import CliRunner
 
 from ditaeval.agents import shipped
 from ditaeval.cli import app
+from ditaeval.errors import DitaevalError
+from ditaeval.evaluate import processes
 from ditaeval.evaluate import runner as runner_module
 from ditaeval.evaluate.runner import RunConfig, run
+from ditaeval.world.episodes import sample_episodes
 
 RESULT_FILES = ("episodes.jsonl", "summary.json", "tables.md", "tables.csv")
 PER_SCENE = 40
@@ -133,6 +136,34 @@ def test_same_seed_gives_identical_files_for_any_batch_size(runs, reference_data
     assert other.exit_code == 0
     assert (tmp_path / "seed1" / "episodes.jsonl").read_bytes() != (
         runs / "random" / "episodes.jsonl").read_bytes()
+
+
+def test_a_run_on_two_processes_writes_the_files_of_one(cache_dir, tmp_path, monkeypatch):
+    """The shipped DITA on a built-in scene: episodes dealt to two processes (one spawned)
+    give the bytes of one process."""
+    monkeypatch.setattr(processes, "MIN_EPISODES_PER_PROCESS", 10)
+    common = ["run", "--scenes", "FloorPlan227", "--per-scene", 30, "--cache-dir", cache_dir]
+    one = invoke(*common, "--out", tmp_path / "one", "--jobs", 1)
+    two = invoke(*common, "--out", tmp_path / "two", "--jobs", 2)
+    assert one.exit_code == 0 and two.exit_code == 0, one.output + two.output
+    for name in RESULT_FILES:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+    monkeypatch.setattr(processes, "MIN_EPISODES_PER_PROCESS", 200)
+    assert processes.processes_for(1000, 2) == 2 and processes.processes_for(1000, 8) == 5
+    assert processes.processes_for(150, 2) == 1  # a process is not worth starting for 150
+    bad = invoke(*common, "--out", tmp_path / "bad", "--jobs", 0)
+    one_line_error(bad, "--jobs")
+
+
+def test_a_failing_evaluation_process_is_one_line(cache_dir, tmp_path):
+    from ditaeval.world.source import World
+
+    world = World.open(None, cache_dir)
+    specs = sample_episodes(world, ["FloorPlan227"], 4, 0)
+    recipe = processes.AgentRecipe("dita", {"policy": tmp_path / "missing.safetensors",
+                                            "judge": tmp_path / "missing.safetensors"}, 1.5, None, cache_dir, 0)
+    with pytest.raises(DitaevalError, match="an evaluation process failed: .*missing.safetensors"):
+        processes.evaluate_in_processes(world, shipped.make_agent("random", 8, {}, 1.5), recipe, specs, 8, 2)
 
 
 class Interrupt:

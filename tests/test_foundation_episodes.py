@@ -53,6 +53,17 @@ def test_optimal_lengths_match_an_independent_recomputation(reference_data):
         assert spec["max_steps"] == 200 and spec["room"] == "Living_Room"
 
 
+def test_optimal_lengths_equal_networkx_breadth_first_layers_from_every_state(reference_data):
+    scene = parse_scene(reference_data / "FloorPlan227")
+    reverse = scene.graph().reverse(copy=False)
+    for klass in np.flatnonzero(scene.visible_class.any(axis=0)):
+        expected = np.full(scene.num_states, UNREACHABLE)
+        goals = np.flatnonzero(scene.visible_class[:, klass]).tolist()
+        for distance, layer in enumerate(nx.bfs_layers(reverse, goals)):
+            expected[layer] = distance + 1
+        assert np.array_equal(optimal_lengths(scene, int(klass)), expected), klass
+
+
 def test_same_command_twice_is_byte_identical_and_prefix_stable(reference_data):
     first = _episodes(reference_data, "--per-scene", "8", "--seed", "3")
     assert first == _episodes(reference_data, "--per-scene", "8", "--seed", "3")

@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
+from ditaeval.errors import DitaevalError
 from ditaeval.world import build
 from ditaeval.world.build import build_builtin
 from ditaeval.world.builtin import BUILTIN_SCENES, GENERATOR_VERSION, ensure_scene
@@ -18,10 +19,11 @@ from ditaeval.world.builtin.catalog import CATALOG, ROOM_PROGRAM
 from ditaeval.world.builtin.generate import COMPLETE_MARKER, build_scene, write_scene
 from ditaeval.world.builtin.render import frame_features
 from ditaeval.world.builtin.stats import box_areas, realism
+from ditaeval.world.cache import load_scene
 from ditaeval.world.classes import CLASS_INDEX, CLASSES, ROOM_TARGETS, c2p_top3
 from ditaeval.world.episodes import scene_targets, valid_starts
 from ditaeval.world.offline import parse_scene
-from ditaeval.world.scene import FRAME_SIZE
+from ditaeval.world.scene import FRAME_SIZE, FrameFeatures
 from ditaeval.world.source import World
 
 LIVING = "FloorPlan227"
@@ -185,6 +187,39 @@ def test_parallel_build_writes_the_same_files_as_one_process(tmp_path, world, li
     cached = sorted((tmp_path / "cache" / "scenes").glob("*.npz"))
     assert len(cached) == 2
     assert all(f.read_bytes() == (world.cache_dir / "scenes" / f.name).read_bytes() for f in cached)
+
+
+def test_a_scene_built_here_is_cached_as_its_files_read_back(tmp_path, monkeypatch):
+    fresh = World.open(None, tmp_path / "fresh", 0)
+
+    def no_read_back(self):
+        raise AssertionError("the builder read its own feature file back")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(FrameFeatures, "_read_all", no_read_back)
+        build_builtin(fresh, [BATH], jobs=1, progress=False)  # keeps the rows it wrote
+    read_back = load_scene(fresh.scene_folder(BATH), tmp_path / "read")  # parses the files
+    kept = sorted(p.name for p in (tmp_path / "fresh" / "scenes").iterdir())
+    assert kept == sorted(p.name for p in (tmp_path / "read" / "scenes").iterdir())
+    assert any(name.endswith(".npy") for name in kept) and any(name.endswith(".npz") for name in kept)
+    for name in kept:
+        assert ((tmp_path / "fresh" / "scenes" / name).read_bytes()
+                == (tmp_path / "read" / "scenes" / name).read_bytes()), name
+    assert np.array_equal(fresh.load(BATH).frame_features.get([0, 5]), read_back.frame_features.get([0, 5]))
+
+
+def test_kept_feature_rows_are_checked_like_read_ones(tmp_path, bath):
+    rows = bath.frame_features.get(np.arange(bath.num_states))
+    keys = list(bath.state_keys)
+    written = {"frame_features.hdf5": (keys[::-1], rows[::-1])}  # any order: matched by key
+    scene = parse_scene(bath.folder, array_dir=tmp_path, written=written)
+    assert np.array_equal(scene.frame_features.get(np.arange(bath.num_states)), rows)
+    bad = rows.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(DitaevalError, match=f"state {keys[3]} hold NaN"):
+        parse_scene(bath.folder, written={"frame_features.hdf5": (keys, bad)})
+    with pytest.raises(DitaevalError, match="no features for state"):
+        parse_scene(bath.folder, written={"frame_features.hdf5": (keys[1:], rows[1:])})
 
 
 def test_build_uses_every_cpu_by_default(tmp_path, monkeypatch):

@@ -40,7 +40,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from ditaeval.agents.detection_table import DetectionPartTable
-from ditaeval.agents.networks import ObjectGraph, in_invariant_blocks, normalize_adjacency, pad_rows, propagate
+from ditaeval.agents.networks import (
+    ObjectGraph,
+    in_invariant_blocks,
+    linear,
+    normalize_adjacency,
+    pad_rows,
+    propagate,
+)
 from ditaeval.agents.recurrence import lstm_over_rollout
 from ditaeval.errors import DitaevalError
 from ditaeval.world.offline import FEATURE_FILES
@@ -227,30 +234,30 @@ class TargetDrivenVN(nn.Module):
         [B, fused_channels H W] (channel-major, as the original flattens [B, 64, H, W])."""
         v = self.visual_config
         pixels = frame_map.flatten(2).transpose(1, 2)  # [B, HW, C]: a 1x1 conv is a GEMM over positions
-        visual = self.dropout(F.relu(F.linear(pixels, weights["conv1.weight"].flatten(1),
+        visual = self.dropout(F.relu(linear(pixels, weights["conv1.weight"].flatten(1),
                                               weights["conv1.bias"])))
-        target = F.relu(F.linear(target_embedding, weights["embed_glove.weight"], weights["embed_glove.bias"]))
-        action = F.relu(F.linear(prev_action_probs, weights["embed_action.weight"],
+        target = F.relu(linear(target_embedding, weights["embed_glove.weight"], weights["embed_glove.bias"]))
+        action = F.relu(linear(prev_action_probs, weights["embed_action.weight"],
                                  weights["embed_action.bias"]))
         w_visual, w_target, w_action = weights["pointwise.weight"].flatten(1).split(
             [v.visual_channels, v.target_channels, v.action_embed], dim=1)
         # The tiled target and action channels are equal at every position: their share of
         # the pointwise conv is computed once per row instead of H W times.
-        tiled = F.linear(target, w_target) + F.linear(action, w_action, weights["pointwise.bias"])  # [B, 64]
-        fused = self.dropout(F.relu(F.linear(visual, w_visual) + tiled[:, None, :]))  # [B, HW, 64]
+        tiled = linear(target, w_target) + linear(action, w_action, weights["pointwise.bias"])  # [B, 64]
+        fused = self.dropout(F.relu(linear(visual, w_visual) + tiled[:, None, :]))  # [B, HW, 64]
         return fused.transpose(1, 2).flatten(1)
 
     def recurrent_head(self, weights: dict[str, torch.Tensor], features: torch.Tensor,
                        hidden: Hidden) -> StepOutput:
         """LSTMCell (gates i, f, g, o as ``nn.LSTMCell``), actor and critic: features
         [B, lstm input], (h, c) [B, hidden] -> logits [B, 6], value [B, 1], (h, c)."""
-        gates = (F.linear(features, weights["lstm.weight_ih"], weights["lstm.bias_ih"])
-                 + F.linear(hidden[0], weights["lstm.weight_hh"], weights["lstm.bias_hh"]))
+        gates = (linear(features, weights["lstm.weight_ih"], weights["lstm.bias_ih"])
+                 + linear(hidden[0], weights["lstm.weight_hh"], weights["lstm.bias_hh"]))
         in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
         c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
         h = torch.sigmoid(out_gate) * torch.tanh(c)
-        logits = F.linear(h, weights["actor_linear.weight"], weights["actor_linear.bias"])
-        value = F.linear(h, weights["critic_linear.weight"], weights["critic_linear.bias"])
+        logits = linear(h, weights["actor_linear.weight"], weights["actor_linear.bias"])
+        value = linear(h, weights["critic_linear.weight"], weights["critic_linear.bias"])
         return logits, value, (h, c)
 
     def step_with(self, weights: dict[str, torch.Tensor], frame_features: torch.Tensor,
@@ -365,7 +372,7 @@ class ScenePrior(TargetDrivenVN):
                 raise DitaevalError("this Scene Prior reads the detection vector; none was given")
             return detection.to(torch.float32)
         pooled = frame_map.mean(dim=(2, 3))
-        return torch.sigmoid(F.linear(pooled, self.frame_classifier_weight, self.frame_classifier_bias))
+        return torch.sigmoid(linear(pooled, self.frame_classifier_weight, self.frame_classifier_bias))
 
     def graph(self, scores: torch.Tensor) -> torch.Tensor:
         """The GCN for a batch of class scores [B, S] -> [B, gcn_out].

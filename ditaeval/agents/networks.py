@@ -51,6 +51,10 @@ CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]
 # matrix has at least this many rows (fewer rows take another kernel). Evaluation pads to
 # it so an episode's logged probabilities do not depend on the batch it ran in.
 MIN_INVARIANT_ROWS = 16
+# ... and, on some CPUs, only for a layer with one output or at least this many: with MKL on
+# an AVX2 AMD EPYC, 2 to 15 outputs give a row bits that depend on its position among the
+# rows (``invariant_linear`` pads such layers to this width).
+MIN_INVARIANT_OUTPUTS = 16
 
 
 def pad_rows(x: torch.Tensor, minimum: int = MIN_INVARIANT_ROWS) -> torch.Tensor:
@@ -59,6 +63,41 @@ def pad_rows(x: torch.Tensor, minimum: int = MIN_INVARIANT_ROWS) -> torch.Tensor
     if missing <= 0:
         return x
     return torch.cat([x, x.new_zeros((missing, *x.shape[1:]))])
+
+
+def invariant_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.linear(x, weight, bias)`` whose rows do not depend on their position among the
+    rows: a weight of 2 to ``MIN_INVARIANT_OUTPUTS - 1`` outputs [O, I] gets zero rows up to
+    that width (the extra outputs are cut off again)."""
+    outputs = weight.shape[0]
+    if not 1 < outputs < MIN_INVARIANT_OUTPUTS:
+        return F.linear(x, weight, bias)
+    extra = MIN_INVARIANT_OUTPUTS - outputs
+    weight = torch.cat([weight, weight.new_zeros(extra, weight.shape[1])])
+    bias = None if bias is None else torch.cat([bias, bias.new_zeros(extra)])
+    return F.linear(x, weight, bias)[..., :outputs]
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.linear``; with gradients off through ``invariant_linear`` (evaluation's rows must
+    not depend on the batch; training keeps the plain kernel)."""
+    if torch.is_grad_enabled():
+        return F.linear(x, weight, bias)
+    return invariant_linear(x, weight, bias)
+
+
+def eval_linear(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)``, an ``nn.Linear`` through ``linear``."""
+    if isinstance(layer, nn.Linear):
+        return linear(x, layer.weight, layer.bias)
+    return layer(x)
+
+
+def eval_sequential(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``layers(x)`` with each linear layer through ``eval_linear``."""
+    for layer in layers:
+        x = eval_linear(layer, x)
+    return x
 
 
 def in_invariant_blocks(function: Callable[[torch.Tensor], torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
@@ -211,7 +250,8 @@ class ObjectGraph(nn.Module):
         # In place where a fresh tensor would only be copied: same operations, same bits.
         h1 = (ones_term[:, None, None] * signal[None]).add_(constant[:, None, :]).relu_()  # [N, U, N+E]
         h2 = self.W1((self.A @ h1.reshape(n, rows * width)).reshape(n, rows, width)).relu_()
-        h3 = self.W2((self.A @ h2.reshape(n, rows * width)).reshape(n, rows, width)).relu_()
+        h3 = invariant_linear((self.A @ h2.reshape(n, rows * width)).reshape(n, rows, width),
+                              self.W2.weight).relu_()
         w3_nodes = self.W3.weight[:, :self.config.gcn_node_out]
         return (self.A @ (h3 @ w3_nodes.T).reshape(n, rows)).T
 
@@ -271,13 +311,14 @@ class MjolnirO(ObjectGraph):
             h, c = self.lstm(self._lstm_inputs(detection_part, context, prev_action_probs), hidden)
         else:
             gcn_nodes = self.gcn_nodes(detection_part, context)  # [B, N]
-            action = F.relu(self.embed_action(prev_action_probs))
+            action = F.relu(eval_linear(self.embed_action, prev_action_probs))
             weight, bias = folded
             inputs = torch.cat([context.flatten(1), action, gcn_nodes, hidden[0]], dim=1)
             gates = torch.addmm(bias, inputs, weight.T)
             in_gate, forget_gate, cell_gate, out_gate = gates.chunk(4, dim=1)
             c = torch.sigmoid(forget_gate) * hidden[1] + torch.sigmoid(in_gate) * torch.tanh(cell_gate)
             h = torch.sigmoid(out_gate) * torch.tanh(c)
+            return eval_linear(self.actor_linear, h), eval_linear(self.critic_linear, h), (h, c)
         return self.actor_linear(h), self.critic_linear(h), (h, c)
 
     def _lstm_inputs(self, detection_part, context, prev_action_probs) -> torch.Tensor:
@@ -453,9 +494,11 @@ class Judge(nn.Module):
                     columns[index] = _standard_log(columns[index], ONE_PIXEL_SIDE, LOG_SIDE_CENTRE,
                                                    LOG_SIDE_SPREAD)
             context = torch.cat(columns, dim=1)
-        joined = torch.cat([self.context_branch(context), self.embedding_branch(embedding),
-                            self.frame_branch(frame), self.count_branch(count)], dim=1)
-        return self.final(joined)
+        joined = torch.cat([eval_sequential(self.context_branch, context),
+                            eval_sequential(self.embedding_branch, embedding),
+                            eval_sequential(self.frame_branch, frame),
+                            eval_sequential(self.count_branch, count)], dim=1)
+        return eval_linear(self.final, joined)
 
     def forward(self, judge_input: torch.Tensor) -> torch.Tensor:
         """judge_input [B, C + E + F + 1] -> probabilities [B, 2] (index 0 = stop).

@@ -33,6 +33,9 @@ def run_command(
     batch_size: BatchSize = 256,
     cache_dir: CacheDir = None,
     world_seed: WorldSeed = 0,
+    jobs: Annotated[int | None, typer.Option(
+        "--jobs", help="Processes for the episodes (default: one per CPU, from 200 episodes "
+                       "each; results do not depend on it).")] = None,
 ) -> None:
     """Evaluate an agent on a split: episodes.jsonl, summary.json, the paper's tables."""
     from ditaeval.evaluate.runner import RunConfig, run  # numpy, the world: after the options' checks
@@ -42,7 +45,7 @@ def run_command(
                        data_dir=str(data_dir) if data_dir is not None else None,
                        world_seed=world_seed, policy=str(policy) if policy else None,
                        judge=str(judge) if judge else None)
-    result = run(config, out=out, resume=resume, batch_size=batch_size, cache_dir=cache_dir)
+    result = run(config, out=out, resume=resume, batch_size=batch_size, cache_dir=cache_dir, jobs=jobs)
     typer.echo((result.out / "tables.md").read_text(encoding="utf-8"))
     rate = result.new_episodes / result.seconds if result.seconds > 0 else float("nan")
     typer.echo(f"{result.episodes} episodes ({result.new_episodes} new) in {result.seconds:.1f} s "

@@ -24,6 +24,7 @@ import ditaeval
 from ditaeval.agents.base import Agent
 from ditaeval.agents.shipped import AGENT_NAMES, check_frame_features, make_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.processes import AgentRecipe, evaluate_in_processes, processes_for
 from ditaeval.evaluate.rollout import evaluate_episodes, record_line
 from ditaeval.evaluate.run_folder import read_manifest, read_records
 from ditaeval.io import (
@@ -35,7 +36,7 @@ from ditaeval.io import (
     sha256_bytes,
     sha256_file,
 )
-from ditaeval.world.build import build_missing
+from ditaeval.world.build import build_missing, default_jobs
 from ditaeval.world.classes import split_scene_names
 from ditaeval.world.episodes import DEFAULT_PER_SCENE, EpisodeSpec, sample_episodes
 from ditaeval.world.source import World
@@ -157,10 +158,12 @@ def _read_finished(path: Path, specs: list[EpisodeSpec]) -> list[dict]:
 
 def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_size: int = 256,
         cache_dir: Path | None = None, progress: bool = True,
-        on_record: Callable[[dict], None] | None = None) -> RunResult:
+        on_record: Callable[[dict], None] | None = None, jobs: int | None = None) -> RunResult:
     """Evaluate ``config`` into the run folder ``out`` (default ``runs/<agent>-<split>-s<seed>``).
 
     ``on_record`` is called after each record is appended (tests use it to interrupt).
+    ``jobs``: processes for the episodes (default: one per CPU, as many as are worth
+    starting, ``processes.processes_for``); the records do not depend on it.
     """
     started = time.perf_counter()
     out = Path(out) if out is not None else Path("runs") / default_run_name(config)
@@ -168,6 +171,9 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
         raise DitaevalError(f"unknown agent {config.agent!r}: use one of {', '.join(AGENT_NAMES)}")
     if batch_size < 1:
         raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
+    jobs = default_jobs() if jobs is None else jobs
+    if jobs < 1:
+        raise DitaevalError(f"--jobs must be at least 1 (got {jobs})")
     if config.split is not None:
         split_scene_names(config.split)  # an unknown split is an error even beside --scenes
     checkpoints = resolve_checkpoints(config.agent, config.policy and Path(config.policy),
@@ -207,8 +213,10 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
 
         display = _Progress(len(specs), len(finished), sum(bool(r["success"]) for r in finished),
                             config.agent, enabled=progress)
-        new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], agent,
-                                     batch_size, display, on_record)
+        recipe = AgentRecipe(config.agent, checkpoints, config.threshold,
+                             config.data_dir and Path(config.data_dir), world.cache_dir, config.world_seed)
+        new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], (agent, recipe),
+                                     batch_size, jobs, display, on_record)
         records = finished + new_records
         summary = _write_summary(out, config, records, names, world)
         return RunResult(out=out, summary=summary, episodes=len(records), new_episodes=len(new_records),
@@ -237,10 +245,11 @@ def _finished_part(out: Path, resume: bool, fingerprint: dict,
     return existing, _read_finished(out / "episodes.jsonl", specs)
 
 
-def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec], agent: Agent,
-                   batch_size: int, display: _Progress,
+def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec],
+                   agent: tuple[Agent, AgentRecipe], batch_size: int, jobs: int, display: _Progress,
                    on_record: Callable[[dict], None] | None) -> list[dict]:
-    """Evaluate ``specs``, appending each record to ``episodes_path`` as it finishes."""
+    """Evaluate ``specs`` (on up to ``jobs`` processes: ``agent`` here, rebuilt from the
+    recipe in the others), appending each record to ``episodes_path`` in order."""
     log = _EpisodeLog(episodes_path)
 
     def write(record: dict) -> None:
@@ -251,8 +260,12 @@ def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec], 
 
     with display:
         try:
+            here, recipe = agent
+            processes = processes_for(len(specs), jobs)
+            if processes > 1:
+                return evaluate_in_processes(world, here, recipe, specs, batch_size, processes, on_record=write)
             if specs:
-                return evaluate_episodes(world, specs, agent, batch_size, on_record=write)
+                return evaluate_episodes(world, specs, here, batch_size, on_record=write)
             return []
         finally:  # also on Ctrl-C or an error: every finished episode reaches the file
             log.flush()

@@ -30,15 +30,15 @@ def _build_one(args: tuple[str, int, str, str]) -> tuple[str, float, bool]:
 
     Returns (name, seconds, whether it was built rather than found complete).
     """
-    from ditaeval.world.builtin import ensure_scene
+    from ditaeval.world.builtin import build_into, written_features
     from ditaeval.world.builtin.generate import is_complete
     from ditaeval.world.cache import load_scene
 
     name, world_seed, folder, cache_dir = args
     start = time.perf_counter()
     cached = is_complete(Path(folder))
-    ensure_scene(name, world_seed, Path(folder))
-    load_scene(folder, cache_dir)
+    built = build_into(name, world_seed, Path(folder))
+    load_scene(folder, cache_dir, written_features(built) if built else None)
     return name, time.perf_counter() - start, not cached
 
 

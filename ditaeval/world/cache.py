@@ -108,8 +108,10 @@ def load_cached(path: Path, folder: Path) -> Scene | None:
     return scene
 
 
-def load_scene(folder: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> Scene:
-    """Load a scene folder through the cache (parse and store on a miss)."""
+def load_scene(folder: str | os.PathLike, cache_dir: str | os.PathLike | None = None,
+               written: dict[str, tuple[list[str], np.ndarray]] | None = None) -> Scene:
+    """Load a scene folder through the cache (parse and store on a miss; ``written``: the
+    feature rows a builder has just written to the folder, see ``attach_frame_features``)."""
     folder = Path(folder)
     if not folder.is_dir():
         from ditaeval.errors import DitaevalError
@@ -119,6 +121,6 @@ def load_scene(folder: str | os.PathLike, cache_dir: str | os.PathLike | None = 
     path = cache_path(resolve_cache_dir(cache_dir), folder, digest)
     scene = load_cached(path, folder) if path.is_file() else None
     if scene is None or scene.source_hash != digest:
-        scene = parse_scene(folder, array_dir=path.parent)
+        scene = parse_scene(folder, array_dir=path.parent, written=written)
         save_cached(scene, path)
     return scene

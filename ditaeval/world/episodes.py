@@ -3,8 +3,10 @@
 Goal states of (scene, target class): states where some instance of the class is
 visible. The optimal length of a start is the graph distance to the nearest goal state
 plus one (the Done action), i.e. ``len(nx.shortest_path(G, start, goal))`` minimised
-over goals, as the original code counts it. One reverse multi-source search per
-(scene, target) serves every start (networkx breadth-first layers). Unreachable starts get ``UNREACHABLE`` (-1).
+over goals, as the original code counts it. One reverse multi-source breadth-first
+search per (scene, target) serves every start (SciPy's compiled ``csgraph`` search over the
+reversed move table: networkx's, which the tests compare it with, took ~75 ms a scene in
+Python). Unreachable starts get ``UNREACHABLE`` (-1).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from ditaeval.cliutil import check_seed
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX, ROOM_TARGETS, max_steps_for
-from ditaeval.world.scene import Scene
+from ditaeval.world.scene import DONE, Scene
 
 UNREACHABLE = -1
 DEFAULT_PER_SCENE = 25
@@ -38,20 +40,33 @@ def optimal_lengths(scene: Scene, target_class: int) -> np.ndarray:
     key = ("optimal_lengths", int(target_class))
     if key not in scene._cache:
         lengths = np.full(scene.num_states, UNREACHABLE, dtype=np.int32)
-        goals = goal_states(scene, target_class).tolist()
-        if goals:
-            reverse = scene._cache.get("reverse_graph")
-            if reverse is None:
-                reverse = scene._cache["reverse_graph"] = scene.graph().reverse(copy=False)
-            # Breadth-first layers from all goals at once on the reversed graph: layer k
-            # holds the states k moves away from the nearest goal.
-            import networkx as nx  # here: the command line imports this module before checking arguments
+        goals = goal_states(scene, target_class)
+        if len(goals):
+            # here: the command line imports this module before checking arguments
+            from scipy.sparse.csgraph import dijkstra
 
-            for distance, layer in enumerate(nx.bfs_layers(reverse, goals)):
-                lengths[layer] = distance + 1
+            reverse = scene._cache.get("reverse_moves")
+            if reverse is None:
+                reverse = scene._cache["reverse_moves"] = _reverse_moves(scene)
+            # Moves from the nearest goal on the reversed graph, all goals at once.
+            moves = dijkstra(reverse, unweighted=True, indices=goals, min_only=True)
+            reachable = np.isfinite(moves)
+            lengths[reachable] = moves[reachable].astype(np.int32) + 1
         lengths.setflags(write=False)
         scene._cache[key] = lengths
     return scene._cache[key]
+
+
+def _reverse_moves(scene: Scene):
+    """Sparse [S, S] matrix with an entry (b, a) for every move a -> b that changes the state
+    (the edges of ``Scene.graph``, reversed)."""
+    from scipy.sparse import csr_matrix
+
+    sources = np.repeat(np.arange(scene.num_states), DONE)
+    targets = scene.next_state[:, :DONE].reshape(-1)
+    moved = sources != targets
+    ones = np.ones(int(moved.sum()), dtype=np.float64)
+    return csr_matrix((ones, (targets[moved], sources[moved])), shape=(scene.num_states,) * 2)
 
 
 def valid_starts(scene: Scene, target_class: int) -> np.ndarray:

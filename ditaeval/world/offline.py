@@ -80,9 +80,11 @@ def source_hash(folder: Path) -> str:
     return sha256_bytes("\n".join(parts).encode())
 
 
-def parse_scene(folder: str | Path, name: str | None = None, array_dir: Path | None = None) -> Scene:
+def parse_scene(folder: str | Path, name: str | None = None, array_dir: Path | None = None,
+                written: dict[str, tuple[list[str], np.ndarray]] | None = None) -> Scene:
     """Read and validate one scene folder. ``name`` defaults to the folder's name;
-    ``array_dir``: where its frame features are kept as one array (``attach_frame_features``)."""
+    ``array_dir``: where its frame features are kept as one array; ``written``: feature rows
+    just written to the folder, not read back (both ``attach_frame_features``)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise DitaevalError(f"{folder}: no such scene folder")
@@ -121,7 +123,7 @@ def parse_scene(folder: str | Path, name: str | None = None, array_dir: Path | N
         folder=folder,
         source_hash=digest,
     )
-    attach_frame_features(scene, array_dir)
+    attach_frame_features(scene, array_dir, written)
     return scene
 
 
@@ -307,10 +309,16 @@ def frame_array_path(array_dir: Path, scene: Scene, features_file: Path) -> Path
                         f"{stat.st_size}-{stat.st_mtime_ns}.npy")
 
 
-def attach_frame_features(scene: Scene, array_dir: Path | None = None) -> None:
+def attach_frame_features(scene: Scene, array_dir: Path | None = None,
+                          written: dict[str, tuple[list[str], np.ndarray]] | None = None) -> None:
     """Attach the scene folder's frame features, if it has any. With ``array_dir`` (the
     scene cache) their rows are kept there as one array (``FrameFeatures``) and a scene
-    whose array is there already does not open the hdf5 at all."""
+    whose array is there already does not open the hdf5 at all.
+
+    ``written``: what a builder has just written to the folder's feature files, {file name:
+    (state keys, float32 [len(keys), dim] rows)}; those rows are kept as they are instead
+    of being read back key by key.
+    """
     if scene.folder is None:
         return
     for filename in FEATURE_FILES:
@@ -324,19 +332,11 @@ def attach_frame_features(scene: Scene, array_dir: Path | None = None) -> None:
             if mapped is not None:
                 scene.frame_features = mapped
                 return
-        import h5py
-
-        try:
-            with h5py.File(path, "r") as handle:
-                missing = [k for k in scene.state_keys if k not in handle]
-                if missing:
-                    raise DitaevalError(
-                        f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
-                dim = int(np.prod(handle[scene.state_keys[0]].shape))
-        except (OSError, AttributeError) as err:  # AttributeError: a group, not an array
-            raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None
-        features = FrameFeatures(path, scene.state_keys, dim, array_path)
-        features.get([0])  # reads (and stores) every row: bad features are refused here
+        if written and filename in written:
+            rows = _in_state_order(scene.state_keys, path, *written[filename])
+            features = FrameFeatures.from_rows(path, scene.state_keys, rows, array_path)
+        else:
+            features = _read_features(scene.state_keys, path, array_path)
         features.close()
         scene.frame_features = features
         if array_path is not None:  # the arrays of older versions of this file
@@ -344,3 +344,30 @@ def attach_frame_features(scene: Scene, array_dir: Path | None = None) -> None:
                 if stale != array_path:
                     stale.unlink(missing_ok=True)
         return
+
+
+def _in_state_order(state_keys: tuple[str, ...], path: Path, keys: list[str], rows: np.ndarray) -> np.ndarray:
+    """``rows`` (one per key of ``keys``) reordered to ``state_keys``."""
+    row_of = {key: index for index, key in enumerate(keys)}
+    missing = [k for k in state_keys if k not in row_of]
+    if missing:
+        raise DitaevalError(f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
+    return np.asarray(rows)[[row_of[k] for k in state_keys]]
+
+
+def _read_features(state_keys: tuple[str, ...], path: Path, array_path: Path | None) -> FrameFeatures:
+    """The features of the hdf5 file ``path``, every row read and checked."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as handle:
+            missing = [k for k in state_keys if k not in handle]
+            if missing:
+                raise DitaevalError(
+                    f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
+            dim = int(np.prod(handle[state_keys[0]].shape))
+    except (OSError, AttributeError) as err:  # AttributeError: a group, not an array
+        raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None
+    features = FrameFeatures(path, state_keys, dim, array_path)
+    features.get([0])  # reads (and stores) every row: bad features are refused here
+    return features

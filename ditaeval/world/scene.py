@@ -96,6 +96,23 @@ class FrameFeatures:
             raise self._error(f"the features of state {bad} hold NaN or infinite values")
         return out
 
+    @classmethod
+    def from_rows(cls, path: Path, state_keys: tuple[str, ...], rows: np.ndarray,
+                  array_path: Path | None = None) -> FrameFeatures:
+        """The features of ``path`` from the rows just written to it (float32 [S, dim], in
+        ``state_keys`` order), kept as ``get`` keeps what it reads: a scene built in this
+        process is not read back key by key. Rows that are not finite are refused."""
+        rows = np.ascontiguousarray(rows, dtype=np.float32)
+        features = cls(path, state_keys, rows.shape[-1], array_path)
+        if rows.ndim != 2 or rows.shape[0] != len(state_keys):
+            raise features._error(f"feature rows of shape {rows.shape} for {len(state_keys)} states")
+        finite = np.isfinite(rows).all(axis=1)
+        if not finite.all():
+            raise features._error(f"the features of state {state_keys[int(np.argmin(finite))]} "
+                                  f"hold NaN or infinite values")
+        features._rows = features._kept(rows)
+        return features
+
     def _read_all(self) -> np.ndarray:
         import h5py
 
@@ -106,6 +123,10 @@ class FrameFeatures:
                     rows[state] = self._checked_row(handle, key)
         except OSError as err:
             raise self._error(f"not a readable hdf5 file ({err})") from None
+        return self._kept(rows)
+
+    def _kept(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` [S, dim], also written to ``array_path`` (when set) and mapped from it."""
         if self.array_path is None:
             return rows
         from ditaeval.io import atomic_write_bytes

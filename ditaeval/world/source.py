@@ -102,11 +102,13 @@ class World:
             if name not in self.available_scenes():
                 raise DitaevalError(f"unknown scene {name} in {self.describe_short()}; "
                                     f"`ditaeval world info` lists what is there")
+            written = None
             if self.kind == "builtin":
-                from ditaeval.world.builtin import ensure_scene
+                from ditaeval.world.builtin import build_into, written_features
 
-                ensure_scene(name, self.world_seed, self.scene_folder(name))
-            self._scenes[name] = load_scene(self.scene_folder(name), self.cache_dir)
+                built = build_into(name, self.world_seed, self.scene_folder(name))
+                written = written_features(built) if built else None
+            self._scenes[name] = load_scene(self.scene_folder(name), self.cache_dir, written)
         return self._scenes[name]
 
     @property

@@ -236,10 +236,17 @@ def write_scene(scene: dict, folder: Path, world_seed: int) -> None:
     (folder / "objects_bb.json").write_bytes(_compact_json(scene["boxes"]))
     (folder / "geometry.json").write_text(dumps_json(scene["geometry"]), encoding="utf-8")
     _write_hdf5(folder / "frames.hdf5", scene["keys"], scene["frames"], deflate=1)
-    _write_hdf5(folder / "frame_features.hdf5", scene["keys"], scene["features"], deflate=0)
+    for filename, (keys, rows) in written_features(scene).items():
+        _write_hdf5(folder / filename, keys, rows, deflate=0)
     atomic_write_json(folder / COMPLETE_MARKER, {"generator_version": GENERATOR_VERSION,
                                                  "world_seed": int(world_seed),
                                                  "scene": scene["geometry"]["scene"]})
+
+
+def written_features(scene: dict) -> dict[str, tuple[list[str], np.ndarray]]:
+    """The feature rows ``write_scene`` writes, by file name (``attach_frame_features``'s
+    ``written``): a scene loaded right after it is built is not read back key by key."""
+    return {"frame_features.hdf5": (scene["keys"], scene["features"])}
 
 
 def is_complete(folder: Path) -> bool:
@@ -248,9 +255,16 @@ def is_complete(folder: Path) -> bool:
 
 def ensure_scene(name: str, world_seed: int, folder) -> Path:
     """Generate scene ``name`` into ``folder`` unless a complete copy is there already."""
+    build_into(name, world_seed, folder)
+    return Path(folder)
+
+
+def build_into(name: str, world_seed: int, folder) -> dict | None:
+    """``ensure_scene``, returning the scene it built (``build_scene``'s dict), or None when
+    ``folder`` was complete already or another process completed it first."""
     folder = Path(folder)
     if is_complete(folder):
-        return folder
+        return None
     scene = build_scene(name, world_seed)
     folder.parent.mkdir(parents=True, exist_ok=True)
     temporary = folder.parent / f".{folder.name}.building-{os.getpid()}"
@@ -261,17 +275,18 @@ def ensure_scene(name: str, world_seed: int, folder) -> Path:
         if folder.exists():  # an incomplete earlier attempt
             if is_complete(folder):
                 shutil.rmtree(temporary)
-                return folder
+                return None
             shutil.rmtree(folder)
         os.replace(temporary, folder)
     except FileExistsError:  # another process finished the same scene first
         shutil.rmtree(temporary, ignore_errors=True)
+        return None
     except OSError as err:
         shutil.rmtree(temporary, ignore_errors=True)
         if is_complete(folder):
-            return folder
+            return None
         raise DitaevalError(f"{folder}: cannot write the built-in scene ({err}); check the cache folder") from None
     except BaseException:
         shutil.rmtree(temporary, ignore_errors=True)
         raise
-    return folder
+    return scene

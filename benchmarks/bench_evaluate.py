@@ -9,6 +9,7 @@ checks that they agree on the shared episodes). Scenes are loaded before timing 
 world cache).
 
     python benchmarks/bench_evaluate.py                      # dita, mjolnir-o, the baselines; built-in, test
+    python benchmarks/bench_evaluate.py --agent dita --jobs 2   # and on two processes
     python benchmarks/bench_evaluate.py --agent mjolnir-o \
         --data-dir ../shared/reference/thor_v1_offline_data --per-scene 1000
 """
@@ -23,9 +24,11 @@ from pathlib import Path
 import torch
 
 from ditaeval.agents.shipped import BASELINE_AGENTS, make_agent, resolve_checkpoints
+from ditaeval.evaluate.processes import AgentRecipe, evaluate_in_processes
 from ditaeval.evaluate.rollout import (
     evaluate_episodes,
     evaluate_episodes_reference,
+    record_line,
 )
 from ditaeval.world.episodes import sample_episodes
 from ditaeval.world.source import World
@@ -58,6 +61,12 @@ def bench_agent(name: str, world: World, specs: list, args) -> None:
     agent = make_agent(name, min(args.batch_size, len(specs)), checkpoints, 1.5)
     batched, batched_seconds, batched_cpu = timed(lambda: evaluate_episodes(world, specs, agent, args.batch_size))
     total_steps = sum(r["length"] for r in batched)
+    spread = None
+    if args.jobs > 1:  # ditaeval run's default on a multi-core machine
+        recipe = AgentRecipe(name, checkpoints, 1.5, args.data_dir, world.cache_dir, world.world_seed or 0)
+        records, spread_seconds, _ = timed(lambda: evaluate_in_processes(
+            world, agent, recipe, specs, args.batch_size, args.jobs))
+        spread = (spread_seconds, [record_line(r) for r in records] == [record_line(r) for r in batched])
 
     count = len(specs) if args.reference_episodes <= 0 else min(args.reference_episodes, len(specs))
     stride = len(specs) / count
@@ -85,6 +94,11 @@ def bench_agent(name: str, world: World, specs: list, args) -> None:
     print(f"reference (one episode at a time, batch 1{network}): {reference_full_seconds:.1f} s for the same "
           f"{len(specs)} episodes = {reference_rate:.2f} episodes/s ({measured})")
     print(f"{name} ratio batched / reference: {batched_rate / reference_rate:.1f}x")
+    if spread is not None:
+        spread_seconds, identical = spread
+        print(f"batched on {args.jobs} processes (episodes dealt round-robin, spawn included): "
+              f"{spread_seconds:.2f} s, ratio {reference_full_seconds / spread_seconds:.1f}x against the "
+              f"one-process reference; records {'identical' if identical else 'DIFFERENT'} to one process's")
     # On a shared machine the wall ratio moves with the other load; CPU seconds of this
     # process (one torch thread) move less.
     cpu_ratio = (reference_cpu / reference_steps * total_steps) / batched_cpu
@@ -107,6 +121,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--reference-episodes", type=int, default=50,
                         help="episodes the slow reference runs (spread evenly); 0 = all")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="also time the batched runner on this many processes (ditaeval run --jobs)")
     parser.add_argument("--reference-network", choices=("literal", "fast"), default="literal",
                         help="the reference's networks: as written (MjolnirO.forward_reference row "
                              "by row, the judge on every detected row; as the original) or the fast path")

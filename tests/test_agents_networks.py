@@ -15,6 +15,8 @@ from ditaeval.agents.networks import (
     MjolnirConfig,
     MjolnirO,
     focal_loss,
+    invariant_linear,
+    linear,
     normalize_adjacency,
 )
 
@@ -295,3 +297,22 @@ def test_head_over_rollout_equals_head_step_by_step_with_resets():
     assert grads_a.keys() == grads_b.keys() and "lstm.weight_hh" in grads_a
     for name in grads_a:
         assert torch.allclose(grads_a[name], grads_b[name], atol=1e-5, rtol=1e-4), name
+
+
+@pytest.mark.parametrize("outputs", [1, 2, 5, 6, 10, 16, 40])
+def test_invariant_linear_rows_ignore_their_position(outputs):
+    """Skinny layers are padded to 16 outputs: a row's bits do not depend on where it sits or
+    on the number of rows (with MKL on an AVX2 AMD EPYC, plain F.linear with 1-15 outputs
+    failed this)."""
+    torch.manual_seed(outputs)
+    x, weight, bias = torch.randn(256, 485), torch.randn(outputs, 485) / 22, torch.randn(outputs)
+    order = torch.randperm(256)
+    out = invariant_linear(x, weight, bias)
+    assert out.shape == (256, outputs)
+    assert torch.equal(invariant_linear(x[order], weight, bias), out[order])
+    assert torch.equal(invariant_linear(x[:37], weight, bias), out[:37])
+    torch.testing.assert_close(out, torch.nn.functional.linear(x, weight, bias), rtol=1e-4, atol=1e-4)
+    with torch.no_grad():
+        assert torch.equal(linear(x, weight, bias), out)
+    with torch.enable_grad():  # training keeps the plain kernel
+        assert torch.equal(linear(x, weight, bias), torch.nn.functional.linear(x, weight, bias))

@@ -51,9 +51,10 @@ CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]
 # matrix has at least this many rows (fewer rows take another kernel). Evaluation pads to
 # it so an episode's logged probabilities do not depend on the batch it ran in.
 MIN_INVARIANT_ROWS = 16
-# ... and, on some CPUs, only for a layer with one output or at least this many: with MKL on
-# an AVX2 AMD EPYC, 2 to 15 outputs give a row bits that depend on its position among the
-# rows (``invariant_linear`` pads such layers to this width).
+# ... and, on some CPUs, only for a layer with at least this many outputs: with MKL on an
+# AVX2 AMD EPYC, 2 to 15 outputs give a row bits that depend on its position among the
+# rows, and 1 output bits that depend on the number of rows (``invariant_linear`` pads
+# such layers to this width).
 MIN_INVARIANT_OUTPUTS = 16
 
 
@@ -67,10 +68,10 @@ def pad_rows(x: torch.Tensor, minimum: int = MIN_INVARIANT_ROWS) -> torch.Tensor
 
 def invariant_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """``F.linear(x, weight, bias)`` whose rows do not depend on their position among the
-    rows: a weight of 2 to ``MIN_INVARIANT_OUTPUTS - 1`` outputs [O, I] gets zero rows up to
-    that width (the extra outputs are cut off again)."""
+    rows nor on how many there are: a weight of fewer than ``MIN_INVARIANT_OUTPUTS`` outputs
+    [O, I] gets zero rows up to that width (the extra outputs are cut off again)."""
     outputs = weight.shape[0]
-    if not 1 < outputs < MIN_INVARIANT_OUTPUTS:
+    if outputs >= MIN_INVARIANT_OUTPUTS:
         return F.linear(x, weight, bias)
     extra = MIN_INVARIANT_OUTPUTS - outputs
     weight = torch.cat([weight, weight.new_zeros(extra, weight.shape[1])])

@@ -38,6 +38,7 @@ from ditaeval.agents.relations import RelationPrior  # noqa: E402
 from ditaeval.train.config import REDUCED  # noqa: E402
 from ditaeval.train.forward import encode  # noqa: E402
 from ditaeval.train.rewards import RewardConfig, step_rewards  # noqa: E402
+from ditaeval.train.state import gcn_dtype  # noqa: E402
 from ditaeval.train.training_episodes import TrainingEpisodes, parent_table  # noqa: E402
 from ditaeval.world.classes import NUM_CLASSES  # noqa: E402
 from ditaeval.world.scene import DONE  # noqa: E402
@@ -137,6 +138,8 @@ def main() -> None:
     print(f"scene {scene_name}, {NUM_CLASSES} classes, torch threads {torch.get_num_threads()}")
     reference = reference_loop(world, scene_name, args.seconds)
     print(f"reference batch-1 A3C worker loop:       {reference:9.1f} env-steps/s")
+    auto = str(gcn_dtype("auto")).removeprefix("torch.")
+    print(f"gcn_precision auto is {auto} on this CPU (bfloat16 only where it has bf16 units)")
     runs = [("batched trainer, reduced preset as set:", args.episodes, {}),
             ("batched, all weights trained, float32:  ", args.episodes // 4,
              {"train_gcn": True, "gcn_precision": "float32"}),

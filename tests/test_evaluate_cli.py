@@ -302,9 +302,11 @@ def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
 
     args = ["--agent", "oracle", "--data-dir", str(reference_data), "--per-scene", "2500"]
     killed = tmp_path / "killed"
+    mark = f"DITAEVAL_TEST_KILLED_RUN={tmp_path}"  # inherited by its evaluation processes
     process = subprocess.Popen([sys.executable, "-m", "ditaeval.cli", "run", *args, "--batch-size", "1",
-                                "--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+                                "--out", str(killed), "--jobs", "2"], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL,
+                               env={**os.environ, "OMP_NUM_THREADS": "1", "DITAEVAL_TEST_KILLED_RUN": str(tmp_path)})
     log = killed / "episodes.jsonl"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
@@ -313,6 +315,11 @@ def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
         time.sleep(0.02)
     process.send_signal(signal.SIGKILL)
     process.wait()
+    if sys.platform == "linux":  # its spawned evaluation process (2500 episodes: two) ends with it
+        deadline = time.monotonic() + 30
+        while _processes_with(mark) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _processes_with(mark), "an evaluation process outlived the killed run"
     logged = len(log.read_text().splitlines())
     assert 0 < logged < 2500 and not (killed / "summary.json").exists(), "the run ended before the kill"
     resumed = invoke("run", *args, "--resume", "--out", killed)
@@ -321,6 +328,18 @@ def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
     assert whole.exit_code == 0, whole.output
     for name in RESULT_FILES:
         assert (killed / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
+
+
+def _processes_with(environment_entry: str) -> list[int]:
+    """Pids of the live processes whose environment holds ``environment_entry`` (Linux)."""
+    found = []
+    for folder in Path("/proc").iterdir():
+        try:
+            if folder.name.isdigit() and environment_entry.encode() in (folder / "environ").read_bytes().split(b"\0"):
+                found.append(int(folder.name))
+        except OSError:  # gone meanwhile, or not ours
+            pass
+    return found
 
 
 def _copy_run(source: Path, target: Path) -> Path:

@@ -16,7 +16,10 @@ below ``MIN_EPISODES_PER_PROCESS`` episodes is not worth one (``processes_for``)
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
+import os
 import queue
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,6 +131,7 @@ class _Failure:
 
 def _worker(recipe: AgentRecipe, specs: list[EpisodeSpec], batch_size: int, records) -> None:
     """A spawned process: rebuild the world and agent, evaluate ``specs``, send each record."""
+    _exit_with_parent()
     try:
         from ditaeval.agents.shipped import make_agent
         from ditaeval.evaluate.rollout import evaluate_episodes
@@ -137,3 +141,18 @@ def _worker(recipe: AgentRecipe, specs: list[EpisodeSpec], batch_size: int, reco
         evaluate_episodes(world, specs, agent, batch_size, on_record=records.put)
     except Exception as err:  # reported by the driver as one line
         records.put(_Failure(f"{type(err).__name__}: {err}"))
+
+
+def _exit_with_parent() -> None:
+    """End this worker as soon as the process that started it is gone: a killed ``ditaeval
+    run`` (SIGKILL runs no cleanup) must not leave its workers computing, or blocked on a
+    queue nobody reads, for ever."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()

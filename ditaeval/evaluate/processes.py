@@ -24,7 +24,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from ditaeval.agents.shipped import make_agent
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.rollout import evaluate_episodes
 from ditaeval.world.episodes import EpisodeSpec
 from ditaeval.world.source import World
 
@@ -54,8 +56,6 @@ def evaluate_in_processes(world: World, agent, recipe: AgentRecipe, specs: list[
                           on_record: Callable[[dict], None] | None = None) -> list[dict]:
     """``evaluate_episodes(world, specs, agent, batch_size, on_record)`` on ``jobs``
     processes (this one included); same records, same order of ``on_record`` calls."""
-    from ditaeval.evaluate.rollout import evaluate_episodes
-
     shares = [specs[k::jobs] for k in range(jobs)]
     context = multiprocessing.get_context("spawn")  # a fork of a process running torch may hang
     records = context.Queue()
@@ -133,9 +133,6 @@ def _worker(recipe: AgentRecipe, specs: list[EpisodeSpec], batch_size: int, reco
     """A spawned process: rebuild the world and agent, evaluate ``specs``, send each record."""
     _exit_with_parent()
     try:
-        from ditaeval.agents.shipped import make_agent
-        from ditaeval.evaluate.rollout import evaluate_episodes
-
         world = World.open(recipe.data_dir, recipe.cache_dir, recipe.world_seed)
         agent = make_agent(recipe.agent, min(batch_size, len(specs)), recipe.checkpoints, recipe.threshold)
         evaluate_episodes(world, specs, agent, batch_size, on_record=records.put)

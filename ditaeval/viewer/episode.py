@@ -104,11 +104,9 @@ def shortest_path_to_goal(scene: Scene, start: int, target_class: int) -> list[i
 
 
 def navigation_graph(scene: Scene) -> nx.DiGraph:
-    """``scene.graph()``, built once per scene: a view of the reversed graph that
-    ``optimal_lengths`` caches when there is one (building the graph is the slow part)."""
+    """``scene.graph()``, built once per scene (building it is the slow part)."""
     if "viewer_graph" not in scene._cache:
-        reverse = scene._cache.get("reverse_graph")
-        scene._cache["viewer_graph"] = reverse.reverse(copy=False) if reverse is not None else scene.graph()
+        scene._cache["viewer_graph"] = scene.graph()
     return scene._cache["viewer_graph"]
 
 

@@ -215,7 +215,7 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
                             config.agent, enabled=progress)
         recipe = AgentRecipe(config.agent, checkpoints, config.threshold,
                              config.data_dir and Path(config.data_dir), world.cache_dir, config.world_seed)
-        new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], (agent, recipe),
+        new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], agent, recipe,
                                      batch_size, jobs, display, on_record)
         records = finished + new_records
         summary = _write_summary(out, config, records, names, world)
@@ -245,11 +245,11 @@ def _finished_part(out: Path, resume: bool, fingerprint: dict,
     return existing, _read_finished(out / "episodes.jsonl", specs)
 
 
-def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec],
-                   agent: tuple[Agent, AgentRecipe], batch_size: int, jobs: int, display: _Progress,
+def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec], agent: Agent,
+                   recipe: AgentRecipe, batch_size: int, jobs: int, display: _Progress,
                    on_record: Callable[[dict], None] | None) -> list[dict]:
-    """Evaluate ``specs`` (on up to ``jobs`` processes: ``agent`` here, rebuilt from the
-    recipe in the others), appending each record to ``episodes_path`` in order."""
+    """Evaluate ``specs`` (on up to ``jobs`` processes: ``agent`` here, rebuilt from
+    ``recipe`` in the others), appending each record to ``episodes_path`` in order."""
     log = _EpisodeLog(episodes_path)
 
     def write(record: dict) -> None:
@@ -260,12 +260,11 @@ def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec],
 
     with display:
         try:
-            here, recipe = agent
             processes = processes_for(len(specs), jobs)
             if processes > 1:
-                return evaluate_in_processes(world, here, recipe, specs, batch_size, processes, on_record=write)
+                return evaluate_in_processes(world, agent, recipe, specs, batch_size, processes, on_record=write)
             if specs:
-                return evaluate_episodes(world, specs, here, batch_size, on_record=write)
+                return evaluate_episodes(world, specs, agent, batch_size, on_record=write)
             return []
         finally:  # also on Ctrl-C or an error: every finished episode reaches the file
             log.flush()

@@ -349,10 +349,16 @@ def attach_frame_features(scene: Scene, array_dir: Path | None = None,
 def _in_state_order(state_keys: tuple[str, ...], path: Path, keys: list[str], rows: np.ndarray) -> np.ndarray:
     """``rows`` (one per key of ``keys``) reordered to ``state_keys``."""
     row_of = {key: index for index, key in enumerate(keys)}
-    missing = [k for k in state_keys if k not in row_of]
+    _require_every_state(state_keys, path, row_of)
+    return np.asarray(rows)[[row_of[k] for k in state_keys]]
+
+
+def _require_every_state(state_keys: tuple[str, ...], path: Path, features) -> None:
+    """One line naming the first state of ``state_keys`` that ``features`` (anything with
+    ``in``: the keys of an hdf5 file or of the rows just written) lacks."""
+    missing = [k for k in state_keys if k not in features]
     if missing:
         raise DitaevalError(f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
-    return np.asarray(rows)[[row_of[k] for k in state_keys]]
 
 
 def _read_features(state_keys: tuple[str, ...], path: Path, array_path: Path | None) -> FrameFeatures:
@@ -361,10 +367,7 @@ def _read_features(state_keys: tuple[str, ...], path: Path, array_path: Path | N
 
     try:
         with h5py.File(path, "r") as handle:
-            missing = [k for k in state_keys if k not in handle]
-            if missing:
-                raise DitaevalError(
-                    f"{path}: no features for state {missing[0]} ({len(missing)} states missing)")
+            _require_every_state(state_keys, path, handle)
             dim = int(np.prod(handle[state_keys[0]].shape))
     except (OSError, AttributeError) as err:  # AttributeError: a group, not an array
         raise DitaevalError(f"{path}: not a readable hdf5 file ({err})") from None

@@ -34,7 +34,8 @@ ditaeval report runs/random-test-s0 --out reports/random-test
 ditaeval report runs/servo-test-s0 --out reports/servo-test
 ditaeval compare runs/mjolnir-o-test-s0 runs/dita-test-s0 --out reports/compare-dita-vs-mjolnir-o.md
 ditaeval compare runs/dita-test-s0 runs/servo-test-s0 --out reports/compare-servo-vs-dita.md
-for agent in dita mjolnir-o $baselines; do
+# With the oracle stop, what is left is navigation: why those episodes fail.
+for agent in dita mjolnir-o mjolnir-o+oracle-stop $baselines; do
   ditaeval failures "runs/$agent-test-s0"
   mkdir -p "reports/failures/$agent"
   cp runs/$agent-test-s0/failure* "reports/failures/$agent/"

@@ -32,6 +32,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--root", default="runs/variants")
+    parser.add_argument("--init-from", type=Path, default=None,
+                        help="start from this checkpoint folder's weights (a continuation)")
     args = parser.parse_args()
     overrides = dict(item.split("=", 1) for item in args.set)
     config = preset(args.preset).with_overrides(**{k: parse_value(v) for k, v in overrides.items()})
@@ -45,7 +47,7 @@ def main() -> None:
                   f"update {val['update']}: SR {val['sr']:.3f} SPL {val['spl']:.3f}", flush=True)
 
     result = train(TrainOptions(agent=args.agent, config=config, out=out, seed=args.seed,
-                                resume=args.resume, command=command), progress)
+                                resume=args.resume, command=command, init_from=args.init_from), progress)
     print(f"{args.name}: best val SR {result.best_val_sr:.3f} after {result.episodes} episodes, "
           f"{result.wall_seconds:.0f} s", flush=True)
 

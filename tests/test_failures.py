@@ -9,6 +9,7 @@ from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.failures import (
     FAILURE_CATEGORIES,
     GoalRegion,
+    blocked_move_share,
     categorize,
     categorize_records,
     category_counts,
@@ -30,7 +31,9 @@ def step(t, action=MOVE, detected=False, visible=False, decision="undetected", p
 def record(steps, ended_by, success=False, id=0, room="Kitchen", scene="FloorPlan21", agent="dita"):
     return {"id": id, "key": f"{scene}/{id}", "scene": scene, "room": room, "target": "Mug",
             "index": id, "start": steps[0]["state"], "optimal_length": 4, "max_steps": len(steps),
-            "seed": 1, "agent": agent, "steps": steps, "final_state": steps[-1]["state"],
+            "seed": 1, "agent": agent, "steps": steps,
+            # Where the last action led: Done stays put, a move goes on (blocked only if told).
+            "final_state": steps[-1]["state"] if ended_by == "done" else "9.00|9.00|0|0",
             "success": success, "length": len(steps), "spl": 0.0, "ended_by": ended_by}
 
 
@@ -88,6 +91,34 @@ def test_did_not_approach_wide_goal_region():
     assert categorize(record(steps, "max_steps"), WIDE) == "did_not_approach"
 
 
+def _stuck_steps(blocked_moves: int, free_moves: int):
+    """Undetected first step, then the target detected: ``blocked_moves`` MoveAheads that
+    leave the state as it was, then ``free_moves`` that change it (the last one leads to
+    the record's ``final_state``)."""
+    steps = [step(0)]
+    state = "0.00|0.25|0|0"
+    for t in range(1, 1 + blocked_moves + free_moves):
+        steps.append({**step(t, detected=True), "state": state})
+        if t > blocked_moves:  # a move that went through: the next step is elsewhere
+            state = f"0.00|{0.25 * (t + 1):.2f}|0|0"
+    return steps
+
+
+def test_stuck_on_obstacle_most_moves_after_first_sight_blocked():
+    stuck = record(_stuck_steps(blocked_moves=3, free_moves=1), "max_steps")
+    assert blocked_move_share(stuck) == pytest.approx(3 / 4)  # the last move went through
+    assert categorize(stuck, WIDE) == "stuck_on_obstacle"
+    assert categorize(stuck, NARROW) == "stuck_on_obstacle"  # the agent's error comes first
+    assert categorize(stuck, WIDE, stuck_share=0.8) == "did_not_approach"
+    moving = record(_stuck_steps(blocked_moves=1, free_moves=3), "max_steps")
+    assert blocked_move_share(moving) == pytest.approx(1 / 4)
+    assert categorize(moving, WIDE) == "did_not_approach"
+    # Moves before the first detection do not count; no move after it: no share.
+    turning = record([step(0), step(1, detected=True, action=2)], "max_steps")
+    assert blocked_move_share(turning) is None and categorize(turning, WIDE) == "did_not_approach"
+    assert blocked_move_share(record([step(0), step(1)], "max_steps")) is None
+
+
 def test_never_detected():
     steps = [step(0), step(1), step(2)]
     assert categorize(record(steps, "max_steps"), NARROW) == "never_detected"
@@ -126,6 +157,7 @@ def _mixed_records():
                scene="FloorPlan321"),
         record([step(0, detected=True, visible=True), step(1)], "max_steps", id=3, room="Bedroom",
                scene="FloorPlan321"),
+        record(_stuck_steps(3, 1), "max_steps", id=8, room="Kitchen"),
         record([step(0, detected=True), step(1)], "max_steps", id=4, room="Kitchen", scene="FloorPlan22"),
         record([step(0, detected=True), step(1)], "max_steps", id=5, room="Kitchen"),
         record([step(0), step(1)], "max_steps", id=6, room="Kitchen"),
@@ -141,14 +173,16 @@ def _mixed_records():
 def test_every_failed_episode_gets_exactly_one_category_and_counts_sum():
     records, regions = _mixed_records()
     failures = categorize_records(records, regions)
-    assert failures["id"].tolist() == [0, 1, 2, 3, 4, 5, 6]  # the success is left out
-    assert failures["category"].tolist() == list(FAILURE_CATEGORIES)
+    assert failures["id"].tolist() == [0, 1, 2, 3, 4, 5, 6, 8]  # the success is left out
+    order = {name: index for index, name in enumerate(FAILURE_CATEGORIES)}
+    assert sorted(failures["category"], key=order.get) == list(FAILURE_CATEGORIES)
+    assert failures.set_index("id").loc[8, "category"] == "stuck_on_obstacle"
     counts = category_counts(failures)
     overall = counts[counts["room"] == "all"]
-    assert overall["count"].sum() == 7
+    assert overall["count"].sum() == 8
     assert overall["share"].sum() == pytest.approx(1.0)
     kitchen = counts[counts["room"] == "Kitchen"].set_index("category")
-    assert kitchen["count"].sum() == 5
+    assert kitchen["count"].sum() == 6
     assert kitchen.loc["stopped_too_early", "count"] == 0
     assert examples(failures)["needs_precise_path"] == [4]
 
@@ -163,7 +197,8 @@ def test_report_files_are_written(tmp_path):
     for category in FAILURE_CATEGORIES:
         assert f"`{category}`" in markdown
     table = pd.read_csv(tmp_path / "failures.csv")
-    assert len(table) == 7 and set(table["category"]) == set(FAILURE_CATEGORIES)
+    assert len(table) == 8 and set(table["category"]) == set(FAILURE_CATEGORIES)
+    assert table.set_index("id").loc[8, "blocked_move_share"] == pytest.approx(0.75)
     first = (tmp_path / "failures.png").read_bytes()
     write_failure_report(tmp_path, failures, category_counts(failures), "tiny", 10)
     assert (tmp_path / "failures.png").read_bytes() == first  # byte-stable

@@ -151,3 +151,66 @@ def test_train_refuses_a_scene_list_naming_no_scene(reference_data, cache_dir, t
     assert result.exit_code == 2, result.output
     assert result.stderr.strip().startswith(f"error: {option} ',,' names no scene"), result.stderr
     assert not out.exists()
+
+
+def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, cache_dir, tmp_path):
+    from ditaeval.agents.checkpoints import load_policy, tensors_sha256
+
+    first = tmp_path / "first"
+    train(_options(reference_data, cache_dir, first))
+    start = load_policy(first / "policy.safetensors")
+    # At learning rate 0 the continuation keeps the weights it started from, bit for bit.
+    frozen = tmp_path / "frozen"
+    options = _options(reference_data, cache_dir, frozen, config=SMOKE.with_overrides(learning_rate=0.0))
+    options.init_from = first
+    train(options)
+    kept = load_policy(frozen / "policy.safetensors")
+    assert tensors_sha256(kept.model.state_dict()) == tensors_sha256(start.model.state_dict())
+    record = kept.metadata["training"]["init_from"]
+    assert record == {"path": first.as_posix(), "episodes": start.metadata["steps"]["episodes"],
+                      "policy_sha256": tensors_sha256(start.model.state_dict())}
+    # Seeded init instead: other weights.
+    seeded = tmp_path / "seeded"
+    train(_options(reference_data, cache_dir, seeded, config=SMOKE.with_overrides(learning_rate=0.0)))
+    assert tensors_sha256(load_policy(seeded / "policy.safetensors").model.state_dict()) != record["policy_sha256"]
+
+    straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
+    for out in (straight, interrupted):
+        options = _options(reference_data, cache_dir, out)
+        options.init_from = first
+        if out == straight:
+            train(options)
+            continue
+
+        def stop_after_first_validation(event: dict) -> None:
+            if "validation" in event:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            train(options, stop_after_first_validation)
+    resumed = _options(reference_data, cache_dir, interrupted, resume=True)
+    with pytest.raises(DitaevalError, match="--init-from"):  # resumed without its start
+        train(resumed)
+    resumed.init_from = first
+    train(resumed)
+    assert _files(interrupted) == _files(straight)
+    assert load_policy(interrupted / "policy.safetensors").metadata["training"]["init_from"] == record
+
+
+def test_init_from_refuses_what_it_cannot_start_from(reference_data, cache_dir, tmp_path):
+    first = tmp_path / "first"
+    assert runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--out", str(first)]).exit_code == 0
+    cases = [("no policy.safetensors there", "mjolnir-o", ["--init-from", str(tmp_path / "nowhere")]),
+             ("reads mean boxes, this run largest", "mjolnir-o", ["--init-from", str(first), "--box", "largest"]),
+             ("no judge.safetensors there", "dita", ["--init-from", str(first), "--box", "mean"])]
+    for message, agent, extra in cases:
+        args = _real_args(reference_data, cache_dir)
+        args[args.index("--agent") + 1] = agent
+        if agent == "dita":  # the judge needs frame features: the built-in world has them
+            args = [a for a in args if a != str(reference_data) and a != "--data-dir"]
+            args = [("FloorPlan1" if a == SCENE else a) for a in args]
+        out = tmp_path / message.split()[1]
+        result = runner.invoke(app, ["train", *args, *extra, "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert message in result.stderr and "Traceback" not in result.output
+        assert len(result.stderr.strip().splitlines()) == 1

@@ -140,7 +140,13 @@ def test_paper_preset_is_the_original_setting():
     assert (PAPER.learning_rate, PAPER.amsgrad, PAPER.max_episode_steps) == (1e-4, True, 30)
     assert PAPER.total_episodes == 3_000_000 and PAPER.train_gcn
     assert PAPER.judge_joint_fraction * PAPER.total_episodes == pytest.approx(1_600_000)
-    assert all(c.judge_joint_fraction == PAPER_JOINT_FRACTION for c in PRESETS.values())
+    # Trained from scratch, the judge learns for the paper's share; a continuation throughout.
+    assert all(c.judge_joint_fraction == PAPER_JOINT_FRACTION for name, c in PRESETS.items()
+               if name != "reduced-anneal")
+    anneal = preset("reduced-anneal")
+    assert anneal.judge_joint_fraction == 1.0 and anneal.lr_schedule == "linear"
+    assert anneal.with_overrides(preset="reduced", total_episodes=120_000, lr_schedule="constant",
+                                 judge_joint_fraction=PAPER_JOINT_FRACTION) == preset("reduced")
     with pytest.raises(DitaevalError):
         preset("huge")
     with pytest.raises(DitaevalError):
@@ -260,3 +266,18 @@ def test_truncation_bootstrap_adds_the_discounted_value_where_the_step_limit_cut
     assert (difference[~cut] == 0).all()
     assert (difference[cut] != 0).all()
     assert np.abs(difference[cut]).max() < config.gamma * 100  # a value, not garbage
+
+
+def test_validation_curves_draw_a_continuation_where_it_started(tmp_path):
+    from ditaeval.train import logs
+
+    first, continued = tmp_path / "first", tmp_path / "continued"
+    for out, points in ((first, [(4000, 0.2), (8000, 0.3)]), (continued, [(4000, 0.4)])):
+        logs.start(out)
+        for update, (episodes, sr) in enumerate(points, 1):
+            logs.val_line(out, {"update": update, "episodes": episodes, "sr": sr})
+    assert logs.validation_curves([first, continued]) == [([4000, 8000], [0.2, 0.3]), ([4000], [0.4])]
+    assert logs.validation_curves([first, continued], offsets=[0, 8000]) == [
+        ([4000, 8000], [0.2, 0.3]), ([12000], [0.4])]
+    logs.plot_validation([first, continued], tmp_path / "val.png", offsets=[0, 8000])
+    assert (tmp_path / "val.png").stat().st_size > 0

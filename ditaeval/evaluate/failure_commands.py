@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Json, count, user_errors
+from ditaeval.cliutil import CacheDir, DataDir, Json, count, number, user_errors
 from ditaeval.errors import DitaevalError
 
 
@@ -19,6 +19,10 @@ def failures_command(
         "--narrow-goal-positions", low=0,
         help="A goal region covering at most this many grid positions counts as narrow "
              "(needs_precise_path); default 20 (1.25 m^2).")] = None,
+    stuck_share: Annotated[float | None, number(
+        "--stuck-share", low=0.0, high=1.0,
+        help="A run-out episode whose MoveAhead actions after first sight were blocked at "
+             "least this often is stuck_on_obstacle (0 .. 1); default 0.5.")] = None,
     examples_per_category: Annotated[int, count("--examples", help="Example ids per category.", low=0)] = 5,
     data_dir: DataDir = None, cache_dir: CacheDir = None, as_json: Json = False,
 ) -> None:
@@ -30,6 +34,7 @@ def failures_command(
     from ditaeval.evaluate.failures import (
         CATEGORY_LABELS,
         DEFAULT_NARROW_GOAL_POSITIONS,
+        DEFAULT_STUCK_SHARE,
         FAILURE_CATEGORIES,
         categorize_records,
         category_counts,
@@ -42,10 +47,12 @@ def failures_command(
 
     if narrow_goal_positions is None:
         narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
+    if stuck_share is None:
+        stuck_share = DEFAULT_STUCK_SHARE
     loaded = load_run(run)
     records = list(loaded.records)
     world = loaded.open_world(data_dir, cache_dir)  # the same scenes as the run's, or refused
-    failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions)
+    failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions, stuck_share)
     summary_path = loaded.folder / "summary.json"
     if summary_path.is_file():
         try:
@@ -58,7 +65,8 @@ def failures_command(
             raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
                                 f"{len(failures)}; rerun `ditaeval run --resume` to refresh it")
     counts = category_counts(failures)
-    paths = write_failure_report(loaded.folder, failures, counts, loaded.name, narrow_goal_positions)
+    paths = write_failure_report(loaded.folder, failures, counts, loaded.name, narrow_goal_positions,
+                                 stuck_share)
     if as_json:
         typer.echo(json.dumps({"failures": len(failures), "counts": counts.to_dict("records"),
                                "examples": examples(failures, examples_per_category),
@@ -83,7 +91,7 @@ def failures_command(
                 cells.append(f"{row['count']} ({100 * row['share']:.1f}%)")
             table.add_row(category, *cells, ", ".join(map(str, sample[category])) or "-")
         console.print(table)
-    for number, category in enumerate(FAILURE_CATEGORIES, start=1):
-        console.print(f"[dim]{number}. {category}: {CATEGORY_LABELS[category]}[/]")
+    for position, category in enumerate(FAILURE_CATEGORIES, start=1):
+        console.print(f"[dim]{position}. {category}: {CATEGORY_LABELS[category]}[/]")
     console.print(f"open one with `ditaeval view episode ID --run {run}`; wrote "
                   + ", ".join(p.name for p in paths) + f" in {run}")

@@ -15,7 +15,13 @@ of stopping (the paper's subject), then errors of navigation, refined by the sce
    visible, i.e. farther than 1.5 m (a Done at a visible state is a success).
 4. ``missed_stop``: the episode ran out of steps although the target was visible at some
    step (the agent could have taken Done there and succeeded).
-5. ``needs_precise_path``: the episode ran out of steps, the target was detected at some
+5. ``stuck_on_obstacle``: the episode ran out of steps, the target was detected at some
+   step but never visible, and from the first detection on at least ``stuck_share``
+   (default half) of the agent's MoveAhead actions were blocked: the state did not change
+   (something stood in the way). The agent saw the target and kept walking into what was
+   between them: its observation after a blocked move is the one before it, so a policy
+   that does not remember its last move repeats it.
+6. ``needs_precise_path``: the episode ran out of steps, the target was detected at some
    step but never visible, and the goal region of (scene, target) is narrow: its goal
    states (where the target is visible) cover at most ``narrow_goal_positions`` of the
    scene's 0.25 m grid positions (default 20, i.e. 1.25 m^2: under a fifth of the ~7 m^2
@@ -24,9 +30,9 @@ of stopping (the paper's subject), then errors of navigation, refined by the sce
    close enough (built-in kitchens FloorPlan31-35, generator v3, world seed 0: 4 of 27
    (scene, target) pairs are narrow by this rule, 10-19 positions; the real FloorPlan227:
    none, its goal regions cover 50-117).
-6. ``did_not_approach``: the episode ran out of steps, the target was detected at some
+7. ``did_not_approach``: the episode ran out of steps, the target was detected at some
    step but never visible (and its goal region is not narrow).
-7. ``never_detected``: the episode ran out of steps and the target was never detected.
+8. ``never_detected``: the episode ran out of steps and the target was never detected.
 
 Consequences of the order: an episode that passed a visible state and later took Done
 far from the target is a stopping error (2 or 3), not a missed stop; a judge veto wins
@@ -49,13 +55,14 @@ from ditaeval.evaluate.run_folder import validate_record
 from ditaeval.io import atomic_write_bytes, atomic_write_text
 from ditaeval.world.classes import CLASS_INDEX, ROOM_LABELS, ROOMS
 from ditaeval.world.episodes import goal_states
-from ditaeval.world.scene import DONE, GRID_STEP
+from ditaeval.world.scene import DONE, GRID_STEP, MOVE_AHEAD
 
 FAILURE_CATEGORIES: tuple[str, ...] = (
     "judge_veto",
     "stopped_on_nothing",
     "stopped_too_early",
     "missed_stop",
+    "stuck_on_obstacle",
     "needs_precise_path",
     "did_not_approach",
     "never_detected",
@@ -65,11 +72,27 @@ CATEGORY_LABELS = {
     "stopped_on_nothing": "Done, target not detected",
     "stopped_too_early": "Done, target detected but farther than 1.5 m",
     "missed_stop": "target visible at some step, ran out of steps",
+    "stuck_on_obstacle": "target detected, never visible, most moves after first sight blocked",
     "needs_precise_path": "target seen, narrow goal region never reached",
     "did_not_approach": "target detected, never visible (did not approach)",
     "never_detected": "target never detected",
 }
 DEFAULT_NARROW_GOAL_POSITIONS = 20
+DEFAULT_STUCK_SHARE = 0.5
+
+
+def blocked_move_share(record: dict) -> float | None:
+    """Of the MoveAhead actions from the first step with the target detected on, the share
+    that left the state unchanged (blocked); None when no such move was taken. A step's
+    next state is the next step's ``state``, the last step's the record's ``final_state``."""
+    steps = record["steps"]
+    first = next((t for t, s in enumerate(steps) if s["detected"]), None)
+    if first is None:
+        return None
+    following = [s["state"] for s in steps[1:]] + [record["final_state"]]
+    blocked = [steps[t]["state"] == following[t] for t in range(first, len(steps))
+               if steps[t]["action"] == MOVE_AHEAD]
+    return sum(blocked) / len(blocked) if blocked else None
 
 
 @dataclass(frozen=True)
@@ -102,12 +125,14 @@ def goal_regions(world, records: list[dict]) -> dict[tuple[str, str], GoalRegion
 
 
 def categorize(record: dict, goal_positions: int,
-               narrow_goal_positions: int = DEFAULT_NARROW_GOAL_POSITIONS) -> str:
+               narrow_goal_positions: int = DEFAULT_NARROW_GOAL_POSITIONS,
+               stuck_share: float = DEFAULT_STUCK_SHARE) -> str:
     """The failure category of one failed episode (see the module docstring for the order).
 
     record:                one episodes.jsonl record with ``success == false``
     goal_positions:        grid positions covered by the goal states of (scene, target)
     narrow_goal_positions: a goal region with at most this many positions is narrow
+    stuck_share:           ``blocked_move_share`` from which a run-out episode is stuck
     """
     validate_record(record, f"episode {record.get('id', '?')}")
     if record["success"]:
@@ -134,13 +159,18 @@ def categorize(record: dict, goal_positions: int,
     if visible.any():
         return "missed_stop"
     if detected.any():
+        blocked = blocked_move_share(record)
+        if blocked is not None and blocked >= stuck_share:
+            return "stuck_on_obstacle"
         return "needs_precise_path" if goal_positions <= narrow_goal_positions else "did_not_approach"
     return "never_detected"
 
 
 def categorize_records(records: list[dict], regions: dict[tuple[str, str], GoalRegion],
-                       narrow_goal_positions: int = DEFAULT_NARROW_GOAL_POSITIONS) -> pd.DataFrame:
-    """One row per failed episode: id, key, scene, room, target, agent, category, goal stats."""
+                       narrow_goal_positions: int = DEFAULT_NARROW_GOAL_POSITIONS,
+                       stuck_share: float = DEFAULT_STUCK_SHARE) -> pd.DataFrame:
+    """One row per failed episode: id, key, scene, room, target, agent, category, goal
+    stats, and the share of blocked moves after first sight (empty: none taken)."""
     rows = []
     for record in records:
         if record.get("success"):
@@ -149,13 +179,14 @@ def categorize_records(records: list[dict], regions: dict[tuple[str, str], GoalR
         rows.append({
             "id": int(record["id"]), "key": record.get("key", ""), "scene": record["scene"],
             "room": record["room"], "target": record["target"], "agent": record["agent"],
-            "category": categorize(record, region.positions, narrow_goal_positions),
+            "category": categorize(record, region.positions, narrow_goal_positions, stuck_share),
             "goal_positions": region.positions, "goal_states": region.states,
+            "blocked_move_share": blocked_move_share(record),
             "ended_by": record["ended_by"], "length": int(record.get("length", len(record["steps"]))),
             "optimal_length": int(record.get("optimal_length", -1)),
         })
     columns = ["id", "key", "scene", "room", "target", "agent", "category", "goal_positions",
-               "goal_states", "ended_by", "length", "optimal_length"]
+               "goal_states", "blocked_move_share", "ended_by", "length", "optimal_length"]
     return pd.DataFrame(rows, columns=columns).sort_values("id", kind="stable").reset_index(drop=True)
 
 
@@ -228,7 +259,8 @@ def failure_figure(counts: pd.DataFrame):
 
 
 def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, run_name: str,
-                     narrow_goal_positions: int, per_category: int = 5) -> str:
+                     narrow_goal_positions: int, per_category: int = 5,
+                     stuck_share: float = DEFAULT_STUCK_SHARE) -> str:
     """The markdown page: decision order, counts and shares per room, example ids."""
     lines = [f"# Failure analysis: {run_name}", "",
              f"{len(failures)} failed episodes, one category each, assigned in this order "
@@ -237,7 +269,9 @@ def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, run_name: str
         lines.append(f"{number}. `{category}`: {CATEGORY_LABELS[category]}")
     lines += ["", f"Narrow goal region: at most {narrow_goal_positions} grid positions "
               f"({narrow_goal_positions * GRID_STEP * GRID_STEP:.3f} m^2) where the target is "
-              "visible.", ""]
+              f"visible. Stuck: at least {100 * stuck_share:g}% of the MoveAhead actions from the "
+              "first detection on were blocked (the state did not change); `blocked_move_share` "
+              "in failures.csv.", ""]
     for agent in sorted(counts["agent"].unique()):
         part = counts[counts["agent"] == agent]
         rooms = list(dict.fromkeys(part["room"]))
@@ -261,12 +295,14 @@ def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, run_name: str
 
 
 def write_failure_report(out_dir: Path, failures: pd.DataFrame, counts: pd.DataFrame,
-                         run_name: str, narrow_goal_positions: int) -> list[Path]:
+                         run_name: str, narrow_goal_positions: int,
+                         stuck_share: float = DEFAULT_STUCK_SHARE) -> list[Path]:
     """Write failures.md, failures.csv (per episode), failure_counts.csv and failures.png."""
     out_dir = Path(out_dir)
     paths = [out_dir / "failures.md", out_dir / "failures.csv", out_dir / "failure_counts.csv",
              out_dir / "failures.png"]
-    atomic_write_text(paths[0], failure_markdown(failures, counts, run_name, narrow_goal_positions))
+    atomic_write_text(paths[0], failure_markdown(failures, counts, run_name, narrow_goal_positions,
+                                                 stuck_share=stuck_share))
     atomic_write_text(paths[1], failures.to_csv(index=False, lineterminator="\n"))
     atomic_write_text(paths[2], counts.to_csv(index=False, lineterminator="\n"))
     save_figure(failure_figure(counts), paths[3])

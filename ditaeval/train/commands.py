@@ -40,6 +40,9 @@ TrainScenes = Annotated[str | None, typer.Option(
     "--train-scenes", help="Comma-separated training scenes (default: the train split).")]
 ValScenes = Annotated[str | None, typer.Option(
     "--val-scenes", help="Comma-separated validation scenes (default: the val split).")]
+InitFrom = Annotated[Path | None, typer.Option(
+    "--init-from", help="Start from this checkpoint folder's weights (e.g. checkpoints/dita), with a "
+                        "fresh optimiser: a continuation of a finished training.")]
 
 
 def _scene_list(value: str | None, option: str) -> list[str] | None:
@@ -68,7 +71,8 @@ UNSHAPED_AGENTS = ("tdvn", "scene-prior", "savn")
 
 
 def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
-                   train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1, total_episodes=None):
+                   train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1, total_episodes=None,
+                   init_from=None):
     """The ``TrainOptions`` of ``ditaeval train``'s arguments (checked; the command line the
     checkpoints record)."""
     from ditaeval.train.state import AGENTS, TrainOptions
@@ -96,6 +100,7 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
     command = _command_line([
         ("--agent", agent), ("--preset", preset_name), ("--box", box),
         ("--focal-gamma", focal_gamma), ("--episodes", total_episodes), ("--seed", seed), ("--out", out.as_posix()),
+        ("--init-from", init_from.as_posix() if init_from is not None else None),
         ("--device", device if device != "cpu" else None), ("--dita-shaping", dita_shaping),
         ("--train-scenes", train_scenes), ("--val-scenes", val_scenes),
         ("--data-dir", data_dir), ("--world-seed", world_seed or None),
@@ -104,7 +109,7 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
                         resume=resume, device=device, command=command,
                         data_dir=data_dir, cache_dir=cache_dir, world_seed=world_seed,
                         train_scenes=_scene_list(train_scenes, "--train-scenes"),
-                        val_scenes=_scene_list(val_scenes, "--val-scenes"))
+                        val_scenes=_scene_list(val_scenes, "--val-scenes"), init_from=init_from)
 
 
 @user_errors
@@ -124,6 +129,7 @@ def train_command(
     data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
     processes: Processes = 1,
     total_episodes: TotalEpisodes = None,
+    init_from: InitFrom = None,
 ) -> None:
     """Train a policy (and DITA's judge) with batched PPO or A2C; keep the best by validation SR.
 
@@ -131,7 +137,8 @@ def train_command(
     from ditaeval.train.distributed import launched_size, run_processes
 
     options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
-                             train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes, total_episodes)
+                             train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes, total_episodes,
+                             init_from)
     if processes > 1 and launched_size() > 1:
         raise DitaevalError("--nproc under torchrun: torchrun starts the processes; leave --nproc out")
     if processes > 1:

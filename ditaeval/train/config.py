@@ -2,7 +2,8 @@
 
 ``paper`` is the original setting (ORIGINAL_SYSTEM.md section 5 and the paper's
 Appendix C). ``reduced`` is what fits about 80 minutes on one CPU core and still learns;
-it makes the shipped MJOLNIR-o and DITA checkpoints. ``reduced-72k`` is an earlier
+it makes the shipped MJOLNIR-o and DITA checkpoints. ``reduced-anneal`` continues a
+``reduced`` training from its checkpoint (``--init-from``). ``reduced-72k`` is an earlier
 ``reduced`` (4 PPO epochs, 72k episodes, judge learning rate 1e-4), which made the shipped
 baselines.
 ``smoke`` runs in seconds, for tests.
@@ -125,6 +126,14 @@ REDUCED = TrainConfig(
 # The shipped baselines' preset (their training.json): twice the gradient passes per sample.
 REDUCED_72K = replace(REDUCED, preset="reduced-72k", total_episodes=72_000, ppo_epochs=4, judge_learning_rate=1e-4)
 
+# A continuation of a finished ``reduced`` training, started from its checkpoint
+# (``ditaeval train --preset reduced-anneal --init-from checkpoints/dita``): 30k more
+# episodes with the learning rate falling linearly to 0 (``reduced``'s validation curves are
+# flat over their last third at the constant rate), the judge learning throughout (the
+# released code never freezes it). reports/training shows what it changed.
+REDUCED_ANNEAL = replace(REDUCED, preset="reduced-anneal", total_episodes=30_000, lr_schedule="linear",
+                         judge_joint_fraction=1.0)
+
 SMOKE = TrainConfig(
     preset="smoke",
     total_episodes=64,
@@ -139,7 +148,7 @@ SMOKE = TrainConfig(
     val_batch_size=32,
 )
 
-PRESETS: dict[str, TrainConfig] = {c.preset: c for c in (REDUCED, REDUCED_72K, PAPER, SMOKE)}
+PRESETS: dict[str, TrainConfig] = {c.preset: c for c in (REDUCED, REDUCED_ANNEAL, REDUCED_72K, PAPER, SMOKE)}
 
 
 def preset(name: str) -> TrainConfig:

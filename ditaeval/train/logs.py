@@ -114,8 +114,23 @@ def write_tables_and_figures(out: Path) -> None:
     plot_validation([out], folder / "val_sr.png")
 
 
-def plot_validation(runs: Sequence[Path], path: Path, labels: Sequence[str] | None = None) -> None:
-    """Validation SR over training episodes, one line per run (e.g. per seed; Fig. 6)."""
+def validation_curves(runs: Sequence[Path], offsets: Sequence[int] | None = None
+                      ) -> list[tuple[list[int], list[float]]]:
+    """Per run (its ``logs/val.jsonl``): training episodes and validation SR of each
+    validation; ``offsets``: episodes trained before each run (a continuation's
+    ``--init-from`` checkpoint), added to its episodes so it lines up where it started."""
+    curves = []
+    for index, run in enumerate(runs):
+        records = read(Path(run), "val")
+        offset = offsets[index] if offsets else 0
+        curves.append(([offset + r["episodes"] for r in records], [r["sr"] for r in records]))
+    return curves
+
+
+def plot_validation(runs: Sequence[Path], path: Path, labels: Sequence[str] | None = None,
+                    offsets: Sequence[int] | None = None) -> None:
+    """Validation SR over training episodes, one line per run (e.g. per seed; Fig. 6);
+    ``offsets`` as ``validation_curves``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,13 +138,11 @@ def plot_validation(runs: Sequence[Path], path: Path, labels: Sequence[str] | No
 
     figure, axis = plt.subplots(figsize=(6, 3.5))
     drawn = False
-    for index, run in enumerate(runs):
-        records = read(Path(run), "val")
-        if not records:
+    for index, (episodes, sr) in enumerate(validation_curves(runs, offsets)):
+        if not episodes:
             continue
-        label = labels[index] if labels else Path(run).name
-        axis.plot([r["episodes"] for r in records], [r["sr"] for r in records], marker="o",
-                  markersize=3, label=label)
+        label = labels[index] if labels else Path(runs[index]).name
+        axis.plot(episodes, sr, marker="o", markersize=3, label=label)
         drawn = True
     if not drawn:
         plt.close(figure)

@@ -56,6 +56,10 @@ class TrainOptions:
     world_seed: int = 0
     train_scenes: list[str] | None = None  # None: the world's train split
     val_scenes: list[str] | None = None  # None: the world's val split
+    # A checkpoint folder (policy.safetensors, + judge.safetensors for dita) whose weights
+    # the run starts from instead of its seeded init: a continuation of a finished training
+    # with a fresh optimiser, fresh episodes and this config (e.g. an annealed learning rate).
+    init_from: Path | None = None
 
     @property
     def box(self) -> str:
@@ -76,6 +80,7 @@ class Setup:
     prior: RelationPrior
     rewards: RewardConfig
     device: torch.device
+    init_from: dict | None = None  # the checkpoint the weights started from (``warm_start``)
 
 
 @dataclass
@@ -176,16 +181,59 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
     return learner
 
 
+WARM_START_AGENTS = ("mjolnir-o", "dita")
+
+
+def warm_start(options: TrainOptions, learner: Learner, setup: Setup) -> dict:
+    """Load ``options.init_from``'s weights into the freshly built ``learner`` (its optimiser
+    state stays fresh); refuse a checkpoint of another network, box rule, class embeddings
+    or judge config with a one-line error. Returns what the checkpoints record of it."""
+    from ditaeval.agents.checkpoints import load_judge, load_policy, tensors_sha256
+    from ditaeval.agents.embeddings import embedding_hash
+
+    folder = Path(options.init_from)
+    if options.agent not in WARM_START_AGENTS:
+        raise DitaevalError(f"--init-from: only {' and '.join(WARM_START_AGENTS)} start from a checkpoint")
+    policy_path = folder / "policy.safetensors"
+    if not policy_path.is_file():
+        raise DitaevalError(f"--init-from {folder}: no policy.safetensors there; give a checkpoint "
+                            f"folder such as checkpoints/{options.agent}")
+    policy = load_policy(policy_path)
+    if policy.box_rule != options.box:
+        raise DitaevalError(f"--init-from {folder}: its policy reads {policy.box_rule} boxes, this run "
+                            f"{options.box}; pass --box {policy.box_rule} or another checkpoint")
+    if embedding_hash(setup.embeddings) != policy.metadata.get("embedding_sha256"):
+        raise DitaevalError(f"--init-from {folder}: its policy was trained on other class embeddings "
+                            f"than this world's")
+    learner.policy.load_state_dict(policy.model.state_dict())
+    record = {"path": folder.as_posix(), "policy_sha256": tensors_sha256(policy.model.state_dict()),
+              "episodes": policy.metadata.get("steps", {}).get("episodes")}
+    if learner.judge is not None:
+        judge_path = folder / "judge.safetensors"
+        if not judge_path.is_file():
+            raise DitaevalError(f"--init-from {folder}: no judge.safetensors there; dita starts from "
+                                f"a dita checkpoint folder")
+        judge = load_judge(judge_path, learner.judge.config.frame_dim,
+                           embedding_sha256=policy.metadata.get("embedding_sha256"))
+        if judge.model.config != learner.judge.config:
+            raise DitaevalError(f"--init-from {folder}: its judge has another config than this "
+                                f"preset's (area scale, box geometry); use a matching preset")
+        learner.judge.load_state_dict(judge.model.state_dict())
+        record["judge_sha256"] = tensors_sha256(judge.model.state_dict())
+    return record
+
+
 def resume_payload(options: TrainOptions, learner: Learner, counters: Counters,
-                   validations: list[dict]) -> dict:
-    """Everything ``--resume`` needs to continue exactly where the run stopped."""
+                   validations: list[dict], init_from: dict | None = None) -> dict:
+    """Everything ``--resume`` needs to continue exactly where the run stopped (``init_from``:
+    the warm start's record, ``Setup.init_from``)."""
     payload = {"policy": learner.policy.state_dict(), "optimizer": learner.optimizer.state_dict(),
                "envs": learner.envs.state_dict(), "h": learner.hidden[0].cpu(),
                "c": learner.hidden[1].cpu(), "prev_probs": learner.prev_probs.cpu(),
                "rng": json.dumps(learner.rng.bit_generator.state),
                "counters": json.dumps(asdict(counters)), "validations": json.dumps(validations),
                "config": dumps_json(options.config.to_json()), "agent": options.agent,
-               "box_rule": options.box, "seed": options.seed}
+               "box_rule": options.box, "seed": options.seed, "init_from": json.dumps(init_from)}
     if isinstance(learner.forward, SavnForward):  # the episodes' adaptations
         payload["savn"] = learner.forward.state()
     if learner.judge is not None:
@@ -195,13 +243,19 @@ def resume_payload(options: TrainOptions, learner: Learner, counters: Counters,
     return payload
 
 
-def restore(options: TrainOptions, learner: Learner, device: torch.device) -> tuple[Counters, list[dict]]:
-    """Load the resume state into ``learner``; refuse one made with other settings."""
+def restore(options: TrainOptions, learner: Learner, device: torch.device
+            ) -> tuple[Counters, list[dict], dict | None]:
+    """Load the resume state into ``learner``; refuse one made with other settings. Returns
+    the counters, the validations so far and the warm start's record (None: seeded init)."""
     state = load_resume(Path(options.out) / RESUME_FILE)
+    init_from = json.loads(state.get("init_from", "null"))
+    started_from = None if init_from is None else init_from["path"]
+    asked_from = None if options.init_from is None else Path(options.init_from).as_posix()
     if state["config"] != dumps_json(options.config.to_json()) or state["agent"] != options.agent \
-            or state["box_rule"] != options.box or int(state["seed"]) != options.seed:
+            or state["box_rule"] != options.box or int(state["seed"]) != options.seed \
+            or started_from != asked_from:
         raise DitaevalError(f"{options.out}: was trained with other settings (agent, preset, box, "
-                            f"seed); resume with the same ones, or use a new --out")
+                            f"seed, --init-from); resume with the same ones, or use a new --out")
     learner.policy.load_state_dict(state["policy"])
     learner.optimizer.load_state_dict(state["optimizer"])
     if learner.judge is not None:
@@ -214,4 +268,4 @@ def restore(options: TrainOptions, learner: Learner, device: torch.device) -> tu
     learner.hidden = (state["h"].to(device), state["c"].to(device))
     learner.prev_probs = state["prev_probs"].to(device)
     learner.rng.bit_generator.state = json.loads(state["rng"])
-    return Counters(**json.loads(state["counters"])), json.loads(state["validations"])
+    return Counters(**json.loads(state["counters"])), json.loads(state["validations"]), init_from

@@ -70,6 +70,7 @@ from ditaeval.train.state import (
     build_setup,
     restore,
     resume_payload,
+    warm_start,
 )
 from ditaeval.train.validation import checkpoint_metadata, save_checkpoint, validate
 from ditaeval.world.scene import DONE
@@ -418,7 +419,7 @@ def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, co
         save_checkpoint(out, learner.policy, learner.judge, options.box, setup.prior,
                         setup.embeddings, checkpoint_metadata(options, setup, counters,
                                                               validations, val))
-    save_resume(out / RESUME_FILE, resume_payload(options, learner, counters, validations))
+    save_resume(out / RESUME_FILE, resume_payload(options, learner, counters, validations, setup.init_from))
     logs.write_tables_and_figures(out)
     if progress is not None:
         progress({"validation": val})
@@ -454,10 +455,12 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
     if writes:
         out.mkdir(parents=True, exist_ok=True)
     if options.resume:
-        counters, validations = restore(options, learner, device)
+        counters, validations, setup.init_from = restore(options, learner, device)
         if writes:
             logs.truncate(out, counters.updates)
     else:
+        if options.init_from is not None:
+            setup.init_from = warm_start(options, learner, setup)
         learner.envs.start(learner.envs.rows, learner.rng)
         if writes:
             logs.start(out)

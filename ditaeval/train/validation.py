@@ -67,7 +67,8 @@ def checkpoint_metadata(options: TrainOptions, setup: Setup, counters: Counters,
                          "config": config.to_json(), "box_rule": options.box,
                          "world": setup.world.describe(setup.train_names),
                          "train_scenes": setup.train_names, "val_scenes": setup.val_names,
-                         "val_episodes": len(setup.val_specs), "validations": validations},
+                         "val_episodes": len(setup.val_specs), "validations": validations,
+                         **({"init_from": setup.init_from} if setup.init_from is not None else {})},
             "steps": {name: getattr(counters, name)
                       for name in ("updates", "env_steps", "episodes", "judge_updates", "judge_samples")},
             "validation": val or {}}

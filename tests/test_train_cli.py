@@ -37,6 +37,13 @@ def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = Fa
                         train_scenes=[SCENE], val_scenes=[SCENE])
 
 
+def _stop_after_first_validation(event: dict) -> None:
+    """A training's progress callback that interrupts it as a Ctrl-C would, once its first
+    validation (and resume state) is saved."""
+    if "validation" in event:
+        raise KeyboardInterrupt
+
+
 def _files(out: Path) -> dict[str, bytes]:
     """The checkpoint and the logs of a finished training (bytes)."""
     names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl", "logs/train.csv"]
@@ -96,13 +103,8 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
     train(_options(reference_data, cache_dir, straight, config=config))
 
     interrupted = tmp_path / "interrupted"
-
-    def stop_after_first_validation(event: dict) -> None:
-        if "validation" in event:
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        train(_options(reference_data, cache_dir, interrupted, config=config), stop_after_first_validation)
+        train(_options(reference_data, cache_dir, interrupted, config=config), _stop_after_first_validation)
     partial = read_jsonl(interrupted / "logs" / "val.jsonl")
     assert len(partial) == 1 and (interrupted / "resume.pt").is_file()
     # A damaged training state is refused with one line (torch.load alone would load it).
@@ -175,19 +177,13 @@ def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, 
     assert tensors_sha256(load_policy(seeded / "policy.safetensors").model.state_dict()) != record["policy_sha256"]
 
     straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
-    for out in (straight, interrupted):
-        options = _options(reference_data, cache_dir, out)
-        options.init_from = first
-        if out == straight:
-            train(options)
-            continue
-
-        def stop_after_first_validation(event: dict) -> None:
-            if "validation" in event:
-                raise KeyboardInterrupt
-
-        with pytest.raises(KeyboardInterrupt):
-            train(options, stop_after_first_validation)
+    options = _options(reference_data, cache_dir, straight)
+    options.init_from = first
+    train(options)
+    options = _options(reference_data, cache_dir, interrupted)
+    options.init_from = first
+    with pytest.raises(KeyboardInterrupt):
+        train(options, _stop_after_first_validation)
     resumed = _options(reference_data, cache_dir, interrupted, resume=True)
     with pytest.raises(DitaevalError, match="--init-from"):  # resumed without its start
         train(resumed)

@@ -90,11 +90,15 @@ class FrameFeatures:
         if self._rows is None:
             self._rows = self._read_all()
         out = np.array(self._rows[ids], dtype=np.float32)
-        finite = np.isfinite(out).all(axis=1)
-        if not finite.all():  # an edited array file; the hdf5 rows were checked
+        self._require_finite(out, ids)  # an edited array file; the hdf5 rows were checked
+        return out
+
+    def _require_finite(self, rows: np.ndarray, ids: np.ndarray) -> None:
+        """Refuse ``rows`` [n, dim] (of the states ``ids`` [n]) if one holds NaN or inf."""
+        finite = np.isfinite(rows).all(axis=1)
+        if not finite.all():
             bad = self.state_keys[int(ids[np.argmin(finite)])]
             raise self._error(f"the features of state {bad} hold NaN or infinite values")
-        return out
 
     @classmethod
     def from_rows(cls, path: Path, state_keys: tuple[str, ...], rows: np.ndarray,
@@ -106,10 +110,7 @@ class FrameFeatures:
         features = cls(path, state_keys, rows.shape[-1], array_path)
         if rows.ndim != 2 or rows.shape[0] != len(state_keys):
             raise features._error(f"feature rows of shape {rows.shape} for {len(state_keys)} states")
-        finite = np.isfinite(rows).all(axis=1)
-        if not finite.all():
-            raise features._error(f"the features of state {state_keys[int(np.argmin(finite))]} "
-                                  f"hold NaN or infinite values")
+        features._require_finite(rows, np.arange(len(state_keys)))
         features._rows = features._kept(rows)
         return features
 

@@ -7,10 +7,8 @@ dependencies (torch, viser, matplotlib) inside the commands, so ``--help`` stays
 
 from __future__ import annotations
 
-import typer
-
 from ditaeval.agents.commands import checkpoints_app
-from ditaeval.cliutil import OneLineUsageErrors
+from ditaeval.cliutil import App, OneLineUsageErrors
 from ditaeval.evaluate.ablate_commands import ablate_app
 from ditaeval.evaluate.commands import compare_command, report_command, run_command, table_command
 from ditaeval.evaluate.failure_commands import failures_command
@@ -18,7 +16,7 @@ from ditaeval.train.commands import sweep_app, train_command
 from ditaeval.viewer.commands import view_app
 from ditaeval.world.commands import episodes_command, world_app
 
-app = typer.Typer(cls=OneLineUsageErrors, no_args_is_help=True, add_completion=False,
+app = App(cls=OneLineUsageErrors, no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False,
                   help="Train, evaluate and explain object-navigation agents that learn when to stop.")
 

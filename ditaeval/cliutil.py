@@ -8,12 +8,13 @@ import, so a wrong value is one line and exit code 2 within a fraction of a seco
 from __future__ import annotations
 
 import functools
+import re
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from typer.core import TyperGroup
+from typer.core import TyperCommand, TyperGroup
 
 from ditaeval.errors import DitaevalError
 
@@ -70,6 +71,28 @@ class OneLineUsageErrors(TyperGroup):
         sys.exit(code if isinstance(code, int) else 0)
 
 
+class PlainUsageCommand(TyperCommand):
+    """A command whose usage line names its arguments in capitals (``RUN_A RUN_B``), as click
+    and argparse do, instead of typer's ``{run_a}``."""
+
+    def collect_usage_pieces(self, ctx) -> list[str]:
+        return [re.sub(r"^\{(.+)\}", lambda match: match.group(1).upper(), piece)
+                for piece in super().collect_usage_pieces(ctx)]
+
+
+class App(typer.Typer):
+    """``typer.Typer`` with the project's help: click's plain formatter (it wraps at the
+    terminal's width, at most 80 columns, and never cuts an option name or a default, where
+    the rich boxes did) and ``PlainUsageCommand`` usage lines."""
+
+    def __init__(self, **kwargs):
+        kwargs.setdefault("rich_markup_mode", None)
+        super().__init__(**kwargs)
+
+    def command(self, *args, cls=PlainUsageCommand, **kwargs):
+        return super().command(*args, cls=cls, **kwargs)
+
+
 # -- numeric options: range and finiteness, checked while parsing ------------------------------
 SEED_MAX = 2**32 - 1
 """Seeds are one 32-bit word of a numpy SeedSequence: a larger one would alias a smaller one."""
@@ -107,8 +130,12 @@ MAX_PROCESSES = 1024
 Processes = Annotated[int, count("--nproc", help="Training processes on this machine, joined by torch.distributed "
                                             f"(1 .. {MAX_PROCESSES}; they split the episodes).",
                                  high=MAX_PROCESSES)]
+# One range per quantity, for every command that takes it (an option or a sweep's values).
+THRESHOLD_RANGE = (0.0, 2.0)  # p_d + p_lambda lies in 0 .. 2
+FOCAL_GAMMA_RANGE = (0.0, 10.0)
 Threshold = Annotated[float, number("--threshold", help="dita: Done when detected and p_d + p_lambda "
-                                                        ">= this (0 .. 2).", low=0.0, high=2.0)]
+                                                        ">= this (0 .. 2).", low=THRESHOLD_RANGE[0],
+                                    high=THRESHOLD_RANGE[1])]
 
 
 DataDir = Annotated[Path | None, typer.Option(
@@ -121,3 +148,24 @@ EngineName = Annotated[str, typer.Option(
 Address = Annotated[str | None, typer.Option(
     "--address", help="Ray cluster to run the cells on (auto or HOST:PORT; default: a local "
                       "instance with this machine's CPUs).")]
+
+
+# -- scene lists: one form in every command ------------------------------------------------------
+def scenes_option(flag: str, help: str):
+    """A scene-list option: comma-separated names, and the flag may repeat (``--scenes A,B``
+    is ``--scenes A --scenes B``); read it with ``scene_list``."""
+    return typer.Option(flag, help=f"{help} Comma-separated; the flag may repeat.", metavar="SCENES")
+
+
+Scenes = Annotated[list[str] | None, scenes_option("--scenes", help="Only these scenes.")]
+
+
+def scene_list(values: list[str] | None, flag: str = "--scenes") -> list[str] | None:
+    """The scene names of a scene-list option (``None``: the option was not given)."""
+    if values is None:
+        return None
+    names = [name.strip() for value in values for name in value.split(",") if name.strip()]
+    if not names:  # an empty list would silently mean "the whole split"
+        raise DitaevalError(f"{flag} {','.join(values)!r} names no scene; give comma-separated scenes, "
+                            f"e.g. FloorPlan1,FloorPlan2, or leave the option out for the split")
+    return names

@@ -132,3 +132,39 @@ def exclusive_folder(folder: str | os.PathLike, what: str) -> Iterator[Path]:
         raise
     finally:
         handle.close()
+
+
+def portable_path(path: str | os.PathLike) -> str:
+    """``path`` as a record should hold it: relative to the working folder when it lies
+    inside it (a manifest or a checkpoint then names no machine's absolute path), else as
+    given."""
+    path = Path(path)
+    if path.is_absolute():
+        with contextlib.suppress(ValueError):
+            return path.relative_to(Path.cwd()).as_posix()
+    return path.as_posix()
+
+
+# Files that mark a folder as a command's own (a run, a training, a sweep or an ablation):
+# another command's --out may not write into it.
+OWNED_FOLDER_MARKERS = {"manifest.json": "run", "episodes.jsonl": "run", "training.json": "training",
+                        "resume.pt": "training", "sweep.json": "sweep or ablation"}
+
+
+def check_output_file(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """``path`` if a command may write its file there, else a one-line error: what is at the
+    path must be a regular file or nothing (``os.replace`` would turn a device, a FIFO or a
+    link into a regular file, and a folder cannot be replaced), and its folder must not be a
+    run, training, sweep or ablation folder (the file would mix with, or replace, its own)."""
+    from ditaeval.errors import DitaevalError
+
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        kind = ("a link" if path.is_symlink() else "a folder" if path.is_dir()
+                else "a device, FIFO or socket")
+        raise DitaevalError(f"{flag} {path}: is {kind}, not a file; give the path of a file to write")
+    for marker, kind in OWNED_FOLDER_MARKERS.items():
+        if (path.parent / marker).is_file():
+            raise DitaevalError(f"{flag} {path}: {path.parent} is a {kind} folder ({marker}); write the file "
+                                f"elsewhere, so nothing of the {kind} is replaced")
+    return path

@@ -3,10 +3,9 @@
 glibc's allocator keeps freed blocks of its heaps for reuse instead of returning them.
 A training update allocates and frees many large tensors whose sizes change from one
 minibatch to the next (the number of unique detection patterns varies), so the heaps
-fragment and the resident size of a ``reduced`` training grew by about 0.5 GB per
-thousand episodes while little of it was in use: on a running training
-``malloc_trim(0)`` took it from 8.8 GB to 2.7 GB. Calling it once per update keeps the
-resident size near what is live; it does not touch any value, so results are unchanged.
+fragment and the resident size of a long training grows while little of it is in use
+(measured in docs/SCALING.md, "Memory"). Calling ``malloc_trim(0)`` once per update keeps
+the resident size near what is live; it does not touch any value, so results are unchanged.
 """
 
 from __future__ import annotations

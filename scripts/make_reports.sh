@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerate reports/ from the shipped checkpoints (the figures quoted in the README).
+# Regenerate reports/ from the shipped checkpoints (the figures quoted in README.md and reports/README.md).
 # Runs go to runs/ (not committed); the markdown, CSV and figures are copied to reports/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,7 +38,7 @@ ditaeval compare runs/dita-test-s0 runs/servo-test-s0 --out reports/compare-serv
 for agent in dita mjolnir-o mjolnir-o+oracle-stop $baselines; do
   ditaeval failures "runs/$agent-test-s0"
   mkdir -p "reports/failures/$agent"
-  cp runs/$agent-test-s0/failure* "reports/failures/$agent/"
+  cp runs/$agent-test-s0/failure* runs/$agent-test-s0/action_mix.csv "reports/failures/$agent/"
 done
 ditaeval ablate threshold --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-threshold
 ditaeval ablate box --per-scene "${ABLATE_PER_SCENE:-10}" --out runs/ablate-box

@@ -1,21 +1,90 @@
-"""Validation SR over training for several training folders (paper Fig. 6, one line per seed).
+"""Validation SR over training for several seeds per agent (paper Fig. 6): every seed's curve,
+their mean and the band from the lowest to the highest seed.
 
-    python scripts/plot_seeds.py OUT.png checkpoints/dita runs/seeds/dita-s1 runs/seeds/dita-s2
+    python scripts/plot_seeds.py OUT.png runs/seeds/dita runs/seeds/mjolnir-o
+    python scripts/plot_seeds.py OUT.png dita=checkpoints/dita,runs/seeds/dita/seed-1,runs/seeds/dita/seed-2
+
+Each argument after OUT.png is one agent: NAME=TRAINING_DIR[,TRAINING_DIR...] (each a
+`ditaeval train --out` folder with logs/val.jsonl), or a folder whose seed-<k>/ subfolders are
+its seeds (the agent named after the folder, seeds in the order of k), or one training folder
+(an agent of one seed, as this script took before). The mean and the band
+are drawn where every seed has validated: each seed's curve is interpolated linearly onto the
+first seed's validation points in that range.
 """
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
-from ditaeval.train.logs import plot_validation
+import numpy as np
+
+from ditaeval.evaluate.failures import save_figure
+from ditaeval.evaluate.sweep import pyplot
+from ditaeval.train.logs import validation_curves
+
+SEED_FOLDER = re.compile(r"seed-(\d+)")
+
+Curve = tuple[list[int], list[float]]  # (training episodes, validation SR) of one seed
+
+
+def agent_seeds(argument: str) -> tuple[str, list[Path]]:
+    """One agent's name and training folders: NAME=DIR[,DIR...], a folder of seed-<k>/, or one
+    training folder."""
+    name, equals, folders = argument.partition("=")
+    if equals:
+        return name, [Path(folder) for folder in folders.split(",") if folder]
+    root = Path(argument)
+    if (root / "logs" / "val.jsonl").is_file():
+        return root.name, [root]
+    seeds = sorted((int(match.group(1)), path) for path in root.glob("seed-*")
+                   if path.is_dir() and (match := SEED_FOLDER.fullmatch(path.name)))
+    if not seeds:
+        sys.exit(f"{root}: no seed-<k>/ folders; give NAME=TRAINING_DIR[,TRAINING_DIR...] instead")
+    return root.name, [path for _, path in seeds]
+
+
+def seed_band(curves: list[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """x, mean, low, high (float [P] each): the seeds' SR at the first curve's episodes within
+    the range every curve covers (linear interpolation), their mean, minimum and maximum.
+    Curves without a validation are left out; empty arrays when nothing overlaps."""
+    drawn = [(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)) for x, y in curves if x]
+    if not drawn:
+        return (np.empty(0),) * 4
+    start, end = max(x[0] for x, _ in drawn), min(x[-1] for x, _ in drawn)
+    grid = drawn[0][0][(drawn[0][0] >= start) & (drawn[0][0] <= end)]
+    values = np.stack([np.interp(grid, x, y) for x, y in drawn])  # [seeds, P]
+    return grid, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+
+
+def seeds_figure(agents: list[tuple[str, list[Path]]]):
+    """Per agent (a colour each): every seed's validation SR thin, the mean bold, the min-max band."""
+    plt = pyplot()
+    figure, axis = plt.subplots(figsize=(7, 4))
+    for index, (name, folders) in enumerate(agents):
+        colour = f"C{index}"
+        curves = validation_curves(folders)
+        for episodes, sr in curves:
+            axis.plot(episodes, sr, color=colour, alpha=0.35, linewidth=0.8)
+        x, mean, low, high = seed_band(curves)
+        seeds = sum(1 for episodes, _ in curves if episodes)
+        axis.fill_between(x, low, high, color=colour, alpha=0.18, linewidth=0)
+        axis.plot(x, mean, color=colour, linewidth=2, label=f"{name}: mean of {seeds} seed(s), band min-max")
+    axis.set_xlabel("training episodes")
+    axis.set_ylabel("validation SR")
+    axis.set_ylim(0, 1)
+    axis.set_title("Validation success rate over training seeds")
+    axis.legend(frameon=False, fontsize=8)
+    figure.tight_layout()
+    return figure
 
 
 def main() -> None:
     if len(sys.argv) < 3:
         sys.exit(__doc__)
-    out, runs = Path(sys.argv[1]), [Path(p) for p in sys.argv[2:]]
-    plot_validation(runs, out, labels=[str(p) for p in runs])
+    out = Path(sys.argv[1])
+    save_figure(seeds_figure([agent_seeds(argument) for argument in sys.argv[2:]]), out)
     print(f"wrote {out}")
 
 

@@ -1,10 +1,12 @@
-"""Shared fixtures. Every test session uses a fresh cache folder (built-in scenes are
-generated once per session and shared by all tests)."""
+"""Shared fixtures. Every test session uses a fresh private cache folder (built-in scenes
+are generated once per session and shared by all tests), never the user's
+``$DITAEVAL_CACHE``; ``DITAEVAL_TEST_CACHE=DIR`` names a folder to keep between sessions."""
 
 from __future__ import annotations
 
 import gzip
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -15,8 +17,15 @@ FIXTURE = Path(__file__).resolve().parent / "data" / "thor_v1_offline_data"
 
 def pytest_configure(config):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    if "DITAEVAL_CACHE" not in os.environ:
-        os.environ["DITAEVAL_CACHE"] = tempfile.mkdtemp(prefix="ditaeval-test-cache-")
+    kept = os.environ.get("DITAEVAL_TEST_CACHE")
+    os.environ["DITAEVAL_CACHE"] = kept or tempfile.mkdtemp(prefix="ditaeval-test-cache-")
+    config.private_cache = None if kept else os.environ["DITAEVAL_CACHE"]
+
+
+def pytest_unconfigure(config):
+    private = getattr(config, "private_cache", None)
+    if private:  # the session's scenes: a few hundred MB that nothing else reads
+        shutil.rmtree(private, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

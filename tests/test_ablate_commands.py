@@ -147,7 +147,7 @@ def test_gamma_ablation_refuses_an_unknown_area_scale(tmp_path):
     assert result.exit_code == 2 and "--area-scale" in result.stderr and not (tmp_path / "g").exists()
 
 
-@pytest.mark.parametrize("values", ["1:inf:1", "1,,2"])
+@pytest.mark.parametrize("values", ["1:inf:1", "1,,2", "-1,1.5", "1.5,3"])
 def test_threshold_sweep_bad_values_are_one_line(tmp_path, reference_data, values):
     out = tmp_path / "sweep"
     args = ["ablate", "threshold", "--values", values, "--data-dir", reference_data,
@@ -186,3 +186,12 @@ def test_gamma_judges_read_box_geometry_when_asked():
     plain = JudgeTraining(epochs=1, batch=4, area_scale="log")
     assert training.judge_key() != plain.judge_key()
     assert training.collect_settings() != plain.collect_settings()  # other judge inputs: other states cache
+
+
+@pytest.mark.parametrize("values", ["1000", "-0.5,1"])
+def test_gamma_values_take_the_bounds_of_train_focal_gamma(tmp_path, values):
+    out = tmp_path / "gamma"
+    result = CliRunner().invoke(app, ["ablate", "gamma", "--values", values, "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip() == f"error: --values '{values}': every value must lie in 0 .. 10", result.stderr
+    assert not out.exists()

@@ -151,6 +151,20 @@ def test_an_interrupted_ablation_resumes_to_identical_files(ablation, tmp_path, 
     assert folder_bytes(half) == folder_bytes(out)
 
 
+def test_summary_of_one_ablation_is_its_decomposition(ablation, tmp_path):
+    """`ablate summary` of the one real folder: one seed on one test scene, so each term's
+    per-seed value and mean are judge_decomposition.csv's, and the seed interval is a point."""
+    _, out = ablation
+    invoke("ablate", "summary", out, "--out", tmp_path)
+    parts = pd.read_csv(out / "judge_decomposition.csv")
+    seeds = pd.read_csv(tmp_path / "judge_seeds.csv")
+    assert seeds["term"].tolist() == parts["term"].tolist()
+    for metric in ("sr", "spl"):
+        np.testing.assert_allclose(seeds[f"{metric}_seed_0"], parts[metric], atol=2e-6)
+        np.testing.assert_allclose(seeds[metric], parts[metric], atol=2e-6)
+        np.testing.assert_allclose(seeds[f"{metric}_low"], seeds[f"{metric}_high"], atol=1e-12)
+
+
 def test_bad_split_is_one_line(tmp_path):
     result = CliRunner().invoke(app, ["ablate", "judge", "--split", "train", "--out", str(tmp_path / "j")])
     assert result.exit_code == 2 and result.stderr.startswith("error: --split")

@@ -14,8 +14,9 @@ from pathlib import Path
 import ditaeval
 
 PACKAGE_ROOT = Path(ditaeval.__file__).resolve().parent
-SHARED = {"ditaeval", "ditaeval.io", "ditaeval.errors", "ditaeval.cliutil", "ditaeval.native_memory"}
-LAYERS = ("world", "agents", "evaluate", "train", "viewer")
+SHARED = {"ditaeval", "ditaeval.io", "ditaeval.errors", "ditaeval.cliutil", "ditaeval.native_memory",
+          "ditaeval.lifetime"}
+LAYERS = ("world", "agents", "evaluate", "train", "viewer", "gym")
 # layer -> the layers it may import (besides itself and the shared modules)
 ALLOWED = {
     "world": set(),
@@ -23,6 +24,7 @@ ALLOWED = {
     "evaluate": {"world", "agents"},
     "viewer": {"world", "agents", "evaluate"},
     "train": {"world", "agents", "evaluate"},
+    "gym": {"world", "agents", "train"},  # the gymnasium environments: train's reward
     "shared": set(),
 }
 
@@ -34,7 +36,7 @@ def module_name(path: Path, root: Path) -> str:
 
 
 def layer_of(module: str) -> str | None:
-    """world / agents / evaluate / train / viewer, "shared", "cli", or None (not ditaeval's)."""
+    """world / agents / evaluate / train / viewer / gym, "shared", "cli", or None (not ditaeval's)."""
     parts = module.split(".")
     if parts[0] != "ditaeval":
         return None

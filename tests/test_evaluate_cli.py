@@ -166,6 +166,27 @@ def test_a_failing_evaluation_process_is_one_line(cache_dir, tmp_path):
         processes.evaluate_in_processes(world, shipped.make_agent("random", 8, {}, 1.5), recipe, specs, 8, 2)
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_progress_hears_of_episodes_as_they_end_and_the_file_gets_them_in_order(cache_dir, jobs):
+    """A long early episode holds back the in-order records; the progress display does not wait."""
+    from ditaeval.evaluate.rollout import evaluate_episodes
+    from ditaeval.world.source import World
+
+    world = World.open(None, cache_dir)
+    specs = sample_episodes(world, ["FloorPlan227"], 24, 0)
+    agent = shipped.make_agent("random", 8, {}, 1.5)
+    recipe = processes.AgentRecipe("random", {}, 1.5, None, cache_dir, 0)
+    in_order, as_they_end = [], []
+    if jobs == 1:
+        evaluate_episodes(world, specs, agent, 8, on_record=in_order.append, on_finished=as_they_end.append)
+    else:
+        processes.evaluate_in_processes(world, agent, recipe, specs, 8, jobs, on_record=in_order.append,
+                                        on_finished=as_they_end.append)
+    assert [r["id"] for r in in_order] == [spec.id for spec in specs]
+    assert sorted(r["id"] for r in as_they_end) == [spec.id for spec in specs]
+    assert [r["id"] for r in as_they_end] != [r["id"] for r in in_order]  # some ended before earlier ones
+
+
 class Interrupt:
     def __init__(self, after: int):
         self.after, self.count = after, 0
@@ -263,7 +284,7 @@ def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
                                     tmp_path / "none.safetensors")), "no such policy checkpoint")
     one_line_error(invoke(*run_args(data, tmp_path / "d", "random", "--policy", "x")),
                    "does not apply")
-    one_line_error(invoke(*run_args(data, runs / "random")), "already holds a run", "--resume")
+    one_line_error(invoke(*run_args(data, runs / "random", "random", "--seed", 3)), "other settings", "seed")
     one_line_error(invoke(*run_args(data, runs / "random", "random", "--resume", "--seed", 3)),
                    "other settings", "seed")
     one_line_error(invoke(*run_args(data, tmp_path / "e", "random", "--per-scene", 0)),
@@ -276,6 +297,42 @@ def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
                    "ditaeval train --agent mjolnir-o")
     for folder in "abcdef":  # no error left files behind
         assert not (tmp_path / folder).exists()
+
+
+def test_rerunning_a_finished_run_prints_its_results_and_changes_nothing(runs, reference_data):
+    folder = runs / "random"
+    before = {name: (folder / name).read_bytes() for name in (*RESULT_FILES, "manifest.json")}
+    result = invoke(*run_args(reference_data, folder))
+    assert result.exit_code == 0, result.output
+    assert "was already complete" in result.output and "nothing was run" in result.output
+    summary = json.loads(before["summary.json"])
+    assert f"{100 * summary['all']['sr']:.1f} [" in result.output
+    assert {name: (folder / name).read_bytes() for name in before} == before
+
+
+def test_an_unfinished_run_without_resume_is_refused(reference_data, tmp_path):
+    config = RunConfig(split="test", agent="random", per_scene=PER_SCENE, data_dir=str(reference_data))
+    with pytest.raises(KeyboardInterrupt):
+        run(config, out=tmp_path / "half", progress=False, on_record=Interrupt(5))
+    one_line_error(invoke(*run_args(reference_data, tmp_path / "half")), "unfinished run", "--resume")
+    result = invoke(*run_args(reference_data, tmp_path / "half", "random", "--resume"))
+    assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("columns", [80, 120])
+def test_run_output_fits_the_terminal_and_splits_no_number(reference_data, tmp_path, monkeypatch, columns):
+    monkeypatch.chdir(tmp_path)
+    out = Path("runs") / "random"
+    result = CliRunner().invoke(app, [str(a) for a in run_args(reference_data, out)],
+                                env={"COLUMNS": str(columns)})
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    assert all(len(line) <= columns for line in lines), max(lines, key=len)
+    summary = json.loads((out / "summary.json").read_text())
+    for group in (summary["all"], summary["L>=5"], *summary["per_room"].values()):
+        sr_low, sr_high = group["sr_ci"]
+        assert f"{100 * group['sr']:.1f} [{100 * sr_low:.1f}, {100 * sr_high:.1f}]" in result.stdout
+    assert str(out / "tables.md") in result.stdout
 
 
 def test_unfinished_run_is_refused_by_compare(reference_data, tmp_path, runs):

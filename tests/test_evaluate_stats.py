@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import math
 
@@ -11,15 +12,20 @@ from scipy.stats import mannwhitneyu
 
 from ditaeval.evaluate.metrics import group_metrics, spl_values, summarize
 from ditaeval.evaluate.stats import (
+    aggregate_mean,
     auc_score,
     bootstrap_means,
     expected_calibration_error,
     hierarchical_bootstrap,
     holm_adjust,
+    interquartile_mean,
     mcnemar_exact,
     paired_bootstrap,
     precision_recall,
+    probability_of_improvement,
     reliability_bins,
+    stratified_bootstrap,
+    stratified_resamples,
     wilson_interval,
 )
 
@@ -241,3 +247,126 @@ def test_summarize_groups_and_room_average():
     termination = summary["termination"]  # the successes see the target only at their Done step
     assert termination["all"]["ever_visible"] == {"episodes": 3, "share": 0.75, "sr": 1.0}
     assert termination["per_room"]["Kitchen"]["categories"]["ran_out_never_detected"] == 1
+
+
+# -- method-level estimates over training runs (rliable) ---------------------------------------------
+# 3 runs x 4 tasks, and a second method of 2 runs; the expected values by hand below.
+RUNS_X = np.array([[0.2, 0.5, 0.9, 0.4],
+                   [0.6, 0.5, 0.7, 0.0],
+                   [0.4, 0.3, 1.0, 0.8]])
+RUNS_Y = np.array([[0.4, 0.5, 0.8, 0.1],
+                   [0.1, 0.6, 0.9, 0.4]])
+
+
+def test_mean_and_iqm_by_hand():
+    assert aggregate_mean(RUNS_X) == pytest.approx((2.0 + 1.8 + 2.5) / 12)  # the row sums over 12
+    # sorted: 0.0 0.2 0.3 | 0.4 0.4 0.5 0.5 0.6 0.7 | 0.8 0.9 1.0 (12 scores: 3 cut at each end)
+    assert interquartile_mean(RUNS_X) == pytest.approx((0.4 + 0.4 + 0.5 + 0.5 + 0.6 + 0.7) / 6)
+    # 8 scores: 2 cut at each end of 0.1 0.1 | 0.4 0.4 0.5 0.6 | 0.8 0.9
+    assert interquartile_mean(RUNS_Y) == pytest.approx((0.4 + 0.4 + 0.5 + 0.6) / 4)
+    batch = np.stack([RUNS_X, RUNS_X[::-1], np.zeros((3, 4))])  # a leading batch axis
+    assert interquartile_mean(batch) == pytest.approx([31 / 60, 31 / 60, 0.0])
+    assert aggregate_mean(batch) == pytest.approx([0.525, 0.525, 0.0])
+
+
+def test_probability_of_improvement_by_hand():
+    # Per task the 6 pairs (x, y), ties 1/2: task 0 {.2 .6 .4} vs {.4 .1}: 0 + 1 + 1 + 1 + .5 + 1;
+    # task 1 {.5 .5 .3} vs {.5 .6}: .5 + 0 + .5 + 0 + 0 + 0; tasks 2 and 3: 3.5 each.
+    expected = (4.5 + 1.0 + 3.5 + 3.5) / 6 / 4
+    assert probability_of_improvement(RUNS_X, RUNS_Y) == pytest.approx(expected)
+    assert probability_of_improvement(RUNS_Y, RUNS_X) == pytest.approx(1 - expected)
+    assert probability_of_improvement(RUNS_X, RUNS_X) == pytest.approx(0.5)
+    assert probability_of_improvement(RUNS_X + 1, RUNS_Y) == 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_probability_of_improvement_is_the_mann_whitney_u_per_task(seed):
+    rng = np.random.default_rng(seed)
+    x, y = rng.integers(0, 5, (5, 7)) / 4, rng.integers(0, 5, (3, 7)) / 4  # with ties
+    per_task = [mannwhitneyu(x[:, t], y[:, t]).statistic / 15 for t in range(7)]
+    assert probability_of_improvement(x, y) == pytest.approx(np.mean(per_task))
+    labels = np.r_[np.ones(5, bool), np.zeros(3, bool)]
+    assert probability_of_improvement(x, y) == pytest.approx(
+        np.mean([auc_score(np.r_[x[:, t], y[:, t]], labels) for t in range(7)]))
+
+
+def test_stratified_resamples_draw_runs_within_each_task():
+    picked = np.random.default_rng(5).integers(3, size=(40, 3, 4))  # the documented draws
+    drawn = stratified_resamples(RUNS_X, 40, np.random.default_rng(5))
+    assert drawn.shape == (40, 3, 4)
+    for b, r, t in itertools.product(range(40), range(3), range(4)):
+        assert drawn[b, r, t] == RUNS_X[picked[b, r, t], t]
+
+
+def test_stratified_bootstrap_is_seeded_and_keeps_the_tasks():
+    estimate = stratified_bootstrap(aggregate_mean, (RUNS_X,), resamples=500, seed=3)
+    assert estimate == stratified_bootstrap(aggregate_mean, (RUNS_X,), resamples=500, seed=3)
+    assert estimate != stratified_bootstrap(aggregate_mean, (RUNS_X,), resamples=500, seed=4)
+    assert estimate.value == pytest.approx(0.525) and estimate.low < 0.525 < estimate.high
+    # the smallest and largest possible means: every task's lowest (highest) run three times
+    assert estimate.low >= RUNS_X.min(axis=0).mean() and estimate.high <= RUNS_X.max(axis=0).mean()
+    # runs that agree within every task: nothing to resample (tasks are not resampled)
+    same = np.tile([[0.1, 0.9, 0.4, 0.4]], (3, 1))
+    assert stratified_bootstrap(aggregate_mean, (same,), resamples=200).low == pytest.approx(0.45)
+    assert stratified_bootstrap(interquartile_mean, (RUNS_X[:1],), resamples=200).high == pytest.approx(
+        interquartile_mean(RUNS_X[:1]))  # one run: a point
+
+
+def test_stratified_bootstrap_of_two_methods_resamples_each_independently():
+    estimate = stratified_bootstrap(probability_of_improvement, (RUNS_X, RUNS_Y), resamples=300, seed=2)
+    rng = np.random.default_rng(2)
+    drawn_x, drawn_y = stratified_resamples(RUNS_X, 300, rng), stratified_resamples(RUNS_Y, 300, rng)
+    literal = [probability_of_improvement(drawn_x[b], drawn_y[b]) for b in range(300)]
+    assert (estimate.low, estimate.high) == pytest.approx(tuple(np.quantile(literal, [0.025, 0.975])))
+    assert estimate.value == pytest.approx(12.5 / 24)
+
+
+def test_stratified_bootstrap_interval_covers_the_mean():
+    """Runs drawn around a known per-task mean: the 95% interval of the aggregate mean covers
+    the true mean in most of 200 repetitions (a percentile interval of 8 runs: a little under 95%)."""
+    rng = np.random.default_rng(0)
+    task_means = rng.random(6)
+    covered = 0
+    for repetition in range(200):
+        scores = task_means + 0.2 * rng.standard_normal((8, 6))
+        estimate = stratified_bootstrap(aggregate_mean, (scores,), resamples=400, seed=repetition)
+        covered += estimate.low <= task_means.mean() <= estimate.high
+    assert 0.85 <= covered / 200 <= 0.99
+
+
+def _rliable(module: str):
+    """rliable's ``module``, or a skip: the package is optional (``rliable.library`` also needs an
+    ``arch`` that imports with this pandas)."""
+    try:
+        return importlib.import_module(f"rliable.{module}")
+    except Exception as err:  # ImportError, or arch 7's TypeError with pandas 3
+        pytest.skip(f"rliable.{module} does not import: {type(err).__name__}: {err}")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_point_estimates_equal_rliable(seed):
+    metrics = _rliable("metrics")
+    rng = np.random.default_rng(seed)
+    x, y = rng.integers(0, 9, (5, 11)) / 8, rng.integers(0, 9, (4, 11)) / 8
+    assert interquartile_mean(x) == pytest.approx(metrics.aggregate_iqm(x))
+    assert aggregate_mean(x) == pytest.approx(metrics.aggregate_mean(x))
+    assert probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+    assert probability_of_improvement(x, x) == pytest.approx(metrics.probability_of_improvement(x, x))
+
+
+def test_intervals_agree_with_rliable_stratified_bootstrap():
+    library, metrics = _rliable("library"), _rliable("metrics")
+    rng = np.random.default_rng(7)
+    x = rng.random((5, 10))
+    y = x - 0.1 + 0.1 * rng.random((5, 10))
+    np.random.seed(0)  # rliable draws its resamples from numpy's global generator
+    _, theirs = library.get_interval_estimates(
+        {"x": x}, lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]), reps=2000)
+    ours = [stratified_bootstrap(f, (x,), resamples=2000) for f in (interquartile_mean, aggregate_mean)]
+    for column, estimate in enumerate(ours):
+        assert (estimate.low, estimate.high) == pytest.approx(tuple(theirs["x"][:, column]), abs=0.02)
+    np.random.seed(0)
+    _, theirs = library.get_interval_estimates(
+        {"xy": (x, y)}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=1000)
+    ours = stratified_bootstrap(probability_of_improvement, (x, y), resamples=1000)
+    assert (ours.low, ours.high) == pytest.approx(tuple(theirs["xy"][:, 0]), abs=0.04)

@@ -6,6 +6,7 @@ import pandas as pd
 import pytest
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.action_mix import action_mix_table
 from ditaeval.evaluate.failures import (
     FAILURE_CATEGORIES,
     GoalRegion,
@@ -187,10 +188,14 @@ def test_every_failed_episode_gets_exactly_one_category_and_counts_sum():
     assert examples(failures)["needs_precise_path"] == [4]
 
 
+def _report(out, records, regions, name="tiny"):
+    failures = categorize_records(records, regions)
+    return write_failure_report(out, failures, category_counts(failures), action_mix_table(records), name, 10)
+
+
 def test_report_files_are_written(tmp_path):
     records, regions = _mixed_records()
-    failures = categorize_records(records, regions)
-    paths = write_failure_report(tmp_path, failures, category_counts(failures), "tiny", 10)
+    paths = _report(tmp_path, records, regions)
     for path in paths:
         assert path.is_file() and path.stat().st_size > 0
     markdown = (tmp_path / "failures.md").read_text()
@@ -198,10 +203,32 @@ def test_report_files_are_written(tmp_path):
         assert f"`{category}`" in markdown
     table = pd.read_csv(tmp_path / "failures.csv")
     assert len(table) == 8 and set(table["category"]) == set(FAILURE_CATEGORIES)
-    assert table.set_index("id").loc[8, "blocked_move_share"] == pytest.approx(0.75)
+    stuck = table.set_index("id").loc[8]
+    assert stuck["blocked_move_share"] == pytest.approx(0.75)
+    # Its 5 steps stand in 2 distinct states (4 moves, the first 3 blocked); it never turned.
+    assert stuck["distinct_states_per_step"] == pytest.approx(2 / 5) and pd.isna(stuck["rotate_left_of_turns"])
     first = (tmp_path / "failures.png").read_bytes()
-    write_failure_report(tmp_path, failures, category_counts(failures), "tiny", 10)
+    _report(tmp_path, records, regions)
     assert (tmp_path / "failures.png").read_bytes() == first  # byte-stable
+
+
+def test_the_report_shows_how_each_agent_moves(tmp_path):
+    records, regions = _mixed_records()
+    never_seen, seen_at_start = records[7], records[5]  # episodes 6 and 4
+    never_seen["steps"][0]["action"], never_seen["steps"][1]["action"] = 1, 2  # RotateLeft, RotateRight
+    seen_at_start["steps"][1]["action"] = 2  # RotateRight, after first sight
+    _report(tmp_path, records, regions)
+    mix = pd.read_csv(tmp_path / "action_mix.csv").set_index(["agent", "group", "scope"])
+    every = mix.loc[("dita", "all", "all_steps")]
+    assert every["episodes"] == 9 and every["steps"] == 21
+    assert every["RotateLeft"] == pytest.approx(round(1 / 21, 6))
+    assert every["rotate_left_of_turns"] == pytest.approx(round(1 / 3, 6))
+    after = mix.loc[("dita", "all", "after_first_sight")]
+    assert after["RotateRight"] == pytest.approx(round(1 / 15, 6)) and after["RotateLeft"] == 0
+    assert after["rotate_left_of_turns"] == 0  # after first sight it turned right only
+    assert mix.loc[("dita", "failed", "all_steps"), "episodes"] == 8
+    markdown = (tmp_path / "failures.md").read_text()
+    assert "## How the agents move" in markdown and "| RotateLeft / turns % | 33.3 | 0.0 | 0.0 |" in markdown
 
 
 def test_goal_region_of_the_real_scene(reference_data, cache_dir):
@@ -215,9 +242,9 @@ def test_goal_region_of_the_real_scene(reference_data, cache_dir):
 
 def test_a_run_without_failures_still_gets_its_report(tmp_path):
     records, regions = _mixed_records()
-    failures = categorize_records([r for r in records if r["success"]], regions)
-    assert failures.empty
-    write_failure_report(tmp_path, failures, category_counts(failures), "perfect", 10)
+    successes = [r for r in records if r["success"]]
+    assert categorize_records(successes, regions).empty
+    _report(tmp_path, successes, regions, "perfect")
     assert "0 failed episodes" in (tmp_path / "failures.md").read_text()
     assert (tmp_path / "failures.png").stat().st_size > 0
 
@@ -246,8 +273,16 @@ def test_failures_command_on_a_real_run(tmp_path, reference_data, cache_dir):
     table = pd.read_csv(out / "failures.csv")
     assert len(table) == failed and table["id"].is_unique
     assert (out / "failures.md").is_file() and (out / "failures.png").is_file()
-    printed = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])
+    assert {row["group"] for row in report["action_mix"]} == {"all", "failed"}
+    mix = pd.read_csv(out / "action_mix.csv")
+    lengths = [json.loads(line)["length"] for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert mix.loc[mix["scope"] == "all_steps", "steps"].iloc[0] == sum(lengths)  # every step counted
+    printed = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)],
+                                 env={"COLUMNS": "80"})
     assert printed.exit_code == 0 and "never_detected" in printed.output
+    assert "how random moves" in printed.output and "RotateLeft / turns" in printed.output
+    # At most 80 columns, but for a line holding one word alone: the run's path, kept whole.
+    assert all(len(line) <= 80 or len(line.split()) == 1 for line in printed.output.splitlines())
     summary["all"]["successes"] += 1
     (out / "summary.json").write_text(json.dumps(summary))
     stale = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])

@@ -67,7 +67,7 @@ def test_visible_instances_and_boxes(fp227, reference_data):
     assert drawer.tolist() == np.array(raw_boxes["-1.50|4.50|180|0"]["Drawer"]).reshape(-1, 4).tolist()
     assert fp227.detected[state, CLASS_INDEX["Television"]]
     # Boxes are reported at any distance: most states list more types than are visible.
-    # (ORIGINAL_SYSTEM.md says 2005 of 4256 by a definition it does not give; counting types
+    # (docs/ORIGINAL.md, Offline data, says 2005 of 4256 by a definition it does not give; counting types
     # in objects_bb against types in the visible map gives 3115.)
     raw_types = {k: set(v) for k, v in raw_boxes.items()}
     visible_types = {k: set() for k in raw_boxes}

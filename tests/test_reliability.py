@@ -1,5 +1,5 @@
-"""Issue 17's cases through the command line: each is exit code 2, one line on stderr, no
-traceback, and nothing written or lost that was not before (numbers are the issue's items)."""
+"""Bad input and faults through the command line: each is exit code 2, one line on stderr,
+no traceback, and nothing written or lost that was not before."""
 
 from __future__ import annotations
 
@@ -80,7 +80,7 @@ def nan_judge_file(tmp_path: Path, tiny_checkpoints) -> Path:
     return path
 
 
-def test_1_a_nan_checkpoint_is_refused_written_loaded_and_run(tmp_path, tiny_checkpoints, tiny_data,
+def test_a_nan_checkpoint_is_refused_written_loaded_and_run(tmp_path, tiny_checkpoints, tiny_data,
                                                              cache_dir):
     judge = Judge(JudgeConfig(embed_dim=16, frame_dim=8))
     with torch.no_grad():
@@ -97,7 +97,7 @@ def test_1_a_nan_checkpoint_is_refused_written_loaded_and_run(tmp_path, tiny_che
     assert not out.exists()
 
 
-def test_1_an_imported_dat_with_nan_weights_is_refused(tmp_path):
+def test_an_imported_dat_with_nan_weights_is_refused(tmp_path):
     source = tmp_path / "judge.dat"
     torch.save({"expand1.weight": torch.full((32, 5), float("nan"))}, source)
     out = tmp_path / "judge.safetensors"
@@ -112,12 +112,12 @@ def test_1_an_imported_dat_with_nan_weights_is_refused(tmp_path):
     ["ablate", "gamma", "--learning-rate", "nan"],
     ["ablate", "gamma", "--learning-rate", "-1"],
 ], ids=["focal-gamma nan", "focal-gamma inf", "learning-rate nan", "learning-rate -1"])
-def test_1_non_finite_training_options_are_usage_errors(tmp_path, args):
+def test_non_finite_training_options_are_usage_errors(tmp_path, args):
     one_line_error(invoke(*args, "--out", tmp_path / "out"), f"Invalid value for '{args[-2]}'")
     assert not (tmp_path / "out").exists()
 
 
-def test_1_a_judge_update_stops_at_a_nan_loss_keeping_its_weights():
+def test_a_judge_update_stops_at_a_nan_loss_keeping_its_weights():
     torch.manual_seed(0)
     judge = Judge(JudgeConfig(embed_dim=4, frame_dim=3))
     optimizer = torch.optim.Adam(judge.parameters(), lr=1e-3)
@@ -132,7 +132,7 @@ def test_1_a_judge_update_stops_at_a_nan_loss_keeping_its_weights():
         judge_update(judge, endless, np.ones_like(inputs), np.zeros(8, dtype=np.int64), gamma=0.7)
 
 
-def test_1_training_stops_at_the_first_nan_keeping_the_last_good_state(reference_data, cache_dir, tmp_path,
+def test_training_stops_at_the_first_nan_keeping_the_last_good_state(reference_data, cache_dir, tmp_path,
                                                                        monkeypatch):
     from ditaeval.agents.checkpoints import load_policy
     from ditaeval.train import trainer as trainer_module
@@ -164,7 +164,7 @@ def test_1_training_stops_at_the_first_nan_keeping_the_last_good_state(reference
 
 
 # -- 2. one writer per run folder ----------------------------------------------------------------
-def test_2_a_second_writer_of_a_run_folder_is_refused(finished, tmp_path, reference_data, cache_dir):
+def test_a_second_writer_of_a_run_folder_is_refused(finished, tmp_path, reference_data, cache_dir):
     out = tmp_path / "busy"
     args = run_args(reference_data, out, cache_dir)
     with exclusive_folder(out, "run"):  # another `ditaeval run` holds it (flock: per open file)
@@ -178,7 +178,7 @@ def test_2_a_second_writer_of_a_run_folder_is_refused(finished, tmp_path, refere
     assert snapshot(finished) == before
 
 
-def test_2_the_lock_is_released_when_its_process_dies(tmp_path):
+def test_the_lock_is_released_when_its_process_dies(tmp_path):
     folder = tmp_path / "run"
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; from ditaeval.io import exclusive_folder\n"
@@ -197,7 +197,7 @@ def test_2_the_lock_is_released_when_its_process_dies(tmp_path):
 
 
 # -- 3. bounded work -----------------------------------------------------------------------------
-def test_3_unbounded_runs_are_refused_at_once(tmp_path, reference_data, cache_dir, monkeypatch):
+def test_unbounded_runs_are_refused_at_once(tmp_path, reference_data, cache_dir, monkeypatch):
     one_line_error(invoke("run", "--per-scene", 1_000_000_000, "--out", tmp_path / "a"),
                    "Invalid value for '--per-scene'", "10000")  # while parsing: nothing loaded
     monkeypatch.setattr(runner_module, "MAX_EPISODES", 10)
@@ -219,7 +219,7 @@ def _edited(finished: Path, target: Path, episodes: bytes) -> Path:
 @pytest.mark.parametrize("change", [
     {"success": "yes"}, {"spl": 5.0}, {"spl": float("nan")}, {"max_steps": 1},
 ], ids=["success yes", "spl 5", "spl NaN", "length beyond max_steps"])
-def test_4_bad_records_are_refused_by_every_reader(finished, tmp_path, reference_data, cache_dir, change):
+def test_bad_records_are_refused_by_every_reader(finished, tmp_path, reference_data, cache_dir, change):
     lines = (finished / "episodes.jsonl").read_bytes().splitlines(keepends=True)
     record = json.loads(lines[1])
     record.update(change)
@@ -236,7 +236,7 @@ def test_4_bad_records_are_refused_by_every_reader(finished, tmp_path, reference
     assert not (tmp_path / "report").exists() and not (tmp_path / "x.html").exists()
 
 
-def test_4_a_binary_episodes_file_is_one_line_for_every_reader(finished, tmp_path, reference_data, cache_dir):
+def test_a_binary_episodes_file_is_one_line_for_every_reader(finished, tmp_path, reference_data, cache_dir):
     folder = _edited(finished, tmp_path / "binary", bytes(range(256)) * 4)
     for args in (["compare", finished, folder], ["report", folder, "--out", tmp_path / "report"],
                  ["failures", folder, "--cache-dir", cache_dir],
@@ -252,7 +252,7 @@ def _rewrite(path: Path, change) -> None:
     path.write_text(json.dumps(document))
 
 
-def test_5_a_non_finite_box_is_one_line(reference_data, tmp_path, cache_dir):
+def test_a_non_finite_box_is_one_line(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     boxes = data / "FloorPlan227" / "objects_bb.json"
     commands = (["world", "info", "--data-dir", data, "--scene", "FloorPlan227"],
@@ -268,7 +268,7 @@ def test_5_a_non_finite_box_is_one_line(reference_data, tmp_path, cache_dir):
     assert not (tmp_path / "r").exists()
 
 
-def test_5_a_deeply_nested_graph_is_one_line(reference_data, tmp_path, cache_dir):
+def test_a_deeply_nested_graph_is_one_line(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     graph = data / "FloorPlan227" / "graph.json"
     graph.write_text("[" * 100_000 + "]" * 100_000)
@@ -276,7 +276,7 @@ def test_5_a_deeply_nested_graph_is_one_line(reference_data, tmp_path, cache_dir
                           cache_dir), str(graph), "nested too deeply")
 
 
-def test_5_a_cache_file_of_wrong_shapes_is_parsed_again(reference_data, tmp_path):
+def test_a_cache_file_of_wrong_shapes_is_parsed_again(reference_data, tmp_path):
     folder = reference_data / "FloorPlan227"
     path = cache_path(tmp_path, folder, source_hash(folder))
     expected = load_scene(folder, tmp_path)  # parses and writes the cache file
@@ -303,7 +303,7 @@ def _features(data: Path, rows) -> Path:
     return path
 
 
-def test_5_frame_features_of_different_widths_are_one_line(reference_data, tmp_path):
+def test_frame_features_of_different_widths_are_one_line(reference_data, tmp_path):
     data = copy_scene_data(reference_data, tmp_path / "data")
     path = _features(data, lambda index: np.ones(8 if index else 6, dtype=np.float32))
     # Every row is read and checked when the scene loads, before a run writes anything.
@@ -313,7 +313,7 @@ def test_5_frame_features_of_different_widths_are_one_line(reference_data, tmp_p
     assert not list((tmp_path / "cache").rglob("*frames*.npy"))  # nothing half-made kept
 
 
-def test_5_6_the_viewer_refuses_bad_ports_and_warns_of_other_hosts(finished, tmp_path):
+def test_the_viewer_refuses_bad_ports_and_warns_of_other_hosts(finished, tmp_path):
     for port in ("-1", "65536"):
         one_line_error(invoke("view", "episode", 0, "--run", finished, f"--port={port}"),
                        "Invalid value for '--port'")
@@ -331,13 +331,13 @@ def test_5_6_the_viewer_refuses_bad_ports_and_warns_of_other_hosts(finished, tmp
 
 # -- 6. silent acceptance ------------------------------------------------------------------------
 @pytest.mark.parametrize("value", ["nan", "inf", "-1", "2.5"])
-def test_6_a_threshold_out_of_range_is_a_usage_error(tmp_path, value):
+def test_a_threshold_out_of_range_is_a_usage_error(tmp_path, value):
     one_line_error(invoke("run", f"--threshold={value}", "--out", tmp_path / "run"),
                    "Invalid value for '--threshold'")
     assert not (tmp_path / "run").exists()
 
 
-def test_6_a_grid_point_at_infinity_is_one_line(reference_data, tmp_path, cache_dir):
+def test_a_grid_point_at_infinity_is_one_line(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     grid = data / "FloorPlan227" / "grid.json"
     _rewrite(grid, lambda points: points[0].update(y=float("inf")))
@@ -345,14 +345,14 @@ def test_6_a_grid_point_at_infinity_is_one_line(reference_data, tmp_path, cache_
                           cache_dir), str(grid), "is not finite")
 
 
-def test_6_frame_features_of_nans_are_refused_on_load(reference_data, tmp_path, cache_dir):
+def test_frame_features_of_nans_are_refused_on_load(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     path = _features(data, lambda index: np.full(8, np.nan, dtype=np.float32))
     one_line_error(invoke("world", "info", "--data-dir", data, "--scene", "FloorPlan227", "--cache-dir",
                           cache_dir), str(path), "hold NaN or infinite values")
 
 
-def test_6_failures_on_other_data_is_refused(finished, reference_data, tmp_path, cache_dir):
+def test_failures_on_other_data_is_refused(finished, reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     visible = data / "FloorPlan227" / "visible_object_map.json"
     _rewrite(visible, lambda document: document[next(iter(document))].pop())  # one goal state fewer
@@ -365,13 +365,13 @@ def test_6_failures_on_other_data_is_refused(finished, reference_data, tmp_path,
 # -- 7. seeds ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("args", [["run", f"--seed={2**32}"], ["run", "--seed=-1"], ["episodes", f"--seed={2**32}"],
                                   ["run", f"--world-seed={2**32}"], ["train", f"--seed={2**40}"]])
-def test_7_seeds_beyond_32_bits_are_refused(tmp_path, args):
+def test_seeds_beyond_32_bits_are_refused(tmp_path, args):
     out = ["--out", tmp_path / "o"] if args[0] != "episodes" else []
     one_line_error(invoke(*args, *out), f"Invalid value for '{args[1].split('=')[0]}'")
     assert not (tmp_path / "o").exists()
 
 
-def test_7_seeds_never_alias(reference_data, cache_dir):
+def test_seeds_never_alias(reference_data, cache_dir):
     world = World.open(reference_data, cache_dir)
     assert sample_episodes(world, ["FloorPlan227"], 3, 2**32 - 1) != sample_episodes(world, ["FloorPlan227"], 3, 0)
     for seed in (2**32, -1):
@@ -382,7 +382,7 @@ def test_7_seeds_never_alias(reference_data, cache_dir):
 
 
 # -- 8. original .dat ----------------------------------------------------------------------------
-def test_8_a_dat_failing_its_zip_crc_is_refused(tmp_path):
+def test_a_dat_failing_its_zip_crc_is_refused(tmp_path):
     source = tmp_path / "judge.dat"
     torch.save({"expand1.weight": torch.ones(32, 5)}, source)
     with zipfile.ZipFile(source) as archive:
@@ -399,7 +399,7 @@ def test_8_a_dat_failing_its_zip_crc_is_refused(tmp_path):
 
 
 # -- 9. a training killed before its first resume state ------------------------------------------
-def test_9_a_training_killed_before_its_first_state_can_be_started_over(tmp_path):
+def test_a_training_killed_before_its_first_state_can_be_started_over(tmp_path):
     from ditaeval.train.config import preset
     from ditaeval.train.state import TrainOptions
     from ditaeval.train.trainer import _check_out_folder
@@ -419,11 +419,11 @@ def test_9_a_training_killed_before_its_first_state_can_be_started_over(tmp_path
 # -- 10. argument-parse errors -------------------------------------------------------------------
 @pytest.mark.parametrize("args", [["run", "--bogus"], ["nope"], ["run", "--per-scene", "x"],
                                   ["view", "episode"], ["world", "info", "--scene"]])
-def test_10_usage_errors_are_one_line(args):
+def test_usage_errors_are_one_line(args):
     one_line_error(invoke(*args))
 
 
-def test_10_usage_errors_of_the_console_script_are_one_line_before_heavy_imports():
+def test_usage_errors_of_the_console_script_are_one_line_before_heavy_imports():
     result = subprocess.run([sys.executable, "-m", "ditaeval.cli", "run", "--split", "nope"],
                             capture_output=True, text=True)
     assert result.returncode == 2 and result.stderr.strip() == (
@@ -436,3 +436,112 @@ def test_10_usage_errors_of_the_console_script_are_one_line_before_heavy_imports
                  "try:\n    main()\nexcept SystemExit:\n    pass\nprint('torch' in sys.modules)")
         imported = subprocess.run([sys.executable, "-c", probe, *args], capture_output=True, text=True).stdout
         assert imported.strip() == "False", args  # torch (seconds to import) is not loaded to refuse them
+
+
+# -- output paths: no writer destroys what is there ----------------------------------------------
+def _writers(finished: Path, target: Path) -> dict[str, list]:
+    """Every command that writes a file the user names, writing ``target``."""
+    return {
+        "compare --out": ["compare", finished, finished, "--out", target],
+        "table --out": ["table", finished, "--out", target],
+        "view --export-html": ["view", "episode", 0, "--run", finished, "--export-html", target],
+        "checkpoints calibrate-servo --out": ["checkpoints", "calibrate-servo", "--out", target],
+    }
+
+
+@pytest.mark.parametrize("writer", ["compare --out", "table --out", "view --export-html",
+                                    "checkpoints calibrate-servo --out"])
+def test_no_writer_replaces_a_folder_fifo_or_link(finished, tmp_path, writer):
+    import os
+
+    fifo, folder, link = tmp_path / "fifo", tmp_path / "folder", tmp_path / "link"
+    os.mkfifo(fifo)
+    folder.mkdir()
+    (tmp_path / "kept.txt").write_text("kept")
+    link.symlink_to(tmp_path / "kept.txt")
+    for target, kind in ((fifo, "a device, FIFO or socket"), (folder, "a folder"), (link, "a link")):
+        one_line_error(invoke(*_writers(finished, target)[writer]), str(target), kind)
+    assert fifo.is_fifo() and folder.is_dir() and link.is_symlink()
+    assert (tmp_path / "kept.txt").read_text() == "kept"
+
+
+@pytest.mark.parametrize("writer", ["compare --out", "table --out", "view --export-html",
+                                    "checkpoints calibrate-servo --out"])
+def test_no_writer_writes_into_a_run_folder(finished, tmp_path, writer):
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    before = snapshot(run)
+    for name in ("episodes.jsonl", "manifest.md", "new.md"):  # a run's file, a name beside one, a new one
+        one_line_error(invoke(*_writers(run, run / name)[writer]), "is a run folder", "write the file elsewhere")
+    assert snapshot(run) == before
+
+
+def test_report_refuses_a_run_folder_as_its_folder(finished, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    before = snapshot(run)
+    one_line_error(invoke("report", run, "--out", run), "is a run folder")
+    one_line_error(invoke("report", run, "--out", run / "summary.json"), "is not a folder")
+    assert snapshot(run) == before
+
+
+def test_table_json_beside_the_markdown_never_lands_on_a_run_file(finished, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    before = snapshot(run)
+    one_line_error(invoke("table", run, "--out", run / "manifest.md"), "is a run folder")
+    one_line_error(invoke("table", run, "--out", tmp_path / "t.json"), "must not end in .json")
+    assert snapshot(run) == before and not (tmp_path / "t.json").exists()
+
+
+# -- no process outlives its command ---------------------------------------------------------------
+def _processes_marked(mark: str) -> list[int]:
+    """Pids of the live processes whose environment holds ``mark`` (Linux's /proc)."""
+    found = []
+    for folder in Path("/proc").iterdir():
+        try:
+            if folder.name.isdigit() and mark.encode() in (folder / "environ").read_bytes().split(b"\0"):
+                found.append(int(folder.name))
+        except OSError:  # gone meanwhile, or not ours
+            continue
+    return found
+
+
+def _kill_once_its_workers_run(args: list[str], tmp_path: Path, workers: int) -> None:
+    """Start ``ditaeval ARGS``, SIGKILL it once ``workers`` processes of its own run, and
+    check that none of them survives it."""
+    import os
+    import signal
+    import time
+
+    mark = f"DITAEVAL_TEST_PARENT={tmp_path}"
+    parent = subprocess.Popen([sys.executable, "-m", "ditaeval.cli", *args], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1",
+                                                              "DITAEVAL_TEST_PARENT": str(tmp_path)})
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and parent.poll() is None:
+        if len([pid for pid in _processes_marked(mark) if pid != parent.pid]) >= workers:
+            break
+        time.sleep(0.05)
+    children = [pid for pid in _processes_marked(mark) if pid != parent.pid]
+    assert len(children) >= workers and parent.poll() is None, "the command ended before its workers ran"
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while _processes_marked(mark) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _processes_marked(mark), "a worker process outlived its killed command"
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+def test_a_killed_world_build_takes_its_build_workers_with_it(tmp_path):
+    _kill_once_its_workers_run(["world", "build", "--scenes", "FloorPlan1,FloorPlan2,FloorPlan3,FloorPlan4",
+                                "--jobs", "2", "--cache-dir", str(tmp_path / "cache")], tmp_path, workers=2)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+def test_a_killed_training_on_two_processes_takes_its_ranks_with_it(tmp_path, reference_data, cache_dir):
+    _kill_once_its_workers_run(["train", "--agent", "mjolnir-o", "--preset", "smoke", "--episodes", "100000",
+                                "--data-dir", str(reference_data), "--cache-dir", str(cache_dir),
+                                "--train-scenes", "FloorPlan227", "--val-scenes", "FloorPlan227",
+                                "--nproc", "2", "--out", str(tmp_path / "train")], tmp_path, workers=2)

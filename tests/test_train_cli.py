@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
@@ -73,6 +74,11 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
 
     summary = json.loads((out / "training.json").read_text())
     assert summary["wall_seconds"] > 0
+    # The summary line says how many episodes ran and why when they pass the target.
+    episodes = summary["steps"]["episodes"]
+    assert f"trained mjolnir-o (smoke): {episodes} episodes" in result.output
+    assert (f"({episodes - SMOKE.total_episodes} past the {SMOKE.total_episodes} asked"
+            in result.output) == (episodes > SMOKE.total_episodes)
     train_log = read_jsonl(out / "logs" / "train.jsonl")
     assert [r["update"] for r in train_log] == list(range(1, len(train_log) + 1))
     assert (out / "logs" / "val_sr.png").is_file() and (out / "logs" / "train.csv").is_file()
@@ -84,6 +90,38 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
                                     "--scenes", SCENE, "--per-scene", "2", "--out", str(run_out)])
     assert evaluated.exit_code == 0, evaluated.output
     assert len(read_jsonl(run_out / "episodes.jsonl")) == 2
+
+
+def test_ppo_logs_approx_kl_clip_fraction_and_explained_variance(reference_data, cache_dir, tmp_path):
+    out = tmp_path / "ppo"
+    result = runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--set", "algorithm=ppo",
+                                 "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    lines = read_jsonl(out / "logs" / "train.jsonl")
+    for line in lines:
+        assert line["approx_kl"] >= -1e-7 and 0.0 <= line["clip_fraction"] <= 1.0
+        assert line["explained_variance"] is None or line["explained_variance"] <= 1.0
+    assert any(line["approx_kl"] > 0 for line in lines[1:])  # the policy moved away from its rollout's
+    last = lines[-1]
+    assert (f"last update ({last['update']}): approx-KL {last['approx_kl']:.4f}, clip fraction "
+            f"{last['clip_fraction']:.3f}") in result.output
+
+
+def test_explained_variance_is_one_minus_the_unexplained_share():
+    from ditaeval.train.losses import explained_variance, variance_sums
+
+    def ev(predicted, targets):
+        return explained_variance(variance_sums(predicted, targets))
+
+    targets = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert ev(targets, targets) == 1.0
+    assert ev(torch.full((4,), 2.5), targets) == pytest.approx(0.0)
+    assert ev(targets + torch.tensor([1.0, -1.0, 1.0, -1.0]), targets) == pytest.approx(1.0 - (4 / 3) / (5 / 3))
+    assert ev(targets, torch.ones(4)) is None
+    # Two processes' sums add up to the figure of all the columns.
+    predicted = torch.tensor([0.5, 2.5, 2.0, 4.5])
+    halves = variance_sums(predicted[:2], targets[:2]) + variance_sums(predicted[2:], targets[2:])
+    assert explained_variance(halves) == pytest.approx(ev(predicted, targets), rel=1e-12)
 
 
 @pytest.mark.parametrize("algorithm", CONFIGS)
@@ -153,6 +191,32 @@ def test_train_refuses_a_scene_list_naming_no_scene(reference_data, cache_dir, t
     assert result.exit_code == 2, result.output
     assert result.stderr.strip().startswith(f"error: {option} ',,' names no scene"), result.stderr
     assert not out.exists()
+
+
+def test_resume_in_another_world_is_refused_in_one_line(tiny_data, cache_dir, tmp_path):
+    out = tmp_path / "train"
+    args = ["train", "--agent", "mjolnir-o", "--preset", "smoke", "--data-dir", str(tiny_data),
+            "--cache-dir", str(cache_dir), "--train-scenes", SCENE, "--val-scenes", SCENE, "--out", str(out)]
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainOptions(agent="mjolnir-o", config=SMOKE, out=out, command="test", data_dir=tiny_data,
+                           cache_dir=cache_dir, train_scenes=[SCENE], val_scenes=[SCENE]),
+              _stop_after_first_validation)
+    state = (out / "resume.pt").read_bytes()
+    for changed, fragment in ((["--val-scenes", "FloorPlan231"], "--val-scenes FloorPlan227, not FloorPlan231"),
+                              (["--train-scenes", "FloorPlan231"], "--train-scenes FloorPlan227, not FloorPlan231"),
+                              (["--data-dir", str(tmp_path)], "--data-dir")):
+        flag = changed[0]
+        moved = [*args[:args.index(flag)], *changed, *args[args.index(flag) + 2:]] if flag in args else args
+        if flag == "--data-dir":  # another data folder with the same scene
+            import shutil
+
+            shutil.copytree(tiny_data / SCENE, tmp_path / SCENE)
+        result = runner.invoke(app, [*moved, "--resume"])
+        assert result.exit_code == 2, (flag, result.output)
+        assert fragment in result.stderr and "resume with the same one" in result.stderr, result.stderr
+        assert (out / "resume.pt").read_bytes() == state  # nothing was touched
+    resumed = runner.invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
 
 
 def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, cache_dir, tmp_path):

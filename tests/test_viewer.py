@@ -219,6 +219,24 @@ def test_cli_errors_are_one_line(tiny_run, tmp_path, monkeypatch):
     assert result.exit_code == 2 and "host" in result.output and len(result.output.strip().splitlines()) == 1
 
 
+def test_without_run_view_says_what_it_opens_and_prefers_the_main_job(tiny_run, tmp_path, monkeypatch):
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    runs = tmp_path / "runs"
+    shutil.copytree(tiny_run, runs / "dita-test-s0")
+    shutil.copytree(tiny_run, runs / "newer")
+    (runs / "newer" / "episodes.jsonl").touch()  # written last
+    page = tmp_path / "page.html"
+    result = runner.invoke(app, ["view", "episode", "0", "--export-html", str(page)])
+    assert result.exit_code == 0, result.output
+    assert "no --run given: opening runs/dita-test-s0 (the main job's run" in result.stderr
+    shutil.rmtree(runs / "dita-test-s0")
+    result = runner.invoke(app, ["view", "episode", "0", "--export-html", str(page)])
+    assert result.exit_code == 0, result.output
+    assert "no --run given: opening runs/newer (the run written last under runs/)" in result.stderr
+
+
 def test_export_html_is_a_standalone_page(tiny_run, tmp_path):
     out = tmp_path / "episode.html"
     result = runner.invoke(app, ["view", "episode", str(R_EPISODE), "--run", str(tiny_run), "--export-html", str(out)])

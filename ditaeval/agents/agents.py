@@ -10,7 +10,9 @@
   the target is visible (decision ``oracle`` on that Done): the upper bound of any judge.
 
 Policy agents keep, per slot, the LSTM state (h, c) and the previous action
-distribution (zeros at episode start, as the original), and each ``act`` runs ONE
+distribution (zeros at episode start, as the original); a policy trained with
+``action_feedback`` also reads whether its last action failed, which the agent sees as
+the slot's state unchanged since its last step (``previous_action_input``). Each ``act`` runs ONE
 batched step (``torch.no_grad``, eval mode): the GCN's detection parts gathered from a
 ``DetectionPartTable`` (each detection pattern computed once), then ``eval_head``.
 Rows are grouped by scene for the encoder. ``use_literal_networks`` switches an agent to
@@ -37,7 +39,7 @@ from ditaeval.agents.base import (
 from ditaeval.agents.control import DEFAULT_THRESHOLD, JUDGE_DRAWS, fused_control
 from ditaeval.agents.detection_table import DetectionPartTable
 from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import Judge, MjolnirO, weights_version
+from ditaeval.agents.networks import Judge, MjolnirO, previous_action_input, weights_version
 from ditaeval.agents.shipped import AGENT_NAMES, BASELINE_AGENTS
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
@@ -79,6 +81,8 @@ class PolicyAgent:
         self.device = policy.A.device  # the memory lives where the network does
         self.h, self.c = policy.initial_state(num_slots)
         self.prev_probs = torch.zeros(num_slots, policy.config.num_actions, device=self.device)
+        # The state each slot last acted in (-1: none yet this episode), for action_feedback.
+        self.last_state = np.full(num_slots, -1, dtype=np.int64)
         self.scenes: list[Scene | None] = [None] * num_slots
         self.detection_parts = DetectionPartTable(policy)
         self.scene_key = np.full(num_slots, -1, dtype=np.int64)  # the table's key of the slot's scene
@@ -95,6 +99,7 @@ class PolicyAgent:
         self.h[index] = 0.0
         self.c[index] = 0.0
         self.prev_probs[index] = 0.0
+        self.last_state[slots] = -1
 
     def use_literal_networks(self) -> None:
         """Run the policy as written (``forward_reference``, one row at a time)."""
@@ -115,7 +120,7 @@ class PolicyAgent:
                 detection[rows] = self.encoder.detection(scene, states[rows])
         index = torch.from_numpy(slots).to(self.device)
         context_tensor = torch.from_numpy(context).to(self.device)
-        memory = (self.prev_probs[index], (self.h[index], self.c[index]))
+        memory = (self._previous_input(slots, states, index), (self.h[index], self.c[index]))
         with torch.no_grad(), one_thread():
             if self.literal:
                 logits, _, (h, c) = self.policy.forward_reference(
@@ -128,6 +133,16 @@ class PolicyAgent:
         self.c[index] = c
         self.prev_probs[index] = probs
         return probs.double().cpu().numpy()
+
+    def _previous_input(self, slots: np.ndarray, states: np.ndarray, index: torch.Tensor) -> torch.Tensor:
+        """The rows' previous-action input: the last distribution, and with ``action_feedback``
+        whether the last action failed (the state is the one the slot last acted in: a
+        blocked move or a look past its limit; Done ends the episode). Remembers ``states``."""
+        failed = None
+        if self.policy.config.action_feedback:
+            failed = self.last_state[slots] == states
+            self.last_state[slots] = states
+        return previous_action_input(self.prev_probs[index], failed)
 
     def _detected(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         detected = np.empty(len(slots), dtype=bool)
@@ -194,7 +209,7 @@ class NetworkJudge:
             raise DitaevalError(f"{scene.name} has {width}-wide frame features, the judge was "
                                 f"trained on {self.judge.config.frame_dim}; use a matching judge")
 
-    def stop_probability(self, groups, count: int) -> np.ndarray:
+    def stop_probability(self, groups, count: int, p_con: np.ndarray | None = None) -> np.ndarray:
         if self.literal:
             inputs = np.empty((count, self.judge.config.input_dim), dtype=np.float32)
             for scene, positions, states, targets in groups:
@@ -284,7 +299,8 @@ class DitaAgent(PolicyAgent):
         if len(rows_detected):
             groups = [(scene, rows, states[rows_detected[rows]], self.targets[slots[rows_detected[rows]]])
                       for scene, rows in self._groups(slots[rows_detected])]
-            p_d[rows_detected] = self.stop_rule.stop_probability(groups, len(rows_detected))
+            p_d[rows_detected] = self.stop_rule.stop_probability(groups, len(rows_detected),
+                                                                 probs[rows_detected])
         control = fused_control(probs, p_d, detected, uniforms, self.threshold, self.judge_draw)
         return StepResult(action=control.action, p_lambda=probs[:, DONE].copy(), p_d=p_d,
                           decision=control.decision, policy_action=control.policy_action)

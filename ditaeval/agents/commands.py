@@ -8,9 +8,9 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Json, WorldSeed, user_errors
+from ditaeval.cliutil import App, CacheDir, DataDir, Json, WorldSeed, user_errors
 
-checkpoints_app = typer.Typer(no_args_is_help=True,
+checkpoints_app = App(no_args_is_help=True,
                               help="Inspect checkpoints; import the original .dat weights.")
 
 
@@ -18,7 +18,9 @@ checkpoints_app = typer.Typer(no_args_is_help=True,
 @user_errors
 def inspect_command(path: Annotated[Path, typer.Argument(help="A .safetensors checkpoint.")],
                     as_json: Json = False) -> None:
-    """Check a checkpoint (format, checksums) and print its metadata."""
+    """Check a checkpoint and print its metadata.
+
+    Checks its format and checksums first."""
     from ditaeval.agents.checkpoints import inspect_checkpoint
 
     info = inspect_checkpoint(path)
@@ -70,7 +72,9 @@ def import_command(
         "--c2p", help="c2p_prob.json to record with an imported policy.")] = None,
     as_json: Json = False,
 ) -> None:
-    """Convert original weights (loaded with weights_only=True; nothing else accepted)."""
+    """Convert the original .dat weights.
+
+    Loaded with weights_only=True; nothing else is accepted."""
     from ditaeval.agents.checkpoints import import_original
     from ditaeval.agents.embeddings import glove_embeddings
     from ditaeval.agents.relations import RelationPrior
@@ -94,14 +98,18 @@ def calibrate_servo_command(
     world_seed: WorldSeed = 0,
     as_json: Json = False,
 ) -> None:
-    """Fit the hand-coded servo agent's stop thresholds on the train split (no other split is
-    read): per target class and camera horizon, the box area that maximises TP + TN - 5 FP
-    for "the target is visible" over every state where it is detected."""
+    """Fit the servo agent's stop thresholds.
+
+    On the train split (no other split is read): per target class and camera horizon, the
+    box area that maximises TP + TN - 5 FP for "the target is visible" over every state
+    where it is detected."""
     from rich.progress import track
 
     from ditaeval.agents.servo import fit_servo
+    from ditaeval.io import check_output_file
     from ditaeval.world.source import World
 
+    check_output_file(out)
     world = World.open(data_dir, cache_dir, world_seed)
     names = world.scene_names("train")
     scenes = [world.load(name) for name in track(names, description="train scenes",

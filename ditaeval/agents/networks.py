@@ -1,6 +1,6 @@
 """The MJOLNIR-o policy network, the DITA judge and the focal loss.
 
-Layouts follow ORIGINAL_SYSTEM.md section 4, so the original ``.dat`` weights map onto
+Layouts follow docs/ORIGINAL.md, Networks, so the original ``.dat`` weights map onto
 these modules one to one (``checkpoints.py`` does the renaming).
 
 MJOLNIR-o, for N classes with E-wide class embeddings:
@@ -12,7 +12,10 @@ MJOLNIR-o, for N classes with E-wide class embeddings:
   (N -> 512);
 - LSTMCell on [flattened context (5N) | relu(embed_action(prev action probs)) (10) |
   GCN output (512)] (the original's concatenation order, so imported weights line up),
-  then actor (6 logits) and critic (1 value).
+  then actor (6 logits) and critic (1 value). With ``action_feedback`` (not in the
+  original) the previous-action input is [prev action probs (6) | last action failed (1)]
+  (``previous_action_input``): a blocked move leaves the observation unchanged, so
+  without the bit the network cannot tell that it was blocked.
 
 The GCN (``A``, ``all_glove``, ``W0``-``W3``, ``final_mapping``) is ``ObjectGraph``, shared
 with MJOLNIR-r (``agents/baselines.py``).
@@ -145,6 +148,13 @@ class MjolnirConfig:
     gcn_node_out: int = CONTEXT_WIDTH  # width of H3 (W2's output)
     action_embed: int = 10  # embed_action output width
     num_actions: int = NUM_ACTIONS
+    # True: embed_action also reads whether the last action failed (one more input column).
+    action_feedback: bool = False
+
+    @property
+    def action_input(self) -> int:
+        """Width of the previous-action input: the distribution, plus the failure bit."""
+        return self.num_actions + int(self.action_feedback)
 
     @property
     def lstm_input(self) -> int:
@@ -155,7 +165,19 @@ class MjolnirConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> MjolnirConfig:
-        return cls(**{key: int(values[key]) for key in cls.__dataclass_fields__ if key in values})
+        """The config a checkpoint records (files written before ``action_feedback``: off)."""
+        sizes = {key: int(values[key]) for key in cls.__dataclass_fields__
+                 if key in values and key != "action_feedback"}
+        return cls(**sizes, action_feedback=bool(values.get("action_feedback", False)))
+
+
+def previous_action_input(probs: torch.Tensor, failed: torch.Tensor | np.ndarray | None) -> torch.Tensor:
+    """What the next step reads of the last one: the action distribution [B, 6], or with
+    ``failed`` (bool [B]: the last action left the state unchanged) [B, 7] = [probs | failed]."""
+    if failed is None:
+        return probs
+    bit = torch.as_tensor(np.asarray(failed), device=probs.device).to(probs.dtype)[:, None]
+    return torch.cat([probs, bit], dim=1)
 
 
 class ObjectGraph(nn.Module):
@@ -289,7 +311,7 @@ class MjolnirO(ObjectGraph):
 
     def __init__(self, config: MjolnirConfig, embeddings: np.ndarray, adjacency: np.ndarray):
         super().__init__(config, embeddings, adjacency)
-        self.embed_action = nn.Linear(config.num_actions, config.action_embed)
+        self.embed_action = nn.Linear(config.action_input, config.action_embed)
         self.lstm = nn.LSTMCell(config.lstm_input, config.hidden_size)
         self.actor_linear = nn.Linear(config.hidden_size, config.num_actions)
         self.critic_linear = nn.Linear(config.hidden_size, 1)
@@ -330,7 +352,7 @@ class MjolnirO(ObjectGraph):
 
     def head_over_rollout(self, detection_part, context, prev_action_probs, hidden, keep):
         """``head`` over a whole recorded rollout, for training: detection_part [T, b, N],
-        context [T, b, N, 5], prev_action_probs [T, b, 6], hidden (h0, c0) [b, H] each,
+        context [T, b, N, 5], prev_action_probs [T, b, action_input], hidden (h0, c0) [b, H] each,
         keep [T, b] (0 where an episode ended at step t: the state resets) -> logits
         [T, b, 6], values [T, b]. Equal to calling ``head`` step by step (up to rounding),
         with every GEMM but the recurrent one over all T x b rows at once."""
@@ -376,8 +398,9 @@ class MjolnirO(ObjectGraph):
                 prev_action_probs: torch.Tensor, hidden: tuple[torch.Tensor, torch.Tensor]):
         """Fast batched forward.
 
-        detection [B, N], context [B, N, 5], prev_action_probs [B, 6], hidden (h, c)
-        [B, H] each -> logits [B, 6], value [B, 1], (h, c). Differentiable; in eval mode
+        detection [B, N], context [B, N, 5], prev_action_probs [B, 6] (``action_input``
+        wide: 7 with ``action_feedback``), hidden (h, c) [B, H] each -> logits [B, 6],
+        value [B, 1], (h, c). Differentiable; in eval mode
         with gradients off, ``invariant_detection_part`` and ``eval_head``, so a row's
         result does not depend on the batch.
         """

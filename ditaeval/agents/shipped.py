@@ -41,11 +41,19 @@ def checkpoint_roots() -> list[Path]:
 
 def resolve_checkpoints(agent: str, policy: Path | None = None,
                         judge: Path | None = None) -> dict[str, Path]:
-    """The checkpoint files the agent needs: the given paths, else the shipped ones."""
-    if agent not in AGENT_NAMES:
-        raise DitaevalError(f"unknown agent {agent!r}: use one of {', '.join(AGENT_NAMES)}")
-    needed = DEFAULT_CHECKPOINTS[agent]
+    """The checkpoint files the agent needs: the given paths, else the shipped ones.
+
+    A plug-in (``agents/plugins.py``) gets the paths given, and only those."""
     given = {"policy": policy, "judge": judge}
+    if agent not in AGENT_NAMES:
+        from ditaeval.agents.plugins import target_of
+
+        target_of(agent, known=AGENT_NAMES)  # an unknown name is refused here
+        for kind, path in given.items():
+            if path is not None and not Path(path).is_file():
+                raise DitaevalError(f"{path}: no such {kind} checkpoint")
+        return {kind: Path(path) for kind, path in given.items() if path is not None}
+    needed = DEFAULT_CHECKPOINTS[agent]
     extra = [kind for kind, path in given.items() if path is not None and kind not in needed]
     if extra:
         raise DitaevalError(f"--{extra[0]} does not apply to agent {agent} "
@@ -68,12 +76,29 @@ def resolve_checkpoints(agent: str, policy: Path | None = None,
     return resolved
 
 
-def make_agent(name: str, num_slots: int, checkpoints: dict[str, Path], threshold: float):
-    """The agent ``name`` for ``num_slots`` slots (``agents.agents.build_agent``; torch)."""
+def make_agent(name: str, num_slots: int, checkpoints: dict[str, Path], threshold: float,
+               device: str = "cpu", options: dict[str, str] | None = None):
+    """The agent ``name`` for ``num_slots`` slots: a shipped one (``agents.agents.build_agent``;
+    torch), or a plug-in's (``plugins.make_plugin_agent``: ``package.module:factory`` or an
+    installed entry point), which alone takes ``device`` and ``options``."""
+    if name not in AGENT_NAMES:
+        from ditaeval.agents.plugins import make_plugin_agent
+
+        return make_plugin_agent(name, num_slots, checkpoints, threshold, device, options, known=AGENT_NAMES)
+    check_shipped_settings(name, device, options)
     from ditaeval.agents.agents import build_agent
 
     return build_agent(name, num_slots, policy=checkpoints.get("policy"),
                        judge=checkpoints.get("judge"), threshold=threshold)
+
+
+def check_shipped_settings(name: str, device: str = "cpu", options: dict[str, str] | None = None) -> None:
+    """Refuse a device or agent options for a shipped agent: they evaluate on the CPU and take none."""
+    if options:
+        raise DitaevalError(f"--agent-option {next(iter(options))}=... applies to plug-in agents; agent "
+                            f"{name} takes no options")
+    if device != "cpu":
+        raise DitaevalError(f"--device {device}: agent {name} evaluates on cpu (a plug-in may use another device)")
 
 
 def check_frame_features(agent: str, world: World, scene_names: list[str]) -> None:

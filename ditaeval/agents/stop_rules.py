@@ -2,9 +2,11 @@
 
 ``DitaAgent`` asks its stop rule for p_d only at the rows where the target is detected;
 eq. 2 itself never changes. A stop rule has a ``name``, ``check(scene)`` (refuse, at
-reset, a scene it cannot read) and ``stop_probability(groups, count) -> float64 [count]``,
-where ``groups`` lists ``(scene, positions, states, targets)``: per scene among the
-detected rows, their positions in the output, their state ids and target classes.
+reset, a scene it cannot read) and ``stop_probability(groups, count, p_con=None) -> float64
+[count]``, where ``groups`` lists ``(scene, positions, states, targets)``: per scene among the
+detected rows, their positions in the output, their state ids and target classes; ``p_con``
+float64 [count, 6]: the policy's probabilities at those rows (``DitaAgent`` passes them; a
+plug-in's rule reads them, ``stop_rule_plugins.py``).
 
 - ``NetworkJudge`` (``agents.py``): the trained judge's P(stop) (DITA);
 - ``GateRule``: p_d = 1, the judge taken away: eq. 2 keeps only "Done needs a detection"
@@ -59,7 +61,7 @@ class GateRule:
     def check(self, scene: Scene) -> None:
         pass
 
-    def stop_probability(self, groups, count: int) -> np.ndarray:
+    def stop_probability(self, groups, count: int, p_con: np.ndarray | None = None) -> np.ndarray:
         return np.ones(count, dtype=np.float64)
 
 
@@ -71,7 +73,7 @@ class OracleRule:
     def check(self, scene: Scene) -> None:
         pass
 
-    def stop_probability(self, groups, count: int) -> np.ndarray:
+    def stop_probability(self, groups, count: int, p_con: np.ndarray | None = None) -> np.ndarray:
         return _per_scene(groups, count, lambda scene, states, targets:
                           scene.visible_class[states, targets].astype(np.float64))
 
@@ -223,7 +225,7 @@ class BoxAreaRule:
     def check(self, scene: Scene) -> None:
         horizon_index(np.unique(scene.state_horizon))
 
-    def stop_probability(self, groups, count: int) -> np.ndarray:
+    def stop_probability(self, groups, count: int, p_con: np.ndarray | None = None) -> np.ndarray:
         def rule(scene, states, targets):
             area = scene_box_features(scene, self.calibration.box_rule).features(states, targets)[:, 3]
             limit = self.calibration.thresholds[targets, horizon_index(scene.state_horizon[states])]

@@ -1,4 +1,4 @@
-"""``ditaeval ablate threshold|box|gamma|judge``."""
+"""``ditaeval ablate threshold|box|gamma|judge|summary``."""
 
 from __future__ import annotations
 
@@ -8,8 +8,11 @@ from typing import Annotated
 import typer
 
 from ditaeval.cliutil import (
+    FOCAL_GAMMA_RANGE,
     MAX_PER_SCENE,
+    THRESHOLD_RANGE,
     Address,
+    App,
     BatchSize,
     CacheDir,
     DataDir,
@@ -19,20 +22,22 @@ from ditaeval.cliutil import (
     WorldSeed,
     count,
     number,
+    scene_list,
+    scenes_option,
     user_errors,
 )
 from ditaeval.errors import DitaevalError
 
-ablate_app = typer.Typer(no_args_is_help=True, help="Ablations on any checkpoints (paired, resumable).")
+ablate_app = App(no_args_is_help=True, help="Ablations on any checkpoints (paired, resumable).")
 
 
 # -- ablate ---------------------------------------------------------------------------------------
 Out = Annotated[Path | None, typer.Option("--out", help="Ablation folder (cells, tables, figures).")]
-ValScenes = Annotated[list[str] | None, typer.Option(
+ValScenes = Annotated[list[str] | None, scenes_option(
     "--val-scenes", help="Scenes to choose on (default: the val split).")]
-TestScenes = Annotated[list[str] | None, typer.Option(
+TestScenes = Annotated[list[str] | None, scenes_option(
     "--test-scenes", help="Scenes to report on (default: the test split).")]
-TrainScenes = Annotated[list[str] | None, typer.Option(
+TrainScenes = Annotated[list[str] | None, scenes_option(
     "--train-scenes", help="Scenes to collect training states in (default: the train split).")]
 
 
@@ -43,9 +48,14 @@ def _setup(per_scene: int, seed: int, data_dir, world_seed: int, val_scenes, tes
 
     return SweepSetup(engine=Engine(engine, address), per_scene=per_scene, seed=seed,
                       data_dir=str(data_dir) if data_dir is not None else None, world_seed=world_seed,
-                      val_scenes=tuple(val_scenes) if val_scenes else None,
-                      test_scenes=tuple(test_scenes) if test_scenes else None,
-                      train_scenes=tuple(train_scenes) if train_scenes else None, batch_size=batch_size)
+                      val_scenes=_scene_tuple(val_scenes, "--val-scenes"),
+                      test_scenes=_scene_tuple(test_scenes, "--test-scenes"),
+                      train_scenes=_scene_tuple(train_scenes, "--train-scenes"), batch_size=batch_size)
+
+
+def _scene_tuple(values: list[str] | None, flag: str) -> tuple[str, ...] | None:
+    names = scene_list(values, flag)
+    return tuple(names) if names else None
 
 
 @ablate_app.command("threshold")
@@ -61,14 +71,16 @@ def threshold_command(
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
     engine: EngineName = "local", address: Address = None,
 ) -> None:
-    """Sweep DITA's fusion threshold on the same episodes; choose on val, report on test."""
+    """Sweep DITA's fusion threshold: choose on val.
+
+    Every value runs on the same episodes; the one chosen on val is reported on test."""
     from ditaeval.evaluate.ablate_threshold import threshold_ablation
     from ditaeval.evaluate.sweep import parse_values
 
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size,
                    engine=engine, address=address)
     out = out or Path("runs") / f"ablate-threshold-s{seed}"
-    report = threshold_ablation(parse_values(values), setup, out, policy, judge, cache_dir)
+    report = threshold_ablation(parse_values(values, bounds=THRESHOLD_RANGE), setup, out, policy, judge, cache_dir)
     typer.echo((Path(out) / "threshold.md").read_text(encoding="utf-8"))
     typer.echo(f"best on val: {report['best_on_val']:g} -> {out}/threshold.md, threshold.csv, "
                "threshold.png")
@@ -90,7 +102,9 @@ def box_command(
     test_scenes: TestScenes = None, batch_size: BatchSize = 256,
     engine: EngineName = "local", address: Address = None,
 ) -> None:
-    """Largest vs mean box: each policy as trained and with the other rule, same episodes."""
+    """Largest vs mean box, each policy both ways.
+
+    Each policy as trained and with the other rule, on the same episodes."""
     from ditaeval.evaluate.ablate_box import box_ablation
 
     setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size,
@@ -132,7 +146,9 @@ def gamma_command(
     val_scenes: ValScenes = None, test_scenes: TestScenes = None, batch_size: BatchSize = 256,
     engine: EngineName = "local", address: Address = None,
 ) -> None:
-    """Retrain only the judge for each focal gamma on cached effective states; evaluate each."""
+    """Retrain the judge for each focal gamma.
+
+    Only the judge, on cached effective states of the frozen policy; each is evaluated."""
     from ditaeval.agents.networks import AREA_SCALES
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
     from ditaeval.evaluate.sweep import parse_values
@@ -145,7 +161,7 @@ def gamma_command(
                              area_scale=area_scale, box_geometry=box_geometry,
                              collect_per_scene=collect_per_scene)
     out = out or Path("runs") / f"ablate-gamma-s{seed}"
-    gamma_ablation(parse_values(values), setup, out, training, policy, cache_dir)
+    gamma_ablation(parse_values(values, bounds=FOCAL_GAMMA_RANGE), setup, out, training, policy, cache_dir)
     typer.echo((Path(out) / "gamma.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/gamma.md, gamma.csv, gamma_reliability.csv, gamma.png")
 
@@ -161,20 +177,59 @@ def judge_command(
         "--resume", help="Finish an interrupted ablation in --out (or reuse a finished one).")] = False,
     data_dir: DataDir = None, cache_dir: CacheDir = None,
     world_seed: WorldSeed = 0,
-    train_scenes: Annotated[list[str] | None, typer.Option(
+    train_scenes: Annotated[list[str] | None, scenes_option(
         "--train-scenes", help="Scenes the box judge is calibrated on (default: the train split).")] = None,
-    val_scenes: Annotated[list[str] | None, typer.Option(
+    val_scenes: Annotated[list[str] | None, scenes_option(
         "--val-scenes", help="Scenes of --split val (default: the val split).")] = None,
     test_scenes: TestScenes = None, batch_size: BatchSize = 256,
     engine: EngineName = "local", address: Address = None,
+    arms: Annotated[list[str] | None, typer.Option(
+        "--arm", metavar="NAME=SPEC", help="A plug-in stop rule as one more arm, SPEC its "
+                                           "package.module:factory (repeatable; docs/PLUGINS.md).")] = None,
 ) -> None:
-    """Termination arms on DITA's policy (policy, gate, judge, judge-argmax, box-judge,
-    oracle-judge, oracle-stop), paired against judge, and the decomposition they imply."""
-    from ditaeval.evaluate.ablate_judge import judge_ablation
+    """Decompose termination: DITA's stop rules.
 
+    Termination arms on DITA's policy (policy, gate, judge, judge-argmax, box-judge,
+    oracle-judge, oracle-stop, and each --arm), paired against judge, and the decomposition
+    they imply."""
+    from ditaeval.evaluate.ablate_judge import judge_ablation, parse_arms
+
+    plugin_arms = parse_arms(arms)
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes,
                    engine=engine, address=address)
     out = out or Path("runs") / f"ablate-judge-{split}-s{seed}"
-    judge_ablation(setup, out, split, policy, judge, cache_dir, resume)
+    judge_ablation(setup, out, split, policy, judge, cache_dir, resume, plugin_arms)
     typer.echo((Path(out) / "judge.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/judge.md, judge.csv, judge_decomposition.csv, judge.png, box_judge.json")
+
+
+@ablate_app.command("summary")
+@user_errors
+def summary_command(
+    folders: Annotated[list[Path], typer.Argument(
+        help="Finished `ablate judge` folders, one per DITA training seed, on the same episodes.")],
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Also write judge_seeds.md and judge_seeds.csv into this folder.")] = None,
+) -> None:
+    """Sum up judge ablations over training seeds.
+
+    The termination decomposition of `ablate judge` (one folder per DITA checkpoint): each
+    term per seed, its mean over seeds and scenes and a 95% stratified bootstrap interval."""
+    from ditaeval.evaluate.ablate_judge import (
+        seed_decomposition,
+        seed_decomposition_note,
+        seed_decomposition_text,
+        write_seed_decomposition,
+    )
+    from ditaeval.evaluate.formatting import fold, terminal_width
+    from ditaeval.evaluate.stats import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
+
+    for folder in folders:
+        if not folder.is_dir():
+            raise DitaevalError(f"{folder}: no such ablation folder")
+    rows = seed_decomposition(folders, DEFAULT_RESAMPLES, DEFAULT_BOOTSTRAP_SEED)
+    note = seed_decomposition_note(len(folders), DEFAULT_RESAMPLES, DEFAULT_BOOTSTRAP_SEED)
+    typer.echo(seed_decomposition_text(rows, note, terminal_width()), nl=False)
+    if out is not None:
+        write_seed_decomposition(out, rows, folders, note)
+        typer.echo(fold(f"written judge_seeds.md and judge_seeds.csv in {out}", terminal_width()))

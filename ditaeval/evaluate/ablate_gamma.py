@@ -43,7 +43,14 @@ from ditaeval.evaluate.sweep import (
     with_reference,
     write_table_csv,
 )
-from ditaeval.io import atomic_write_bytes, atomic_write_json, atomic_write_text, dumps_json, sha256_bytes
+from ditaeval.io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    dumps_json,
+    portable_path,
+    sha256_bytes,
+)
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.episodes import sample_episodes
 
@@ -280,7 +287,7 @@ def gamma_report(table: pd.DataFrame, values: list[float], samples: dict[str, di
             "train_samples": int(len(samples["train"]["labels"])),
             "train_positives": int((samples["train"]["labels"] == STOP).sum()),
             "heldout_samples": int(len(samples["val"]["labels"])),
-            "episodes": episodes, "policy": str(policy_path),
+            "episodes": episodes, "policy": portable_path(policy_path),
             "judge_settings": training.judge_settings(), "judge_key": training.judge_key(),
             "rows": [{k: json_number(row[k]) for k in (
                 "gamma", "judge_precision", "judge_recall", "judge_auc", "judge_ece", "n", "sr",

@@ -12,11 +12,25 @@ termination gap (oracle-judge - judge), + what eq. 2 loses against stopping at t
 sight (oracle-stop - oracle-judge), + the navigation gap (100 - oracle-stop).
 
 Writes judge.md, judge.csv, judge_decomposition.csv, judge.json, judge.png.
+
+A user's stop rule joins as one more arm (``--arm NAME=package.module:factory``,
+``agents/stop_rule_plugins.py``): eq. 2 with the rule's p_d, on the same episodes and random
+streams, paired against ``judge`` like the others, and two more decomposition terms with it
+in the judge's place (``NAME over the gate``, ``remaining termination gap after NAME``:
+with the policy, gate, eq. 2 and navigation terms they sum to 100 too). Its spec is kept
+in ``plugin_arms.json``; ``--resume`` adds a new arm to a finished ablation.
+
+Over training seeds (``ditaeval ablate summary DIR...``, one finished ablation folder per
+DITA checkpoint on the same episodes): ``decomposition_scores`` gives each term on every test
+scene, so a term is a score matrix seeds x scenes (``method_runs``' runs x tasks), and
+``seed_decomposition`` its per-seed values and the mean over seeds and scenes with a 95%
+stratified bootstrap interval (seeds resampled within each scene, as rliable).
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +38,11 @@ import pandas as pd
 
 from ditaeval.agents.agents import DitaAgent, build_agent
 from ditaeval.agents.checkpoints import load_judge, load_policy
+from ditaeval.agents.control import DEFAULT_THRESHOLD
 from ditaeval.agents.embeddings import embedding_hash
 from ditaeval.agents.encoding import ObservationEncoder
 from ditaeval.agents.shipped import resolve_checkpoints
+from ditaeval.agents.stop_rule_plugins import PluginStopRule, load_stop_rule, probe_stop_rule
 from ditaeval.agents.stop_rules import (
     FALSE_STOP_COST,
     MIN_CELL_SAMPLES,
@@ -39,8 +55,18 @@ from ditaeval.agents.stop_rules import (
 )
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.failures import save_figure
+from ditaeval.evaluate.formatting import fold
+from ditaeval.evaluate.method_runs import METRICS, scene_scores
 from ditaeval.evaluate.metrics import TABLE2_ROOMS, outcome_frame
-from ditaeval.evaluate.stats import paired_bootstrap, wilson_interval
+from ditaeval.evaluate.run_folder import read_records
+from ditaeval.evaluate.stats import (
+    DEFAULT_BOOTSTRAP_SEED,
+    DEFAULT_RESAMPLES,
+    aggregate_mean,
+    paired_bootstrap,
+    stratified_bootstrap,
+    wilson_interval,
+)
 from ditaeval.evaluate.sweep import (
     Cell,
     CellStore,
@@ -48,6 +74,7 @@ from ditaeval.evaluate.sweep import (
     SweepSetup,
     add_decision_rates,
     bars_figure,
+    cell_path,
     checkpoint_hashes,
     interval,
     json_number,
@@ -58,8 +85,9 @@ from ditaeval.evaluate.sweep import (
     table_markdown,
     write_table_csv,
 )
+from ditaeval.evaluate.terminal import markdown_table, text_table
 from ditaeval.io import atomic_write_json, atomic_write_text
-from ditaeval.world.classes import ROOM_LABELS
+from ditaeval.world.classes import CLASS_INDEX, ROOM_LABELS
 
 ARMS = {
     "policy": "the policy alone, its own Done (as agent mjolnir-o)",
@@ -88,11 +116,46 @@ DECOMPOSITION = (
     ("eq. 2 vs stopping at first sight", "oracle-judge", "oracle-stop"),
     ("navigation gap", "oracle-stop", None),
 )
+PLUGIN_ARMS_FILE = "plugin_arms.json"
+ARM_NAME = re.compile(r"[a-z0-9][a-z0-9_.-]*")
 
 
-def arm_agent(arm: str, slots: int, checkpoints: dict[str, Path], calibration: BoxCalibration):
-    """The agent of ``arm`` (``ARMS``) for ``slots`` slots, from DITA's checkpoints."""
+def plugin_terms(name: str) -> tuple[tuple[str, str, str], ...]:
+    """The decomposition terms of a plug-in arm: it in the judge's place (with the first two
+    and last two terms of ``DECOMPOSITION`` they sum to 100)."""
+    return ((f"{name} over the gate", "gate", name), (f"remaining termination gap after {name}", name, "oracle-judge"))
+
+
+def parse_arms(values: list[str] | None) -> dict[str, str]:
+    """``--arm NAME=package.module:factory`` options -> {NAME: spec}, names checked (new, unique)."""
+    arms: dict[str, str] = {}
+    for value in values or []:
+        name, equals, spec = value.partition("=")
+        if not equals or not spec:
+            raise DitaevalError(f"--arm {value!r}: give NAME=package.module:factory (or NAME=ENTRY_POINT)")
+        if not ARM_NAME.fullmatch(name):
+            raise DitaevalError(f"--arm {value!r}: NAME is lower-case letters, digits, _ . - (a file name)")
+        if name in ARMS or name in arms:
+            raise DitaevalError(f"--arm {name}: {'an arm of the ablation' if name in ARMS else 'given twice'}; "
+                                f"name the plug-in arm otherwise")
+        arms[name] = spec
+    return arms
+
+
+def arm_cell(split: str, arm: str) -> Cell:
+    """The cell of ``arm`` on ``split`` (its records: ``cells/<split>-arm=<arm>.jsonl``)."""
+    return Cell(f"{split}-arm={arm}", split, {"arm": arm})
+
+
+def arm_agent(arm: str, slots: int, checkpoints: dict[str, Path], calibration: BoxCalibration,
+              plugins: dict[str, str] | None = None):
+    """The agent of ``arm`` (``ARMS``, or a plug-in arm of ``plugins``: name -> spec) for
+    ``slots`` slots, from DITA's checkpoints."""
     policy = load_policy(checkpoints["policy"])
+    if plugins and arm in plugins:
+        encoder = ObservationEncoder(policy.embeddings, policy.box_rule)
+        rule = PluginStopRule(load_stop_rule(plugins[arm]), plugins[arm], policy.box_rule, DEFAULT_THRESHOLD)
+        return DitaAgent(slots, policy.model, encoder, rule, name=f"dita+{arm}")
     if arm in ("policy", "oracle-stop"):
         return build_agent("mjolnir-o" if arm == "policy" else "mjolnir-o+oracle-stop", slots,
                            policy=policy)
@@ -143,15 +206,38 @@ def _store(out: Path, resume: bool, split: str, episodes: SweepEpisodes, checkpo
                            "calibration": calibration, **episodes.fingerprint()})
 
 
+def _plugin_arms(out: Path, arms: dict[str, str]) -> None:
+    """Record the plug-in arms' specs in ``plugin_arms.json``; refuse a name made with another spec."""
+    path = Path(out) / PLUGIN_ARMS_FILE
+    known = {}
+    if path.is_file():
+        try:
+            known = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise DitaevalError(f"{path} is corrupt; delete it and the cells of its arms") from None
+    for name, spec in arms.items():
+        if known.get(name, spec) != spec:
+            raise DitaevalError(f"{out}: arm {name} was made with {known[name]}, not {spec}; name the arm "
+                                f"otherwise, or delete {cell_path(out, arm_cell('*', name)).name} of each split")
+    if arms and {**known, **arms} != known:
+        atomic_write_json(path, {**known, **arms})
+
+
 def judge_ablation(setup: SweepSetup, out: Path, split: str = "test", policy: Path | None = None,
                    judge: Path | None = None, cache_dir: Path | None = None,
-                   resume: bool = False) -> dict:
-    """The seven termination arms (``ARMS``) on ``split``'s episodes, paired against ``judge``.
+                   resume: bool = False, arms: dict[str, str] | None = None) -> dict:
+    """The seven termination arms (``ARMS``) and the plug-in arms ``arms`` (name -> spec,
+    ``parse_arms``) on ``split``'s episodes, paired against ``judge``.
 
     policy / judge: DITA's checkpoints (default: the shipped ones). The box judge is
     calibrated on the train split (``setup.train_scenes`` if given). Resumable: finished
-    cells and the calibration are reused with ``resume``. Returns judge.json's content.
+    cells and the calibration are reused with ``resume``. A plug-in rule is loaded and asked
+    once (``probe_stop_rule``) before anything is written. Returns judge.json's content.
     """
+    arms = dict(arms or {})
+    for name in arms:
+        if name in ARMS:
+            raise DitaevalError(f"--arm {name}: an arm of the ablation; name the plug-in arm otherwise")
     if split not in SPLITS:
         raise DitaevalError(f"--split must be one of {', '.join(SPLITS)} (got {split!r}); the box "
                             "judge is calibrated on train")
@@ -159,21 +245,28 @@ def judge_ablation(setup: SweepSetup, out: Path, split: str = "test", policy: Pa
     box_rule = load_judge(checkpoints["judge"]).metadata["box_rule"]
     episodes = SweepEpisodes(setup, (split,), cache_dir, frame_features=True)
     train_names = episodes.scene_names("train", frame_features=False)
+    first = episodes.specs[split][0]
+    for spec in arms.values():  # a broken plug-in fails before anything is written
+        probe_stop_rule(load_stop_rule(spec), spec, episodes.world.load(first.scene), CLASS_INDEX[first.target],
+                        load_policy(checkpoints["policy"]).box_rule, DEFAULT_THRESHOLD)
     store = _store(out, resume, split, episodes, checkpoints, train_names, box_rule)
+    _plugin_arms(out, arms)
     calibration = box_calibration(out, episodes, train_names, box_rule)
-    cells = [Cell(f"{split}-arm={arm}", split, {"arm": arm}) for arm in ARMS]
+    cells = [arm_cell(split, arm) for arm in [*ARMS, *arms]]
 
     def evaluate(cell: Cell, on_record):
         return episodes.evaluate(split, lambda slots: arm_agent(cell.settings["arm"], slots, checkpoints,
-                                                                calibration), on_record)
+                                                                calibration, arms), on_record)
 
     results = run_cells(store, cells, lambda cell: len(episodes.specs[split]), evaluate, "judge ablation",
                         engine=setup.engine)
     by_arm = {cell.settings["arm"]: results[cell.name] for cell in cells}
     table = arm_table(by_arm, setup.bootstrap_resamples, setup.bootstrap_seed)
-    parts = decomposition(table, by_arm, setup.bootstrap_resamples, setup.bootstrap_seed)
+    terms = DECOMPOSITION + tuple(term for name in arms for term in plugin_terms(name))
+    parts = decomposition(table, by_arm, setup.bootstrap_resamples, setup.bootstrap_seed, terms)
+    descriptions = {**ARMS, **{name: f"eq. 2, p_d from the plug-in stop rule {spec}" for name, spec in arms.items()}}
     report = judge_report(table, parts, calibration, split, len(episodes.specs[split]), checkpoints,
-                          train_names)
+                          train_names, descriptions)
     out = Path(out)
     write_table_csv(out / "judge.csv", table)
     write_table_csv(out / "judge_decomposition.csv", parts)
@@ -206,14 +299,16 @@ def arm_table(by_arm: dict[str, list[dict]], resamples: int, bootstrap_seed: int
 
 
 def decomposition(table: pd.DataFrame, by_arm: dict[str, list[dict]], resamples: int,
-                  bootstrap_seed: int) -> pd.DataFrame:
-    """The terms of ``DECOMPOSITION`` as fractions (sum: 1) with 95% intervals: differences of
+                  bootstrap_seed: int, terms: tuple[tuple[str, str | None, str | None], ...] = DECOMPOSITION
+                  ) -> pd.DataFrame:
+    """The ``terms`` (default ``DECOMPOSITION``; plus ``plugin_terms`` of plug-in arms) as
+    fractions (``DECOMPOSITION``'s sum to 1) with 95% intervals: differences of
     two arms by the paired bootstrap; the first and last terms from an arm's own interval
     (SR: Wilson; SPL: scene-then-episode bootstrap), the last one as 1 - the arm's."""
     rows_of = table.set_index("setting")
     frames = {arm: outcome_frame(records) for arm, records in by_arm.items()}
     rows = []
-    for term, minus, plus in DECOMPOSITION:
+    for term, minus, plus in terms:
         row = {"term": term, "formula": f"{plus or '100'} - {minus or '0'}"}
         for metric, column in (("sr", "success"), ("spl", "spl")):
             if minus is not None and plus is not None:
@@ -234,14 +329,15 @@ def decomposition(table: pd.DataFrame, by_arm: dict[str, list[dict]], resamples:
 
 
 def judge_report(table: pd.DataFrame, parts: pd.DataFrame, calibration: BoxCalibration, split: str,
-                 episodes: int, checkpoints: dict[str, Path], train_names: list[str]) -> dict:
-    """The content of judge.json."""
+                 episodes: int, checkpoints: dict[str, Path], train_names: list[str],
+                 descriptions: dict[str, str] = ARMS) -> dict:
+    """The content of judge.json (``descriptions``: arm -> what it is, the plug-in arms too)."""
     keys = ("n", "sr", "sr_low", "sr_high", "spl", "spl_low", "spl_high", "sr_long", "d_sr",
             "d_sr_low", "d_sr_high", "mcnemar_p", "holm_p", "fused_per_1000_steps")
     sources = pd.Series(calibration.sources[calibration.samples.sum(axis=1) > 0].ravel()).value_counts()
     return {
         "ablation": "judge", "split": split, "episodes": episodes, "reference": REFERENCE,
-        "arms": {arm: {"description": ARMS[arm], **{k: json_number(row[k]) for k in keys}}
+        "arms": {arm: {"description": descriptions[arm], **{k: json_number(row[k]) for k in keys}}
                  for arm, row in zip(table["setting"], table.to_dict("records"), strict=True)},
         "decomposition": [{k: v if isinstance(v, str) else json_number(v) for k, v in row.items()}
                           for row in parts.to_dict("records")],
@@ -250,6 +346,18 @@ def judge_report(table: pd.DataFrame, parts: pd.DataFrame, calibration: BoxCalib
                       "cells_by_source": {k: int(v) for k, v in sorted(sources.items())}},
         "checkpoints": {kind: str(path) for kind, path in checkpoints.items()},
     }
+
+
+def _term_line(row: dict) -> str:
+    """A decomposition term as a row of judge.md's table."""
+    return (f"| {row['term']} | {row['formula']} | {_points(row, 'sr')} | {_points(row, 'spl')} | "
+            f"{row['sr_interval']} / {row['spl_interval']} |")
+
+
+def _count(number: int) -> str:
+    """A small count as a word (judge.md reads "the six other arms"), a larger one in digits."""
+    words = ("no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten")
+    return words[number] if number < len(words) else str(number)
 
 
 def _points(row: dict, metric: str) -> str:
@@ -262,10 +370,11 @@ def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> st
     lines = [f"# Ablation: how DITA terminates ({report['split']}, {report['episodes']} episodes)", "",
              "Every arm runs DITA's policy on the same episodes with the same random streams; "
              "only how Done is decided changes. Tests against `judge`: McNemar's exact test on "
-             "success, Holm-corrected over the six other arms; paired scene-then-episode bootstrap "
+             f"success, Holm-corrected over the {_count(len(table) - 1)} other arms; paired scene-then-episode "
+             "bootstrap "
              "for the differences. Percent, 95% intervals (SR: Wilson; SPL: bootstrap over "
              "scenes, then episodes). `fused / 1000 steps`: how often eq. 2's fusion rule fired.", ""]
-    lines += [f"- `{arm}`: {text}" for arm, text in ARMS.items()]
+    lines += [f"- `{arm}`: {info['description']}" for arm, info in report["arms"].items()]
     lines += ["", table_markdown(table, "arm", REFERENCE, (
         ("fused / 1000 steps", lambda row: per_thousand(row["fused_per_1000_steps"])),)), "",
         "## SR per room", "", "| arm | " + " | ".join(f"{ROOM_LABELS[r]} SR" for r in rooms) + " |",
@@ -273,11 +382,15 @@ def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> st
     for row in table.to_dict("records"):
         lines.append(f"| {row['setting']} | " + " | ".join(
             f"{_points(row, f'sr_{room}')} (n={row[f'n_{room}']})" for room in rooms) + " |")
-    lines += ["", "## What the arms imply (points; the rows sum to 100)", "",
-              "| term | arms | SR points | SPL points | interval |", "|---|---|---:|---:|---|"]
-    for row in parts.to_dict("records"):
-        lines.append(f"| {row['term']} | {row['formula']} | {_points(row, 'sr')} | "
-                     f"{_points(row, 'spl')} | {row['sr_interval']} / {row['spl_interval']} |")
+    header = ["| term | arms | SR points | SPL points | interval |", "|---|---|---:|---:|---|"]
+    records = parts.to_dict("records")
+    lines += ["", "## What the arms imply (points; the rows sum to 100)", "", *header,
+              *map(_term_line, records[:len(DECOMPOSITION)])]
+    if len(records) > len(DECOMPOSITION):
+        lines += ["", "## With a plug-in stop rule in the judge's place", "",
+                  "Each plug-in arm's two terms replace `judge over the gate` and `remaining termination gap`: "
+                  "with the policy alone, the gain from the gate, eq. 2 vs stopping at first sight and the "
+                  "navigation gap they sum to 100.", "", *header, *map(_term_line, records[len(DECOMPOSITION):])]
     sources = ", ".join(f"{box['cells_by_source'].get(source, 0)} {source}"
                         for source in ("cell", "class", "global"))
     lines += ["", f"Box judge: calibrated on {box['pairs']} (state, target) pairs with the target "
@@ -288,3 +401,118 @@ def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> st
               f"{sources}). Thresholds in `{CALIBRATION_FILE}`.", "",
               "![SR and SPL per arm](judge.png)", ""]
     return "\n".join(lines)
+
+
+# -- over training seeds: several ablation folders -------------------------------------------------
+SAME_EPISODES = ("split", "world", "episode_specs_sha256", "per_scene", "seed")
+"""What the ablations summarised together must share (their ``sweep.json``)."""
+
+
+def finished_ablation(folder: Path) -> tuple[dict, dict[str, list[dict]]]:
+    """A finished judge ablation folder: its ``sweep.json`` and every arm's records."""
+    folder = Path(folder)
+    marker = folder / "sweep.json"
+    if not marker.is_file():
+        raise DitaevalError(f"{folder}: not an ablation folder (no sweep.json); make one with "
+                            "`ditaeval ablate judge --out FOLDER`")
+    try:
+        sweep = json.loads(marker.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise DitaevalError(f"{marker} is corrupt; make the ablation again") from None
+    if not isinstance(sweep, dict) or sweep.get("ablation") != "judge":
+        raise DitaevalError(f"{folder}: not a judge ablation (ditaeval ablate judge)")
+    records = {}
+    for arm in ARMS:
+        path = cell_path(folder, arm_cell(sweep["split"], arm))
+        if not path.is_file():
+            raise DitaevalError(f"{folder}: arm {arm} is not finished; finish it with `ditaeval ablate judge "
+                                f"--resume --out {folder}` (and its other options)")
+        records[arm] = read_records(path)
+    return sweep, records
+
+
+def decomposition_scores(by_arm: dict[str, list[dict]], metric: str) -> dict[str, np.ndarray]:
+    """term of ``DECOMPOSITION`` -> float [T]: the term on each test scene (sorted by name),
+    from the arms' per-scene SR (or SPL: ``metric``); per scene the terms sum to 1."""
+    per_arm = {arm: scene_scores(records, metric) for arm, records in by_arm.items()}
+    scenes = per_arm[REFERENCE][0]
+    if any(arm_scenes != scenes for arm_scenes, _ in per_arm.values()):
+        raise DitaevalError("the arms of an ablation ran other scenes; make the ablation again")
+    scores = {arm: values for arm, (_, values) in per_arm.items()}
+    return {term: (scores[plus] if plus else 1.0) - (scores[minus] if minus else 0.0)
+            for term, minus, plus in DECOMPOSITION}
+
+
+def _check_same_episodes(sweeps: list[dict], folders: list[Path]) -> None:
+    for sweep, folder in zip(sweeps[1:], folders[1:], strict=True):
+        differing = [key for key in SAME_EPISODES if sweep.get(key) != sweeps[0].get(key)]
+        if differing:
+            raise DitaevalError(f"{folder} ran other episodes than {folders[0]} ({', '.join(differing)} "
+                                "differ); summarise ablations of the same --split, --seed, --per-scene and scenes")
+    for index, sweep in enumerate(sweeps):
+        for earlier in range(index):
+            if sweep.get("checkpoint_sha256") == sweeps[earlier].get("checkpoint_sha256"):
+                raise DitaevalError(f"{folders[earlier]} and {folders[index]} hold the same checkpoints; give "
+                                    "one ablation per training seed")
+
+
+def seed_decomposition(folders: list[Path], resamples: int = DEFAULT_RESAMPLES,
+                       seed: int = DEFAULT_BOOTSTRAP_SEED) -> list[dict]:
+    """One row per term of ``DECOMPOSITION``: term, formula, and per metric (sr, spl) the
+    per-seed values (``<metric>_seeds``: each folder's mean over scenes), the mean over seeds
+    and scenes and its 95% stratified bootstrap interval (``<metric>``, ``_low``, ``_high``)."""
+    folders = [Path(folder) for folder in folders]
+    loaded = [finished_ablation(folder) for folder in folders]
+    _check_same_episodes([sweep for sweep, _ in loaded], folders)
+    rows = [{"term": term, "formula": f"{plus or '100'} - {minus or '0'}"} for term, minus, plus in DECOMPOSITION]
+    for metric in METRICS:
+        per_seed = [decomposition_scores(by_arm, metric) for _, by_arm in loaded]
+        for row in rows:
+            matrix = np.stack([scores[row["term"]] for scores in per_seed])  # [seeds, scenes]
+            estimate = stratified_bootstrap(aggregate_mean, (matrix,), resamples, seed)
+            row.update({f"{metric}_seeds": [float(v) for v in matrix.mean(axis=1)],
+                        metric: estimate.value, f"{metric}_low": estimate.low, f"{metric}_high": estimate.high})
+    return rows
+
+
+SEED_HEADERS = ["term", "arms", "SR per seed", "SR mean [95% CI]", "SPL per seed", "SPL mean [95% CI]"]
+
+
+def seed_decomposition_cells(rows: list[dict]) -> list[list[str]]:
+    """``seed_decomposition``'s rows as cells under ``SEED_HEADERS`` (points)."""
+    return [[row["term"], row["formula"], *(cell for metric in METRICS for cell in (
+        " ".join(pct(value) for value in row[f"{metric}_seeds"]), _points(row, metric)))] for row in rows]
+
+
+def seed_decomposition_note(seeds: int, resamples: int, seed: int) -> str:
+    return (f"How DITA terminates over {seeds} training seed(s), one ablation folder each (seeds in the "
+            f"order given), in SR / SPL points; the rows sum to 100. Per seed: the term's mean over the "
+            f"test scenes; the mean over seeds and scenes with a 95% stratified bootstrap interval (seeds "
+            f"resampled within each scene; {resamples} resamples, seed {seed}).")
+
+
+def seed_decomposition_markdown(rows: list[dict], folders: list[Path], note: str) -> str:
+    return "\n".join(["# How DITA terminates, over training seeds", "", note, "",
+                      *(f"- seed {index}: `{folder}`" for index, folder in enumerate(folders)), "",
+                      markdown_table(SEED_HEADERS, seed_decomposition_cells(rows))])
+
+
+def seed_decomposition_text(rows: list[dict], note: str, width: int) -> str:
+    return text_table(SEED_HEADERS, seed_decomposition_cells(rows), width) + "\n\n" + fold(note, width) + "\n"
+
+
+def seed_decomposition_frame(rows: list[dict]) -> pd.DataFrame:
+    """``seed_decomposition``'s rows with the per-seed values as columns ``sr_seed_0``, ..."""
+    flat = []
+    for row in rows:
+        item = {key: value for key, value in row.items() if not key.endswith("_seeds")}
+        for metric in METRICS:
+            item.update({f"{metric}_seed_{index}": value for index, value in enumerate(row[f"{metric}_seeds"])})
+        flat.append(item)
+    return pd.DataFrame(flat)
+
+
+def write_seed_decomposition(out: Path, rows: list[dict], folders: list[Path], note: str) -> None:
+    """``out/judge_seeds.md`` and ``out/judge_seeds.csv``."""
+    atomic_write_text(Path(out) / "judge_seeds.md", seed_decomposition_markdown(rows, folders, note))
+    write_table_csv(Path(out) / "judge_seeds.csv", seed_decomposition_frame(rows))

@@ -1,4 +1,5 @@
-"""``ditaeval failures RUN``: one failure category per failed episode of a run."""
+"""``ditaeval failures RUN``: one failure category per failed episode of a run, and how
+each agent moves (``action_mix.py``)."""
 
 from __future__ import annotations
 
@@ -26,16 +27,19 @@ def failures_command(
     examples_per_category: Annotated[int, count("--examples", help="Example ids per category.", low=0)] = 5,
     data_dir: DataDir = None, cache_dir: CacheDir = None, as_json: Json = False,
 ) -> None:
-    """Give every failed episode of RUN one failure category; counts per room and agent.
+    """Sort failed episodes into failure categories.
 
-    Writes failures.md, failures.csv (one row per failed episode), failure_counts.csv and
-    failures.png into RUN.
+    Every failed episode of RUN gets one failure category; counts per room and agent.
+
+    Prints, per agent, how it moves too: its action mix (all steps, after first sight), the
+    RotateLeft share of its turns, distinct states per step, blocked MoveAhead share. Writes
+    failures.md, failures.csv (one row per failed episode), failure_counts.csv,
+    action_mix.csv and failures.png into RUN.
     """
+    from ditaeval.evaluate.action_mix import action_mix_table, json_rows
     from ditaeval.evaluate.failures import (
-        CATEGORY_LABELS,
         DEFAULT_NARROW_GOAL_POSITIONS,
         DEFAULT_STUCK_SHARE,
-        FAILURE_CATEGORIES,
         categorize_records,
         category_counts,
         examples,
@@ -43,7 +47,6 @@ def failures_command(
         write_failure_report,
     )
     from ditaeval.evaluate.run_folder import load_run
-    from ditaeval.world.classes import ROOM_LABELS
 
     if narrow_goal_positions is None:
         narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
@@ -53,45 +56,58 @@ def failures_command(
     records = list(loaded.records)
     world = loaded.open_world(data_dir, cache_dir)  # the same scenes as the run's, or refused
     failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions, stuck_share)
-    summary_path = loaded.folder / "summary.json"
-    if summary_path.is_file():
-        try:
-            overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
-            expected = int(overall["n"]) - int(overall["successes"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            raise DitaevalError(f"{summary_path} is not a ditaeval summary; rerun "
-                                "`ditaeval run --resume` to rewrite it") from None
-        if expected != len(failures):
-            raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
-                                f"{len(failures)}; rerun `ditaeval run --resume` to refresh it")
+    _check_summary(loaded.folder / "summary.json", len(failures))
     counts = category_counts(failures)
-    paths = write_failure_report(loaded.folder, failures, counts, loaded.name, narrow_goal_positions,
+    mix = action_mix_table(records)
+    paths = write_failure_report(loaded.folder, failures, counts, mix, loaded.name, narrow_goal_positions,
                                  stuck_share)
     if as_json:
         typer.echo(json.dumps({"failures": len(failures), "counts": counts.to_dict("records"),
                                "examples": examples(failures, examples_per_category),
-                               "files": [str(p) for p in paths]}, sort_keys=True))
+                               "action_mix": json_rows(mix), "files": [str(p) for p in paths]},
+                              sort_keys=True))
         return
-    from rich.console import Console
-    from rich.table import Table
+    from ditaeval.evaluate.formatting import terminal_width
 
-    console = Console()
-    console.print(f"[bold]{len(failures)}[/] failed episodes of {len(records)} in {run}")
-    for agent in sorted(counts["agent"].unique()):
-        part = counts[counts["agent"] == agent]
-        rooms = list(dict.fromkeys(part["room"]))
-        table = Table("category (in decision order)", *(ROOM_LABELS.get(r, r) for r in rooms),
-                      "example ids", title=f"failure categories: {agent}")
-        of_agent = failures[failures["agent"] == agent]
-        sample = examples(of_agent, examples_per_category)
-        for category in FAILURE_CATEGORIES:
-            cells = []
-            for room in rooms:
-                row = part[(part["room"] == room) & (part["category"] == category)].iloc[0]
-                cells.append(f"{row['count']} ({100 * row['share']:.1f}%)")
-            table.add_row(category, *cells, ", ".join(map(str, sample[category])) or "-")
-        console.print(table)
-    for position, category in enumerate(FAILURE_CATEGORIES, start=1):
-        console.print(f"[dim]{position}. {category}: {CATEGORY_LABELS[category]}[/]")
-    console.print(f"open one with `ditaeval view episode ID --run {run}`; wrote "
-                  + ", ".join(p.name for p in paths) + f" in {run}")
+    typer.echo(report_text(run, len(records), failures, counts, mix, examples_per_category, paths,
+                           terminal_width()))
+
+
+def _check_summary(summary_path: Path, failed: int) -> None:
+    """Refuse a run whose summary.json counts other failures than its episodes.jsonl."""
+    if not summary_path.is_file():
+        return
+    try:
+        overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
+        expected = int(overall["n"]) - int(overall["successes"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        raise DitaevalError(f"{summary_path} is not a ditaeval summary; rerun "
+                            "`ditaeval run --resume` to rewrite it") from None
+    if expected != failed:
+        raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
+                            f"{failed}; rerun `ditaeval run --resume` to refresh it")
+
+
+def report_text(run: Path, episodes: int, failures, counts, mix, examples_per_category: int,
+                paths: list[Path], width: int) -> str:
+    """The terminal report, lines of at most ``width`` columns that never split a number
+    (``terminal.text_table``, ``formatting.fold``): per agent its categories per room, example
+    ids and how it moves (``action_mix.mix_cells``), then the decision order."""
+    from ditaeval.evaluate.action_mix import mix_cells
+    from ditaeval.evaluate.failures import CATEGORY_LABELS, FAILURE_CATEGORIES, category_cells, examples
+    from ditaeval.evaluate.formatting import fold
+    from ditaeval.evaluate.terminal import text_table
+
+    blocks = [fold(f"{len(failures)} failed episodes of {episodes} in {run}", width)]
+    for agent in sorted(mix["agent"].unique()):
+        if agent in set(counts["agent"]):
+            blocks += ["", f"failure categories: {agent}", text_table(*category_cells(counts, agent), width)]
+            sample = examples(failures[failures["agent"] == agent], examples_per_category)
+            blocks += [fold(f"examples of {category}: {', '.join(map(str, ids))}", width)
+                       for category, ids in sample.items() if ids]
+        blocks += ["", f"how {agent} moves", text_table(*mix_cells(mix, agent), width)]
+    blocks += [""] + [fold(f"{position}. {category}: {CATEGORY_LABELS[category]}", width)
+               for position, category in enumerate(FAILURE_CATEGORIES, start=1)]
+    blocks.append(fold(f"open one with `ditaeval view episode ID --run {run}`; wrote "
+                       + ", ".join(p.name for p in paths) + f" in {run}", width))
+    return "\n".join(blocks)

@@ -34,6 +34,11 @@ of stopping (the paper's subject), then errors of navigation, refined by the sce
    step but never visible (and its goal region is not narrow).
 8. ``never_detected``: the episode ran out of steps and the target was never detected.
 
+Beside the categories the report shows how each agent moves (``action_mix.py``): its
+action mix over all steps and after first sight, the RotateLeft share of its turns, its
+distinct states per step and its blocked MoveAhead share, for all and for failed
+episodes, so a one-handed or cycling agent shows in any run.
+
 Consequences of the order: an episode that passed a visible state and later took Done
 far from the target is a stopping error (2 or 3), not a missed stop; a judge veto wins
 over every other explanation. Visibility and detection are read from the steps only
@@ -51,11 +56,13 @@ import numpy as np
 import pandas as pd
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.action_mix import blocked_moves, episode_motion, first_sight, mix_cells
 from ditaeval.evaluate.run_folder import validate_record
+from ditaeval.evaluate.terminal import markdown_table
 from ditaeval.io import atomic_write_bytes, atomic_write_text
 from ditaeval.world.classes import CLASS_INDEX, ROOM_LABELS, ROOMS
 from ditaeval.world.episodes import goal_states
-from ditaeval.world.scene import DONE, GRID_STEP, MOVE_AHEAD
+from ditaeval.world.scene import DONE, GRID_STEP
 
 FAILURE_CATEGORIES: tuple[str, ...] = (
     "judge_veto",
@@ -85,13 +92,10 @@ def blocked_move_share(record: dict) -> float | None:
     """Of the MoveAhead actions from the first step with the target detected on, the share
     that left the state unchanged (blocked); None when no such move was taken. A step's
     next state is the next step's ``state``, the last step's the record's ``final_state``."""
-    steps = record["steps"]
-    first = next((t for t, s in enumerate(steps) if s["detected"]), None)
+    first = first_sight(record)
     if first is None:
         return None
-    following = [s["state"] for s in steps[1:]] + [record["final_state"]]
-    blocked = [steps[t]["state"] == following[t] for t in range(first, len(steps))
-               if steps[t]["action"] == MOVE_AHEAD]
+    blocked = blocked_moves(record, first)
     return sum(blocked) / len(blocked) if blocked else None
 
 
@@ -170,7 +174,9 @@ def categorize_records(records: list[dict], regions: dict[tuple[str, str], GoalR
                        narrow_goal_positions: int = DEFAULT_NARROW_GOAL_POSITIONS,
                        stuck_share: float = DEFAULT_STUCK_SHARE) -> pd.DataFrame:
     """One row per failed episode: id, key, scene, room, target, agent, category, goal
-    stats, and the share of blocked moves after first sight (empty: none taken)."""
+    stats, the share of blocked moves after first sight (empty: none taken), and how it
+    moved (``action_mix.episode_motion``: RotateLeft share of its turns, distinct states
+    per step; empty where undefined)."""
     rows = []
     for record in records:
         if record.get("success"):
@@ -181,12 +187,13 @@ def categorize_records(records: list[dict], regions: dict[tuple[str, str], GoalR
             "room": record["room"], "target": record["target"], "agent": record["agent"],
             "category": categorize(record, region.positions, narrow_goal_positions, stuck_share),
             "goal_positions": region.positions, "goal_states": region.states,
-            "blocked_move_share": blocked_move_share(record),
+            "blocked_move_share": blocked_move_share(record), **episode_motion(record),
             "ended_by": record["ended_by"], "length": int(record.get("length", len(record["steps"]))),
             "optimal_length": int(record.get("optimal_length", -1)),
         })
     columns = ["id", "key", "scene", "room", "target", "agent", "category", "goal_positions",
-               "goal_states", "blocked_move_share", "ended_by", "length", "optimal_length"]
+               "goal_states", "blocked_move_share", "rotate_left_of_turns", "distinct_states_per_step",
+               "ended_by", "length", "optimal_length"]
     return pd.DataFrame(rows, columns=columns).sort_values("id", kind="stable").reset_index(drop=True)
 
 
@@ -207,6 +214,18 @@ def category_counts(failures: pd.DataFrame) -> pd.DataFrame:
                 rows.append({"agent": agent, "room": room, "category": category, "count": count,
                              "share": round(count / len(part), 6) if len(part) else 0.0})
     return pd.DataFrame(rows, columns=["agent", "room", "category", "count", "share"])
+
+
+def category_cells(counts: pd.DataFrame, agent: str) -> tuple[list[str], list[list[str]]]:
+    """The agent's category table (rows of ``category_counts``): headers (category, then the
+    rooms and ``all``) and one row per category of "count (share%)" cells, in decision order.
+    The markdown page and the terminal print the same cells."""
+    part = counts[counts["agent"] == agent]
+    rooms = list(dict.fromkeys(part["room"]))
+    cell = {(row["room"], row["category"]): f"{row['count']} ({100 * row['share']:.1f}%)"
+            for row in part.to_dict("records")}
+    rows = [[category, *(cell[(room, category)] for room in rooms)] for category in FAILURE_CATEGORIES]
+    return ["category", *(ROOM_LABELS.get(room, room) for room in rooms)], rows
 
 
 def examples(failures: pd.DataFrame, per_category: int = 5) -> dict[str, list[int]]:
@@ -258,10 +277,11 @@ def failure_figure(counts: pd.DataFrame):
     return figure
 
 
-def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, run_name: str,
+def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, mix: pd.DataFrame, run_name: str,
                      narrow_goal_positions: int, per_category: int = 5,
                      stuck_share: float = DEFAULT_STUCK_SHARE) -> str:
-    """The markdown page: decision order, counts and shares per room, example ids."""
+    """The markdown page: decision order, counts and shares per room, example ids, and each
+    agent's action mix (``mix``: ``action_mix.action_mix_table`` of the run's records)."""
     lines = [f"# Failure analysis: {run_name}", "",
              f"{len(failures)} failed episodes, one category each, assigned in this order "
              "(the first that applies):", ""]
@@ -273,37 +293,42 @@ def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, run_name: str
               "first detection on were blocked (the state did not change); `blocked_move_share` "
               "in failures.csv.", ""]
     for agent in sorted(counts["agent"].unique()):
-        part = counts[counts["agent"] == agent]
-        rooms = list(dict.fromkeys(part["room"]))
-        lines += [f"## {agent}", "",
-                  "| category | " + " | ".join(ROOM_LABELS.get(r, r) for r in rooms) + " |",
-                  "|---|" + "---:|" * len(rooms)]
-        for category in FAILURE_CATEGORIES:
-            cells = []
-            for room in rooms:
-                row = part[(part["room"] == room) & (part["category"] == category)].iloc[0]
-                cells.append(f"{row['count']} ({100 * row['share']:.1f}%)")
-            lines.append(f"| `{category}` | " + " | ".join(cells) + " |")
-        lines.append("")
+        headers, rows = category_cells(counts, agent)
+        lines += [f"## {agent}", "", markdown_table(headers, [[f"`{row[0]}`", *row[1:]] for row in rows])]
         of_agent = failures[failures["agent"] == agent]
         lines += ["Example episodes (open with `ditaeval view episode ID --run RUN`):", ""]
         for category, ids in examples(of_agent, per_category).items():
             lines.append(f"- `{category}`: {', '.join(map(str, ids)) if ids else '-'}")
         lines.append("")
+    lines += _mix_markdown(mix)
     lines += ["![failure categories](failures.png)", ""]
     return "\n".join(lines)
 
 
-def write_failure_report(out_dir: Path, failures: pd.DataFrame, counts: pd.DataFrame,
+def _mix_markdown(mix: pd.DataFrame) -> list[str]:
+    """The "How the agents move" section: one table per agent (``action_mix.mix_cells``)."""
+    lines = ["## How the agents move", "",
+             "Action shares of the steps; after first sight: from the first step with the target "
+             "detected on. RotateLeft / turns: 50% is balanced, near 0 or 100% one-handed; distinct "
+             "states / step: 1 never revisits a pose, low values cycle; blocked MoveAhead: the "
+             "MoveAhead actions that left the state unchanged (action_mix.csv).", ""]
+    for agent in sorted(mix["agent"].unique()):
+        lines += [f"### {agent}", "", markdown_table(*mix_cells(mix, agent))]
+    return lines
+
+
+def write_failure_report(out_dir: Path, failures: pd.DataFrame, counts: pd.DataFrame, mix: pd.DataFrame,
                          run_name: str, narrow_goal_positions: int,
                          stuck_share: float = DEFAULT_STUCK_SHARE) -> list[Path]:
-    """Write failures.md, failures.csv (per episode), failure_counts.csv and failures.png."""
+    """Write failures.md, failures.csv (per episode), failure_counts.csv, action_mix.csv
+    (``action_mix.action_mix_table``) and failures.png."""
     out_dir = Path(out_dir)
     paths = [out_dir / "failures.md", out_dir / "failures.csv", out_dir / "failure_counts.csv",
-             out_dir / "failures.png"]
-    atomic_write_text(paths[0], failure_markdown(failures, counts, run_name, narrow_goal_positions,
+             out_dir / "action_mix.csv", out_dir / "failures.png"]
+    atomic_write_text(paths[0], failure_markdown(failures, counts, mix, run_name, narrow_goal_positions,
                                                  stuck_share=stuck_share))
     atomic_write_text(paths[1], failures.to_csv(index=False, lineterminator="\n"))
     atomic_write_text(paths[2], counts.to_csv(index=False, lineterminator="\n"))
-    save_figure(failure_figure(counts), paths[3])
+    atomic_write_text(paths[3], mix.to_csv(index=False, lineterminator="\n"))
+    save_figure(failure_figure(counts), paths[4])
     return paths

@@ -6,6 +6,11 @@ SR, scene-then-episode bootstrap for SPL, from ``summary.json``), then the paire
 comparison with the reference (``report.compare_runs``: SR difference with its paired
 bootstrap interval, McNemar's exact p); ``holm_p`` adjusts those p-values for the number of
 comparisons (Holm 1979). Small pure functions over the loaded runs.
+
+With methods of several runs each (one per training seed, ``method_runs``):
+``method_level_table`` gives every run's row (paired with the reference method's run of the
+same position), each method's mean and IQM over seeds and scenes with stratified bootstrap
+intervals, and P(method > reference). ``*_text``: the terminal's plain-text versions.
 """
 
 from __future__ import annotations
@@ -14,8 +19,20 @@ import json
 from pathlib import Path
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.formatting import fold
+from ditaeval.evaluate.method_runs import (
+    Method,
+    bootstrap_settings,
+    check_same_tasks,
+    improvement,
+    improvement_table,
+    method_summary,
+    summary_table,
+)
 from ditaeval.evaluate.report import compare_runs
+from ditaeval.evaluate.run_folder import Run
 from ditaeval.evaluate.stats import holm_adjust
+from ditaeval.evaluate.terminal import markdown_table, text_table
 
 LONG = "L>=5"
 
@@ -28,18 +45,24 @@ def run_summary(folder: Path) -> dict:
     return json.loads(path.read_text(encoding="utf-8"))
 
 
-def method_rows(runs: list[Path], reference: Path | None = None) -> list[dict]:
-    """One row per run (in order): agent, n, SR/SPL with intervals (all, L >= 5), and
-    against ``reference`` (when given and not the run itself): the paired SR difference
-    [95% CI], the episodes only one succeeded on, McNemar p and Holm-adjusted p."""
+def _folder(run: Path | Run) -> Path:
+    return run.folder if isinstance(run, Run) else Path(run)
+
+
+def paired_rows(pairs: list[tuple[Path | Run, Path | Run | None]]) -> list[dict]:
+    """One row per (run, reference) pair, in order: agent, n, SR/SPL with intervals (all,
+    L >= 5), and against the reference (when given and not the run itself): the paired SR
+    difference [95% CI], the episodes only one succeeded on, McNemar p and Holm-adjusted p
+    (Holm over every row with a reference)."""
     rows = []
-    for folder in runs:
+    for run, reference in pairs:
+        folder = _folder(run)
         summary = run_summary(folder)
         row = {"run": str(folder), "agent": summary["agent"], "n": summary["all"]["n"],
                **{f"{part}_{group}": summary[key][part] for group, key in (("all", "all"), ("long", LONG))
                   for part in ("sr", "sr_ci", "spl", "spl_ci")}}
-        if reference is not None and Path(folder).resolve() != Path(reference).resolve():
-            everything = compare_runs(Path(reference), Path(folder))["rows"][0]
+        if reference is not None and _folder(reference).resolve() != folder.resolve():
+            everything = compare_runs(reference, run)["rows"][0]
             row.update(paired_n=everything["n"], d_sr=everything["sr_diff"],
                        only_reference=everything["mcnemar"]["a_only"], only_this=everything["mcnemar"]["b_only"],
                        mcnemar_p=everything["mcnemar"]["p_value"])
@@ -50,23 +73,107 @@ def method_rows(runs: list[Path], reference: Path | None = None) -> list[dict]:
     return rows
 
 
+def method_rows(runs: list[Path], reference: Path | None = None) -> list[dict]:
+    """``paired_rows`` of every run against ``reference`` (None: no paired columns)."""
+    return paired_rows([(folder, reference) for folder in runs])
+
+
 def _percent(value: float, interval: list[float]) -> str:
     return f"{100 * value:.1f} [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
 
 
-def method_table_markdown(rows: list[dict], reference_agent: str | None, labels: dict[str, str] | None = None) -> str:
-    """The markdown table of ``method_rows`` (``labels``: agent -> the row's name)."""
+def method_table_cells(rows: list[dict], reference_agent: str | None,
+                       labels: dict[str, str] | None = None) -> tuple[list[str], list[list[str]]]:
+    """Headers and cells of ``paired_rows`` (a row's name: its ``label``, else ``labels`` of its
+    agent, else the agent)."""
     labels = labels or {}
     versus = f" vs {reference_agent}" if reference_agent else ""
-    lines = [f"| method | SR [95% CI] | SPL [95% CI] | SR L>=5 | SPL L>=5 | SR{versus} [95% CI] "
-             f"| McNemar p (Holm) |", "|---|---:|---:|---:|---:|---:|---:|"]
+    headers = ["method", "SR [95% CI]", "SPL [95% CI]", "SR L>=5", "SPL L>=5", f"SR{versus} [95% CI]",
+               "McNemar p (Holm)"]
+    cells = []
     for row in rows:
         paired, test = "-", "-"
         if "mcnemar_p" in row:
             d = row["d_sr"]
             paired = (f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]")
             test = f"{row['mcnemar_p']:.2g} ({row['holm_p']:.2g})"
-        lines.append(f"| {labels.get(row['agent'], row['agent'])} | {_percent(row['sr_all'], row['sr_ci_all'])} "
-                     f"| {_percent(row['spl_all'], row['spl_ci_all'])} | {100 * row['sr_long']:.1f} "
-                     f"| {100 * row['spl_long']:.1f} | {paired} | {test} |")
-    return "\n".join(lines) + "\n"
+        cells.append([row.get("label") or labels.get(row["agent"], row["agent"]),
+                      _percent(row["sr_all"], row["sr_ci_all"]), _percent(row["spl_all"], row["spl_ci_all"]),
+                      f"{100 * row['sr_long']:.1f}", f"{100 * row['spl_long']:.1f}", paired, test])
+    return headers, cells
+
+
+def method_table_markdown(rows: list[dict], reference_agent: str | None, labels: dict[str, str] | None = None) -> str:
+    """The markdown table of ``method_rows`` (``labels``: agent -> the row's name)."""
+    return markdown_table(*method_table_cells(rows, reference_agent, labels))
+
+
+def method_table_text(rows: list[dict], reference_agent: str | None, width: int) -> str:
+    """``method_table_markdown`` as plain text of at most ``width`` columns."""
+    return text_table(*method_table_cells(rows, reference_agent), width) + "\n"
+
+
+# -- methods of several runs (one per training seed) ---------------------------------------------
+def method_level_table(methods: list[Method], reference: str | None = None) -> dict:
+    """Table 1 over methods: every run's row (``paired_rows``: run k of a method against run k
+    of the ``reference`` method, as listed; none past the reference's last run), each method's
+    ``method_summary`` and P(method > reference) (``improvement``). The methods must share the
+    test scenes; the bootstrap settings are those of the first method's first run."""
+    check_same_tasks(methods)
+    by_name = {method.name: method for method in methods}
+    against = by_name[reference] if reference is not None else None
+    resamples, seed = bootstrap_settings(methods[0].runs[0])
+    pairs, names = [], []
+    for method in methods:
+        for index, run in enumerate(method.runs):
+            partner = None
+            if against is not None and method is not against and index < len(against.runs):
+                partner = against.runs[index]
+            pairs.append((run, partner))
+            names.append((method.name, run.name, partner))
+    rows = paired_rows(pairs)
+    for row, (method, run, partner) in zip(rows, names, strict=True):
+        row.update(method=method, label=f"{method} {run}", against_run=str(partner.folder) if partner else None)
+    return {"against": reference, "scenes": len(methods[0].scenes),
+            "bootstrap": {"resamples": resamples, "seed": seed}, "rows": rows,
+            "methods": [method_summary(method, resamples, seed) for method in methods],
+            "improvement": [improvement(method, against, resamples, seed) for method in methods
+                            if against is not None and method is not against]}
+
+
+def _method_level_notes(table: dict) -> list[str]:
+    bootstrap = table["bootstrap"]
+    notes = [f"Mean and IQM over the runs x {table['scenes']} test scenes matrix of per-scene SR (SPL), "
+             f"with 95% stratified bootstrap intervals (runs resampled within each scene; "
+             f"{bootstrap['resamples']} resamples, seed {bootstrap['seed']})."]
+    if table["against"] is not None:
+        notes.append(f"Rows: run k of a method paired against run k of {table['against']} (as listed) on "
+                     f"their shared episodes, McNemar p Holm-adjusted over the pairs. P(X > Y): per scene "
+                     f"the share of run pairs where X's score beats Y's (ties 1/2), averaged over scenes.")
+    return notes
+
+
+def _method_level_sections(table: dict) -> list[tuple[str, list[str], list[list[str]]]]:
+    sections = [("Runs (one per training seed)", *method_table_cells(table["rows"], table["against"])),
+                ("Methods over training seeds", *summary_table(table["methods"]))]
+    if table["improvement"]:
+        sections.append((f"Probability of improvement over {table['against']}",
+                         *improvement_table(table["improvement"])))
+    return sections
+
+
+def method_level_markdown(table: dict) -> str:
+    """``method_level_table`` as markdown: the notes, then a section per table."""
+    lines = [" ".join(_method_level_notes(table)), ""]
+    for title, headers, rows in _method_level_sections(table):
+        lines += [f"## {title}", "", markdown_table(headers, rows)]
+    return "\n".join(lines)
+
+
+def method_level_text(table: dict, width: int) -> str:
+    """``method_level_markdown``'s content as plain text of at most ``width`` columns."""
+    parts = []
+    for title, headers, rows in _method_level_sections(table):
+        parts += [fold(title, width), text_table(headers, rows, width)]
+    parts += [fold(note, width) for note in _method_level_notes(table)]
+    return "\n\n".join(parts) + "\n"

@@ -2,7 +2,11 @@
 
 ``compare_runs`` pairs the episodes of two runs by key (``scene/index``) where their specs
 are identical, then tests success with McNemar's exact test and estimates SR and SPL
-differences (B - A) with a paired scene-then-episode bootstrap.
+differences (B - A) with a paired scene-then-episode bootstrap. ``compare_methods`` compares
+two methods of several runs each (one per training seed, ``method_runs``): each method's
+per-run SR / SPL, mean and IQM with intervals, P(B > A), and the per-checkpoint pairs (A's
+k-th run against B's k-th) through ``compare_runs``, Holm-adjusted over the pairs.
+``compare_text`` / ``compare_methods_text``: the terminal's versions (``terminal.text_table``).
 """
 
 from __future__ import annotations
@@ -13,6 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.formatting import fold
+from ditaeval.evaluate.method_runs import (
+    SPEC_FIELDS,
+    Method,
+    bootstrap_settings,
+    improvement,
+    improvement_table,
+    method_summary,
+    run_pairs,
+    summary_table,
+)
 from ditaeval.evaluate.metrics import (
     LONG_EPISODE,
     TABLE2_ROOMS,
@@ -25,26 +40,24 @@ from ditaeval.evaluate.metrics import (
     termination_markdown,
 )
 from ditaeval.evaluate.run_folder import Run, load_run
-from ditaeval.evaluate.stats import mcnemar_exact, paired_bootstrap
+from ditaeval.evaluate.stats import holm_adjust, mcnemar_exact, paired_bootstrap
+from ditaeval.evaluate.terminal import markdown_table, text_table
 from ditaeval.io import atomic_write_bytes, atomic_write_text
 from ditaeval.world.classes import ROOM_LABELS
-
-SPEC_FIELDS = ("scene", "room", "target", "index", "start", "optimal_length", "max_steps", "seed")
-
-
-def _bootstrap_settings(run: Run) -> tuple[int, int]:
-    config = run.manifest["config"]
-    return config["bootstrap_resamples"], config["bootstrap_seed"]
 
 
 def _label(run: Run) -> str:
     return f"{run.manifest['config']['agent']} ({run.name})"
 
 
+def _loaded(run: Path | Run) -> Run:
+    return run if isinstance(run, Run) else load_run(run)
+
+
 # -- compare -------------------------------------------------------------------------------------
-def compare_runs(run_a: Path, run_b: Path) -> dict:
-    """Paired comparison of two run folders (B minus A); see the module docstring."""
-    loaded_a, loaded_b = load_run(run_a), load_run(run_b)
+def compare_runs(run_a: Path | Run, run_b: Path | Run) -> dict:
+    """Paired comparison of two run folders (or loaded runs), B minus A; see the module docstring."""
+    loaded_a, loaded_b = _loaded(run_a), _loaded(run_b)
     by_key_b = {record["key"]: record for record in loaded_b.records}
     pairs, mismatched = [], 0
     for record in loaded_a.records:
@@ -56,9 +69,9 @@ def compare_runs(run_a: Path, run_b: Path) -> dict:
             continue
         pairs.append((record, other))
     if not pairs:
-        raise DitaevalError(f"{run_a} and {run_b} share no episode (same scene, index and spec); "
+        raise DitaevalError(f"{loaded_a.folder} and {loaded_b.folder} share no episode (same scene, index and spec); "
                             f"compare runs made with the same --seed and scenes")
-    resamples, seed = _bootstrap_settings(loaded_a)
+    resamples, seed = bootstrap_settings(loaded_a)
     frame_a = outcome_frame([a for a, _ in pairs])
     frame_b = outcome_frame([b for _, b in pairs])
 
@@ -92,27 +105,113 @@ def compare_runs(run_a: Path, run_b: Path) -> dict:
             "rows": rows, "notes": notes, "bootstrap": {"resamples": resamples, "seed": seed}}
 
 
+COMPARE_HEADERS = ["episodes", "n", "SR A", "SR B", "SR B-A [95% CI]", "only A / only B", "McNemar p",
+                   "SPL A", "SPL B", "SPL B-A [95% CI]"]
+
+
+def _difference(diff: dict) -> str:
+    """A paired difference of fractions in points with its interval, e.g. ``+12.5 [+3.0, +22.0]``."""
+    return f"{100 * diff['difference']:+.1f} [{100 * diff['low']:+.1f}, {100 * diff['high']:+.1f}]"
+
+
+def compare_cells(comparison: dict) -> list[list[str]]:
+    """The cells of ``compare_runs``' rows under ``COMPARE_HEADERS``."""
+    return [[row["group"], str(row["n"]), f"{100 * row['sr_a']:.1f}", f"{100 * row['sr_b']:.1f}",
+             _difference(row["sr_diff"]), f"{row['mcnemar']['a_only']} / {row['mcnemar']['b_only']}",
+             f"{row['mcnemar']['p_value']:.4g}", f"{100 * row['spl_a']:.1f}", f"{100 * row['spl_b']:.1f}",
+             _difference(row["spl_diff"])] for row in comparison["rows"]]
+
+
+def _compare_note(bootstrap: dict) -> str:
+    return (f"Differences are B - A in percentage points with 95% paired bootstrap intervals (scenes, then "
+            f"episodes; {bootstrap['resamples']} resamples, seed {bootstrap['seed']}); McNemar: exact "
+            f"two-sided test on the episodes where exactly one run succeeded.")
+
+
 def compare_markdown(comparison: dict) -> str:
     a, b = comparison["a"]["label"], comparison["b"]["label"]
     lines = [f"# {b} vs {a}", "",
-             f"A = `{comparison['a']['folder']}`, B = `{comparison['b']['folder']}`. Differences "
-             f"are B - A in percentage points with 95% paired bootstrap intervals (scenes, then "
-             f"episodes; {comparison['bootstrap']['resamples']} resamples, seed "
-             f"{comparison['bootstrap']['seed']}); McNemar: exact two-sided test on the episodes "
-             f"where exactly one run succeeded.", "",
-             "| episodes | n | SR A | SR B | SR B-A [95% CI] | only A / only B | McNemar p "
-             "| SPL A | SPL B | SPL B-A [95% CI] |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for row in comparison["rows"]:
-        sr, spl, test = row["sr_diff"], row["spl_diff"], row["mcnemar"]
-        lines.append(
-            f"| {row['group']} | {row['n']} | {100 * row['sr_a']:.1f} | {100 * row['sr_b']:.1f} "
-            f"| {100 * sr['difference']:+.1f} [{100 * sr['low']:+.1f}, {100 * sr['high']:+.1f}] "
-            f"| {test['a_only']} / {test['b_only']} | {test['p_value']:.4g} "
-            f"| {100 * row['spl_a']:.1f} | {100 * row['spl_b']:.1f} "
-            f"| {100 * spl['difference']:+.1f} [{100 * spl['low']:+.1f}, {100 * spl['high']:+.1f}] |")
+             f"A = `{comparison['a']['folder']}`, B = `{comparison['b']['folder']}`. "
+             + _compare_note(comparison["bootstrap"]), "",
+             markdown_table(COMPARE_HEADERS, compare_cells(comparison)).rstrip("\n")]
     lines += [""] + comparison["notes"]
     return "\n".join(lines) + "\n"
+
+
+def compare_text(comparison: dict, width: int) -> str:
+    """``compare_markdown``'s content as plain text of at most ``width`` columns."""
+    a, b = comparison["a"]["label"], comparison["b"]["label"]
+    parts = [fold(f"{a} (A) vs {b} (B)", width), text_table(COMPARE_HEADERS, compare_cells(comparison), width),
+             *(fold(note, width) for note in [_compare_note(comparison["bootstrap"]), *comparison["notes"]])]
+    return "\n\n".join(parts) + "\n"
+
+
+# -- compare methods (several runs each, one per training seed) ----------------------------------
+PAIR_HEADERS = ["pair (A / B)", "n", "SR A", "SR B", "SR B-A [95% CI]", "only A / only B", "McNemar p",
+                "Holm p", "SPL B-A [95% CI]"]
+
+
+def compare_methods(a: Method, b: Method) -> dict:
+    """Method B against method A: ``method_summary`` of each, P(B > A) (``improvement``) and
+    the per-checkpoint pairs (``run_pairs``: ``compare_runs`` over all episodes, Holm-adjusted
+    over the pairs). The bootstrap settings are those of A's first run."""
+    resamples, seed = bootstrap_settings(a.runs[0])
+    pairs = []
+    for run_a, run_b in run_pairs(a, b):
+        everything = compare_runs(run_a, run_b)["rows"][0]
+        pairs.append({"a": str(run_a.folder), "b": str(run_b.folder),
+                      "label": f"{run_a.name} / {run_b.name}", **everything})
+    for pair, adjusted in zip(pairs, holm_adjust([p["mcnemar"]["p_value"] for p in pairs]), strict=True):
+        pair["holm_p"] = float(adjusted)
+    unpaired = abs(len(a.runs) - len(b.runs))
+    return {"a": method_summary(a, resamples, seed), "b": method_summary(b, resamples, seed),
+            "improvement": improvement(b, a, resamples, seed), "pairs": pairs,
+            "bootstrap": {"resamples": resamples, "seed": seed},
+            "notes": [f"{len(pairs)} per-checkpoint pairs (A's k-th run with B's k-th, as listed)"
+                      + (f"; {unpaired} run(s) without a partner left out of the pairs." if unpaired else ".")]}
+
+
+def _pair_cells(comparison: dict) -> list[list[str]]:
+    return [[pair["label"], str(pair["n"]), f"{100 * pair['sr_a']:.1f}", f"{100 * pair['sr_b']:.1f}",
+             _difference(pair["sr_diff"]), f"{pair['mcnemar']['a_only']} / {pair['mcnemar']['b_only']}",
+             f"{pair['mcnemar']['p_value']:.4g}", f"{pair['holm_p']:.4g}", _difference(pair["spl_diff"])]
+            for pair in comparison["pairs"]]
+
+
+def _methods_note(comparison: dict) -> str:
+    a, b, bootstrap = comparison["a"], comparison["b"], comparison["bootstrap"]
+    return (f"A = {a['method']} ({len(a['runs'])} runs), B = {b['method']} ({len(b['runs'])} runs), one per "
+            f"training seed, on {a['scenes']} test scenes. Mean and IQM over the runs x scenes matrix "
+            f"of per-scene SR (SPL), P(B > A): per scene the share of run pairs where B's score beats A's "
+            f"(ties 1/2), averaged over scenes; 95% stratified bootstrap intervals (runs resampled "
+            f"within each scene; {bootstrap['resamples']} resamples, seed {bootstrap['seed']}).")
+
+
+def _method_sections(comparison: dict) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, headers, rows) of each table of ``compare_methods``."""
+    summaries = [comparison["a"], comparison["b"]]
+    return [("Methods over training seeds", *summary_table(summaries)),
+            ("Probability of improvement", *improvement_table([comparison["improvement"]])),
+            ("Per-checkpoint pairs (all episodes)", PAIR_HEADERS, _pair_cells(comparison))]
+
+
+def compare_methods_markdown(comparison: dict) -> str:
+    a, b = comparison["a"]["method"], comparison["b"]["method"]
+    lines = [f"# {b} vs {a} over training seeds", "", _methods_note(comparison), "",
+             f"Per-checkpoint pairs: {_compare_note(comparison['bootstrap'])} Holm over the pairs.", ""]
+    for title, headers, rows in _method_sections(comparison):
+        lines += [f"## {title}", "", markdown_table(headers, rows)]
+    lines += comparison["notes"]
+    return "\n".join(lines) + "\n"
+
+
+def compare_methods_text(comparison: dict, width: int) -> str:
+    """``compare_methods_markdown``'s content as plain text of at most ``width`` columns."""
+    parts = [fold(_methods_note(comparison), width)]
+    for title, headers, rows in _method_sections(comparison):
+        parts += [fold(title, width), text_table(headers, rows, width)]
+    parts += [fold(note, width) for note in comparison["notes"]]
+    return "\n\n".join(parts) + "\n"
 
 
 # -- report --------------------------------------------------------------------------------------
@@ -175,7 +274,7 @@ def write_report(run_dir: Path, out: Path) -> Path:
 
     run = load_run(run_dir)
     records = list(run.records)
-    resamples, seed = _bootstrap_settings(run)
+    resamples, seed = bootstrap_settings(run)
     summary = summarize(records, resamples, seed)
     out = Path(out)
     for name, figure in (("sr_spl_by_room.png", room_figure(summary)),

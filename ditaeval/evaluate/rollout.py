@@ -135,12 +135,15 @@ def _start(env: VectorEnv, traces: _Traces, slots: np.ndarray, specs: list[Episo
 
 @_one_torch_thread
 def evaluate_episodes(world: World, specs: list[EpisodeSpec], agent: Agent, batch_size: int,
-                      on_record: Callable[[dict], None] | None = None) -> list[dict]:
+                      on_record: Callable[[dict], None] | None = None,
+                      on_finished: Callable[[dict], None] | None = None) -> list[dict]:
     """Run ``specs`` with ``agent`` in ``batch_size`` slots; return their records in order.
 
     ``specs`` must be in increasing id order (any subset, e.g. the unfinished part of a
     run). ``on_record(record)`` is called for each record as soon as it and every earlier
-    one are finished, i.e. in the order of ``specs`` whatever the completion order.
+    one are finished, i.e. in the order of ``specs`` whatever the completion order;
+    ``on_finished(record)`` as soon as the episode ends (a progress display: a long first
+    episode holds back every ``on_record`` call).
     ``agent`` must have been built for at least ``batch_size`` slots.
     """
     if batch_size < 1:
@@ -184,6 +187,8 @@ def evaluate_episodes(world: World, specs: list[EpisodeSpec], agent: Agent, batc
                 columns["action"], columns["p_lambda"], columns["p_d"], columns["decision"],
                 columns["policy_action"], columns["detected"], columns["visible"],
                 final_state=int(env.state[slot]))
+            if on_finished is not None:
+                on_finished(records[position])
             episode[slot] = -1
         while next_emit < len(specs) and records[next_emit] is not None:
             if on_record is not None:

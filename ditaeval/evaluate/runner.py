@@ -12,9 +12,10 @@ from __future__ import annotations
 import contextlib
 import json
 import platform
+import re
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
 
@@ -22,10 +23,17 @@ import numpy as np
 
 import ditaeval
 from ditaeval.agents.base import Agent
-from ditaeval.agents.shipped import AGENT_NAMES, check_frame_features, make_agent, resolve_checkpoints
+from ditaeval.agents.plugins import CheckedAgent, PluginError, describe, load_object
+from ditaeval.agents.shipped import (
+    AGENT_NAMES,
+    check_frame_features,
+    check_shipped_settings,
+    make_agent,
+    resolve_checkpoints,
+)
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.processes import AgentRecipe, evaluate_in_processes, processes_for
-from ditaeval.evaluate.rollout import evaluate_episodes, record_line
+from ditaeval.evaluate.rollout import episode_uniforms, evaluate_episodes, record_line
 from ditaeval.evaluate.run_folder import read_manifest, read_records
 from ditaeval.io import (
     append_line,
@@ -33,6 +41,7 @@ from ditaeval.io import (
     atomic_write_json,
     atomic_write_text,
     exclusive_folder,
+    portable_path,
     sha256_bytes,
     sha256_file,
 )
@@ -63,21 +72,29 @@ class RunConfig:
     judge: str | None = None
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
+    # A plug-in agent's (docs/PLUGINS.md): --agent-option KEY=VALUE pairs and --device. In the
+    # fingerprint only when set, so the runs of shipped agents keep their manifests.
+    agent_options: dict[str, str] = field(default_factory=dict)
+    device: str = "cpu"
 
 
 @dataclass
 class RunResult:
-    """What `run` did: the folder, its summary, episodes in all and new this time, wall seconds."""
+    """What `run` did: the folder, its summary and title, episodes in all and new this time,
+    wall seconds, and whether the folder held this run finished already (nothing was run)."""
 
     out: Path
     summary: dict
+    title: str
     episodes: int
     new_episodes: int
     seconds: float = 0.0
+    already_complete: bool = False
 
 
 def default_run_name(config: RunConfig) -> str:
-    return f"{config.agent}-{config.split or 'scenes'}-s{config.seed}"
+    agent = re.sub(r"[^\w.+-]+", "-", config.agent)  # a plug-in's module:factory names no folder
+    return f"{agent}-{config.split or 'scenes'}-s{config.seed}"
 
 
 def command_line(config: RunConfig, out: Path, batch_size: int) -> str:
@@ -90,10 +107,14 @@ def command_line(config: RunConfig, out: Path, batch_size: int) -> str:
                         ("--data-dir", config.data_dir)):
         if value is not None:
             parts += [flag, str(value)]
-    if config.agent == "dita":
+    if config.agent == "dita" or config.agent not in AGENT_NAMES:  # a plug-in gets the threshold too
         parts += ["--threshold", f"{config.threshold:g}"]
-    for scene in config.scenes or []:
-        parts += ["--scenes", scene]
+    for key, value in config.agent_options.items():
+        parts += ["--agent-option", f"{key}={value}"]
+    if config.device != "cpu":
+        parts += ["--device", config.device]
+    if config.scenes:
+        parts += ["--scenes", ",".join(config.scenes)]
     parts += ["--per-scene", str(config.per_scene), "--seed", str(config.seed)]
     if config.data_dir is None:
         parts += ["--world-seed", str(config.world_seed)]
@@ -111,14 +132,23 @@ def _versions() -> dict[str, str]:
     return versions
 
 
-def _fingerprint(config: RunConfig, checkpoints: dict[str, Path], world_info: dict,
-                 specs: list[EpisodeSpec]) -> dict:
-    """The manifest's ``config``: settings, checkpoint hashes, data and episode hashes."""
+def _settings_fingerprint(config: RunConfig, checkpoints: dict[str, Path], world_info: dict) -> dict:
+    """What decides a run's episodes and agent: settings, checkpoint and data hashes."""
     settings = asdict(config)
     for kind in ("policy", "judge", "data_dir"):
         settings.pop(kind)  # paths may move; their content hashes below decide
+    for name, unset in (("agent_options", {}), ("device", "cpu")):
+        if settings[name] == unset:
+            settings.pop(name)
     settings["checkpoint_sha256"] = {kind: sha256_file(path) for kind, path in checkpoints.items()}
     settings["world"] = {k: v for k, v in world_info.items() if k != "path"}
+    return settings
+
+
+def _fingerprint(config: RunConfig, checkpoints: dict[str, Path], world_info: dict,
+                 specs: list[EpisodeSpec]) -> dict:
+    """The manifest's ``config``: ``_settings_fingerprint`` and the episodes' count and hash."""
+    settings = _settings_fingerprint(config, checkpoints, world_info)
     settings["episodes"] = len(specs)
     settings["episode_specs_sha256"] = sha256_bytes(
         "\n".join(json.dumps(s.to_json(), sort_keys=True) for s in specs).encode())
@@ -167,8 +197,6 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     """
     started = time.perf_counter()
     out = Path(out) if out is not None else Path("runs") / default_run_name(config)
-    if config.agent not in AGENT_NAMES:
-        raise DitaevalError(f"unknown agent {config.agent!r}: use one of {', '.join(AGENT_NAMES)}")
     if batch_size < 1:
         raise DitaevalError(f"--batch-size must be at least 1 (got {batch_size})")
     jobs = default_jobs() if jobs is None else jobs
@@ -178,6 +206,10 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
         split_scene_names(config.split)  # an unknown split is an error even beside --scenes
     checkpoints = resolve_checkpoints(config.agent, config.policy and Path(config.policy),
                                       config.judge and Path(config.judge))
+    if config.agent in AGENT_NAMES:
+        check_shipped_settings(config.agent, config.device, config.agent_options)
+    else:  # a plug-in: its module and factory are found before any scene is built
+        load_object(config.agent, known=AGENT_NAMES)
     world = World.open(config.data_dir, cache_dir, config.world_seed)
     names = world.scene_names(config.split, config.scenes)
     if len(names) * config.per_scene > MAX_EPISODES:
@@ -185,16 +217,27 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
                             f"{MAX_EPISODES} episodes for one run; lower --per-scene or split the "
                             f"scenes over several runs with --scenes")
     build_missing(world, names, progress=progress)  # on every core, before the first load
+    world_info = world.describe(names)
+    if not resume:
+        complete = _complete_run(out, _settings_fingerprint(config, checkpoints, world_info))
+        if complete is not None:
+            return RunResult(out=out, summary=complete, title=_title(config, complete["episodes"], names, world),
+                             episodes=complete["episodes"], new_episodes=0,
+                             seconds=time.perf_counter() - started, already_complete=True)
     check_frame_features(config.agent, world, names)
     with _preparing(len(names), enabled=progress) as advance:  # loads (or builds) every scene
         specs = sample_episodes(world, names, config.per_scene, config.seed, on_scene=advance)
-    world_info = world.describe(names)
     fingerprint = _fingerprint(config, checkpoints, world_info, specs)
+    title = _title(config, len(specs), names, world)
     with exclusive_folder(out, "run"):  # one writer: a second run on --out is refused
-        existing, finished = _finished_part(out, resume, fingerprint, specs)
+        existing, finished = _finished_part(out, fingerprint, specs)
+        if existing and not resume:
+            raise DitaevalError(f"{out} holds an unfinished run ({len(finished)} of {len(specs)} episodes) "
+                                f"with these settings; pass --resume to finish it, or --out for a new folder")
         agent = make_agent(config.agent, min(batch_size, max(1, len(specs) - len(finished))),
-                           checkpoints, config.threshold)
+                           checkpoints, config.threshold, config.device, config.agent_options)
         _preflight(agent, world, specs)
+        log_size = (out / "episodes.jsonl").stat().st_size if existing else 0
         if not existing:
             atomic_write_json(out / "manifest.json", {
                 "command": command_line(config, out, batch_size),
@@ -203,35 +246,75 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
                 "seeds": {"episodes": config.seed, "world": config.world_seed,
                           "bootstrap": config.bootstrap_seed,
                           "episode_streams": "numpy default_rng(spec.seed).random((max_steps, 3))"},
-                "checkpoints": {kind: {"path": str(path), "sha256": fingerprint["checkpoint_sha256"][kind]}
+                "checkpoints": {kind: {"path": portable_path(path), "sha256": fingerprint["checkpoint_sha256"][kind]}
                                 for kind, path in checkpoints.items()},
                 "world": world_info,
                 "scenes": names,
                 "versions": _versions(),
+                **({"plugin": describe(config.agent)} if isinstance(agent, CheckedAgent) else {}),
             })
             (out / "episodes.jsonl").touch()
 
         display = _Progress(len(specs), len(finished), sum(bool(r["success"]) for r in finished),
                             config.agent, enabled=progress)
         recipe = AgentRecipe(config.agent, checkpoints, config.threshold,
-                             config.data_dir and Path(config.data_dir), world.cache_dir, config.world_seed)
-        new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], agent, recipe,
-                                     batch_size, jobs, display, on_record)
+                             config.data_dir and Path(config.data_dir), world.cache_dir, config.world_seed,
+                             config.device, config.agent_options)
+        try:
+            new_records = _evaluate_into(out / "episodes.jsonl", world, specs[len(finished):], agent, recipe,
+                                         batch_size, jobs, display, on_record)
+        except PluginError as err:  # a plug-in broke its protocol: keep no record of it
+            raise PluginError(f"{err}; {_discard(out, existing, log_size)}") from None
         records = finished + new_records
-        summary = _write_summary(out, config, records, names, world)
-        return RunResult(out=out, summary=summary, episodes=len(records), new_episodes=len(new_records),
-                         seconds=time.perf_counter() - started)
+        summary = _write_summary(out, config, records, names, title)
+        return RunResult(out=out, summary=summary, title=title, episodes=len(records),
+                         new_episodes=len(new_records), seconds=time.perf_counter() - started)
 
 
-def _finished_part(out: Path, resume: bool, fingerprint: dict,
-                   specs: list[EpisodeSpec]) -> tuple[list[str], list[dict]]:
-    """(run files already in ``out``, the records finished there). A folder of another run,
-    or one without ``--resume``, is refused."""
+def _discard(out: Path, existing: list[str], log_size: int) -> str:
+    """Undo what this invocation wrote to ``out`` (a fresh run: its files; a resumed one: the
+    records appended to its log); returns what the folder holds now, for the error line."""
+    log = out / "episodes.jsonl"
+    if not existing:
+        for name in ("manifest.json", "episodes.jsonl"):
+            (out / name).unlink(missing_ok=True)
+        return f"nothing of this run was kept in {out}"
+    if log.is_file() and log.stat().st_size > log_size:
+        atomic_write_bytes(log, log.read_bytes()[:log_size])
+    return f"{out} holds what it held before"
+
+
+def _complete_run(out: Path, settings: dict) -> dict | None:
+    """The summary of the run finished in ``out`` with these settings (its episodes follow
+    from them), or None: no such run there, and the full check decides.
+
+    A cheap check, so that rerunning a finished run answers at once: the manifest's
+    settings, checkpoint and data hashes, and a summary and an episode log of the same
+    number of episodes."""
+    summary_path, manifest_path, log_path = (out / name for name in ("summary.json", "manifest.json",
+                                                                    "episodes.jsonl"))
+    if not (summary_path.is_file() and manifest_path.is_file() and log_path.is_file()):
+        return None
+    old = read_manifest(manifest_path)["config"]
+    if _first_difference({key: old.get(key) for key in settings}, settings):
+        return None
+    try:
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    episodes = old.get("episodes")
+    if not isinstance(summary, dict) or summary.get("episodes") != episodes:
+        return None
+    with log_path.open("rb") as log:
+        lines = sum(1 for line in log if line.strip())
+    return summary if lines == episodes else None
+
+
+def _finished_part(out: Path, fingerprint: dict, specs: list[EpisodeSpec]) -> tuple[list[str], list[dict]]:
+    """(run files already in ``out``, the records finished there). A folder of a run with
+    other settings is refused."""
     manifest_path = out / "manifest.json"
     existing = [name for name in RUN_FILES if (out / name).exists()]
-    if existing and not resume:
-        raise DitaevalError(f"{out} already holds a run ({existing[0]}); pass --resume to finish "
-                            f"or check it, or --out for a new folder")
     if not existing:
         return existing, []
     if not manifest_path.is_file():
@@ -254,24 +337,32 @@ def _evaluate_into(episodes_path: Path, world: World, specs: list[EpisodeSpec], 
 
     def write(record: dict) -> None:
         log.add(record)
-        display.advance(record["success"])
         if on_record is not None:
             on_record(record)
+
+    def finished(record: dict) -> None:  # the display counts episodes as they end, in any order
+        display.advance(record["success"])
 
     with display:
         try:
             processes = processes_for(len(specs), jobs)
             if processes > 1:
-                return evaluate_in_processes(world, agent, recipe, specs, batch_size, processes, on_record=write)
+                return evaluate_in_processes(world, agent, recipe, specs, batch_size, processes,
+                                             on_record=write, on_finished=finished)
             if specs:
-                return evaluate_episodes(world, specs, agent, batch_size, on_record=write)
+                return evaluate_episodes(world, specs, agent, batch_size, on_record=write, on_finished=finished)
             return []
         finally:  # also on Ctrl-C or an error: every finished episode reaches the file
             log.flush()
 
 
-def _write_summary(out: Path, config: RunConfig, records: list[dict], names: list[str],
-                   world: World) -> dict:
+def _title(config: RunConfig, episodes: int, names: list[str], world: World) -> str:
+    """The run's one-line title (tables.md and the terminal)."""
+    where = ", ".join(names) if config.scenes or not config.split else config.split
+    return f"{config.agent} on {where} ({episodes} episodes, seed {config.seed}, {world.describe_short()})"
+
+
+def _write_summary(out: Path, config: RunConfig, records: list[dict], names: list[str], title: str) -> dict:
     """summary.json, tables.md and tables.csv of the finished run; returns the summary."""
     from ditaeval.evaluate.metrics import summarize, tables_csv, tables_markdown  # pandas, scipy
 
@@ -279,9 +370,6 @@ def _write_summary(out: Path, config: RunConfig, records: list[dict], names: lis
     summary["run"] = {"agent": config.agent, "split": config.split, "seed": config.seed,
                       "scenes": len(names)}
     atomic_write_json(out / "summary.json", summary)
-    where = ", ".join(names) if config.scenes or not config.split else config.split
-    title = (f"{config.agent} on {where} ({len(records)} episodes, "
-             f"seed {config.seed}, {world.describe_short()})")
     atomic_write_text(out / "tables.md", tables_markdown([summary], title))
     atomic_write_text(out / "tables.csv", tables_csv([summary]))
     return summary
@@ -289,12 +377,19 @@ def _write_summary(out: Path, config: RunConfig, records: list[dict], names: lis
 
 def _preflight(agent: Agent, world: World, specs: list[EpisodeSpec]) -> None:
     """Start the first episode of every scene once, so an agent that cannot run on some
-    scene (e.g. a judge made for other frame features) fails before any file is written."""
+    scene (e.g. a judge made for other frame features) fails before any file is written.
+    A plug-in (``CheckedAgent``) also takes the first step of the first episode, checked
+    (``plugins.check_step``); every episode of the run starts with ``reset`` after it."""
     first_of_scene = {}
     for spec in specs:
         first_of_scene.setdefault(spec.scene, spec)
+    slot = np.zeros(1, dtype=np.int64)
     for spec in first_of_scene.values():
-        agent.reset(np.zeros(1, dtype=np.int64), [spec], [world.load(spec.scene)])
+        agent.reset(slot, [spec], [world.load(spec.scene)])
+    if isinstance(agent, CheckedAgent) and specs:
+        scene = world.load(specs[0].scene)
+        agent.reset(slot, [specs[0]], [scene])
+        agent.act(slot, np.array([scene.state_id(specs[0].start)], dtype=np.int64), episode_uniforms(specs[0])[:1])
 
 
 class _EpisodeLog:

@@ -13,6 +13,23 @@
 - ``reliability_bins``, ``expected_calibration_error``: calibration of probabilities.
 - ``precision_recall``: precision and recall of the positive class.
 
+Method-level estimates over several training runs (Agarwal et al., "Deep RL at the Edge of
+the Statistical Precipice", NeurIPS 2021, and their ``rliable``), on a score matrix
+``scores[run, task]`` (here: a run's SR or SPL on one test scene):
+
+- ``aggregate_mean``: the mean over tasks of each task's mean over runs.
+- ``interquartile_mean``: the mean of the middle half of all runs x tasks scores.
+- ``probability_of_improvement``: P(X > Y) + P(X = Y) / 2 between the runs of two methods on
+  a task, averaged over tasks.
+- ``stratified_bootstrap``: a statistic with its percentile interval over resamples that draw
+  each matrix's runs with replacement within every task (tasks are kept), each matrix
+  independently.
+
+rliable itself is not used: ``pip install rliable==1.2.0`` installs cleanly (no downgrade), but
+its bootstrap (``rliable.library``) needs ``arch<8``, whose 7.2 does not import with pandas 3
+(and arch 8 and 9 refuse the ``random_state`` rliable passes), so these estimators are written
+here and tested against ``rliable.metrics`` (and ``rliable.library`` where it imports).
+
 Every random draw comes from ``np.random.default_rng(seed)``: same inputs, same interval.
 """
 
@@ -198,3 +215,78 @@ def precision_recall(predicted: np.ndarray, labels: np.ndarray) -> tuple[float, 
     precision = true_positive / int(predicted.sum()) if predicted.any() else float("nan")
     recall = true_positive / int(labels.sum()) if labels.any() else float("nan")
     return precision, recall
+
+
+# -- method-level estimates over training runs (rliable) ----------------------------------------
+BOOTSTRAP_CHUNK = 250
+"""Resamples a statistic is evaluated on at once (bounds the memory of the [B, Rx, Ry, T] pairs)."""
+
+
+def aggregate_mean(scores: np.ndarray) -> np.ndarray:
+    """float [..., R, T] -> [...]: the mean over the T tasks of each task's mean over the R runs
+    (``rliable.metrics.aggregate_mean``)."""
+    return np.asarray(scores, dtype=np.float64).mean(axis=-2).mean(axis=-1)
+
+
+def interquartile_mean(scores: np.ndarray) -> np.ndarray:
+    """float [..., R, T] -> [...]: the interquartile mean (IQM) of the R T scores of each matrix.
+
+    The n = R T scores sorted, floor(n / 4) dropped at each end, the rest averaged: scipy's
+    ``trim_mean(scores, 0.25, axis=None)``, as ``rliable.metrics.aggregate_iqm``.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    flat = np.sort(scores.reshape(*scores.shape[:-2], -1), axis=-1)
+    cut = int(0.25 * flat.shape[-1])
+    return flat[..., cut:flat.shape[-1] - cut].mean(axis=-1)
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> np.ndarray:
+    """float [..., Rx, T] and [..., Ry, T] -> [...]: P(X > Y) of method X over method Y.
+
+    Per task t: the share of the Rx Ry pairs of runs (i, j) with x[i, t] > y[j, t], ties counted
+    1/2 (the Mann-Whitney U of X over Rx Ry); then the mean over tasks
+    (``rliable.metrics.probability_of_improvement``). 0.5 when X and Y are the same runs.
+    """
+    x = np.asarray(scores_x, dtype=np.float64)[..., :, None, :]  # [..., Rx, 1, T]
+    y = np.asarray(scores_y, dtype=np.float64)[..., None, :, :]  # [..., 1, Ry, T]
+    per_task = ((x > y) + 0.5 * (x == y)).mean(axis=(-3, -2))  # [..., T]
+    return per_task.mean(axis=-1)
+
+
+def stratified_resamples(scores: np.ndarray, resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """float [R, T] -> [resamples, R, T]: every task's column of R runs drawn with replacement
+    (``rng.integers(R, size=(resamples, R, T))``; rliable's ``StratifiedBootstrap``)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    runs, tasks = scores.shape
+    picked = rng.integers(runs, size=(resamples, runs, tasks))
+    return scores[picked, np.arange(tasks)]
+
+
+@dataclass(frozen=True)
+class IntervalEstimate:
+    """A point estimate and its percentile bootstrap interval."""
+
+    value: float
+    low: float
+    high: float
+
+
+def stratified_bootstrap(statistic, score_matrices: tuple[np.ndarray, ...], resamples: int = DEFAULT_RESAMPLES,
+                         seed: int = DEFAULT_BOOTSTRAP_SEED, confidence: float = CONFIDENCE) -> IntervalEstimate:
+    """``statistic(*score_matrices)`` with its percentile interval over stratified resamples.
+
+    score_matrices: float [R_i, T] each (one per method; the same T tasks). Each resample draws
+    every matrix's runs within each task (``stratified_resamples``, matrix by matrix from one
+    ``default_rng(seed)``), independently across matrices (rliable's
+    ``StratifiedIndependentBootstrap``). statistic: float [B, R_i, T] ... -> [B] (also called
+    on the matrices as given, without the B axis, for the point estimate).
+    """
+    matrices = [np.asarray(m, dtype=np.float64) for m in score_matrices]
+    if len({m.shape[1] for m in matrices}) != 1:
+        raise ValueError("score matrices of different task counts")
+    rng = np.random.default_rng(seed)
+    drawn = [stratified_resamples(m, resamples, rng) for m in matrices]
+    samples = np.concatenate([statistic(*(d[start:start + BOOTSTRAP_CHUNK] for d in drawn))
+                              for start in range(0, resamples, BOOTSTRAP_CHUNK)])
+    low, high = percentile_interval(samples, confidence)
+    return IntervalEstimate(value=float(statistic(*matrices)), low=low, high=high)

@@ -71,8 +71,9 @@ def _list_values(text: str, name: str) -> list[float]:
     return values
 
 
-def parse_values(text: str, name: str = "--values") -> list[float]:
-    """``"1.0:2.0:0.1"`` (inclusive range) or ``"1.0,1.25,1.5"`` -> sorted unique floats."""
+def parse_values(text: str, name: str = "--values", bounds: tuple[float, float] | None = None) -> list[float]:
+    """``"1.0:2.0:0.1"`` (inclusive range) or ``"1.0,1.25,1.5"`` -> sorted unique floats, each
+    within ``bounds`` (low, high) when given."""
     text = text.strip()
     try:
         values = _range_values(text, name) if ":" in text else _list_values(text, name)
@@ -82,6 +83,8 @@ def parse_values(text: str, name: str = "--values") -> list[float]:
     values = sorted({round(v, VALUE_DIGITS) for v in values})
     if not values or not all(math.isfinite(v) for v in values):
         raise DitaevalError(f"{name} {text!r}: no finite values")
+    if bounds is not None and not bounds[0] <= values[0] <= values[-1] <= bounds[1]:
+        raise DitaevalError(f"{name} {text!r}: every value must lie in {bounds[0]:g} .. {bounds[1]:g}")
     return values
 
 
@@ -105,6 +108,11 @@ class Cell:
     settings: dict
 
 
+def cell_path(out_dir: Path, cell: Cell) -> Path:
+    """Where an ablation folder keeps a finished cell's records: ``cells/<cell name>.jsonl``."""
+    return Path(out_dir) / "cells" / f"{cell.name}.jsonl"
+
+
 class CellStore:
     """The ``cells/`` folder of an ablation. Refuses a folder made by another sweep."""
 
@@ -125,7 +133,7 @@ class CellStore:
             atomic_write_json(marker, sweep)
 
     def path(self, cell: Cell) -> Path:
-        return self.folder / f"{cell.name}.jsonl"
+        return cell_path(self.out_dir, cell)
 
     def done(self, cell: Cell) -> bool:
         return self.path(cell).is_file()

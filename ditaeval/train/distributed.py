@@ -43,6 +43,7 @@ import torch
 import torch.distributed as dist
 
 from ditaeval.errors import DitaevalError
+from ditaeval.lifetime import exit_with_parent
 from ditaeval.train.state import Counters, Learner
 from ditaeval.train.training_episodes import TrainingEpisodes
 
@@ -124,7 +125,7 @@ class Workers:
         # SAVN's forward keeps every column's own adaptation: gathered too.
         parts = self._gather_objects((envs.state_dict(), learner.hidden[0].cpu(), learner.hidden[1].cpu(),
                                       learner.prev_probs.cpu(), forward.cpu_state()))
-        whole_envs = TrainingEpisodes(envs.env.scenes, envs.parents, self.num_envs, envs.max_steps)
+        whole_envs = TrainingEpisodes(envs.env.scenes, envs.parents, self.num_envs, envs.rules)
         whole_envs.load_state_dict({name: torch.cat([part[0][name] for part in parts])
                                     for name in parts[0][0]})
         device = learner.prev_probs.device
@@ -181,6 +182,14 @@ class Workers:
         mine = (columns >= self.first) & (columns < self.first + self.width)
         return columns[mine] - self.first
 
+    def summed(self, values: torch.Tensor) -> torch.Tensor:
+        """``values`` summed over every rank (a copy; as it is in one process)."""
+        if self.size == 1:
+            return values
+        total = values.clone()
+        dist.all_reduce(total)
+        return total
+
     def normalised(self, advantages: torch.Tensor) -> torch.Tensor:
         """Advantages minus the minibatch's mean, over its std (every rank's part of it)."""
         if self.size == 1:
@@ -227,7 +236,7 @@ class BlockEpisodes(TrainingEpisodes):
     draws them (every rank's, in column order), and this block's are started."""
 
     def __init__(self, whole: TrainingEpisodes, workers: Workers):
-        super().__init__(whole.env.scenes, whole.parents, workers.width, whole.max_steps)
+        super().__init__(whole.env.scenes, whole.parents, workers.width, whole.rules)
         end = workers.first + workers.width
         self.load_state_dict({name: value[workers.first:end] for name, value in whole.state_dict().items()})
         self.workers = workers
@@ -317,6 +326,7 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
 
 
 def _started(rank: int, processes: int, port: int, errors: str, run: Callable, argument) -> None:
+    exit_with_parent()  # a killed `ditaeval train --nproc N` takes its ranks with it
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(processes),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     try:

@@ -1,4 +1,4 @@
-"""Training rewards (ORIGINAL_SYSTEM.md section 3), batched over B episodes.
+"""Training rewards (docs/ORIGINAL.md, Rewards), batched over B episodes.
 
 Per step: the step penalty (-0.01); a Done where the target is visible earns the success
 reward on top (+5, so 4.99). MJOLNIR's parent shaping: the first time in an episode that a
@@ -8,7 +8,9 @@ Parents are matched by exact class index; the original's substring test (parent
 "Toilet" matching "ToiletPaper") is a bug we do not copy. DITA's episode shaping, where
 configured: -0.03 when the action leaves the state unchanged (a blocked move, or Done),
 and +1e-4 x the change of the target's box area in pixels (potential-based: a shrinking
-box costs what a growing box earns, so circling cannot farm it).
+box costs what a growing box earns, so circling cannot farm it). The blocked-move penalty,
+where configured (the "cost" lever, default 0): added to a step whose MoveAhead left the
+state unchanged, so walking into an obstacle costs more than the step penalty alone.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
-from ditaeval.world.scene import DONE, FRAME_SIZE
+from ditaeval.world.scene import DONE, FRAME_SIZE, MOVE_AHEAD
 
 STILL_PENALTY = -0.03  # DITA: the state did not change
 AREA_GAIN = 1e-4  # DITA: per pixel of target box growth
@@ -30,6 +32,12 @@ class RewardConfig:
     success_reward: float = 5.0
     parent_shaping: bool = True
     dita_shaping: bool = False
+    blocked_move_penalty: float = 0.0  # <= 0; 0: a blocked MoveAhead costs the step penalty only
+
+
+def blocked_moves(actions: np.ndarray, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+    """bool [B]: the action was MoveAhead and the state did not change (an obstacle)."""
+    return (np.asarray(actions) == MOVE_AHEAD) & (np.asarray(next_states) == np.asarray(states))
 
 
 def parent_vector(parents: dict[str, float], num_classes: int = NUM_CLASSES) -> np.ndarray:
@@ -74,4 +82,6 @@ def step_rewards(actions: np.ndarray, states: np.ndarray, next_states: np.ndarra
         rewards[np.asarray(next_states) == np.asarray(states)] += STILL_PENALTY
         growth = (np.asarray(next_target_area) - np.asarray(target_area)) * FRAME_SIZE * FRAME_SIZE
         rewards += AREA_GAIN * growth
+    if config.blocked_move_penalty:  # only when set: the default adds nothing, not even a 0.0
+        rewards[blocked_moves(actions, states, next_states)] += config.blocked_move_penalty
     return rewards.astype(np.float32)

@@ -4,6 +4,7 @@ resume state saves and restores them."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,14 +21,14 @@ from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
 from ditaeval.agents.relations import RelationPrior
 from ditaeval.agents.shipped import BASELINE_AGENTS
 from ditaeval.errors import DitaevalError
-from ditaeval.io import dumps_json
+from ditaeval.io import dumps_json, portable_path
 from ditaeval.train.baseline_forward import BaselineForward
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.forward import PolicyForward
 from ditaeval.train.resume import RESUME_FILE, load_resume
 from ditaeval.train.rewards import RewardConfig
 from ditaeval.train.savn_training import SavnForward
-from ditaeval.train.training_episodes import TrainingEpisodes, limit_per_room, parent_table
+from ditaeval.train.training_episodes import EpisodeRules, TrainingEpisodes, limit_per_room, parent_table
 from ditaeval.world.build import build_missing
 from ditaeval.world.classes import NUM_CLASSES
 from ditaeval.world.episodes import EpisodeSpec, sample_episodes
@@ -125,6 +126,7 @@ def gcn_dtype(precision: str) -> torch.dtype:
 def build_setup(options: TrainOptions) -> Setup:
     """World, scenes and the fixed validation episodes (the val split, never test)."""
     config = options.config
+    _refuse_mjolnir_only_levers(options.agent, config)  # before the world is opened
     device = torch.device(options.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise DitaevalError("--device cuda: no CUDA device is available; use --device cpu")
@@ -140,7 +142,8 @@ def build_setup(options: TrainOptions) -> Setup:
                  embeddings=embeddings, encoder=ObservationEncoder(embeddings, options.box),
                  prior=RelationPrior.for_world(world, train_names),
                  rewards=RewardConfig(config.step_penalty, config.success_reward,
-                                      config.parent_shaping, config.dita_shaping),
+                                      config.parent_shaping, config.dita_shaping,
+                                      config.blocked_move_penalty),
                  device=device)
 
 
@@ -158,17 +161,18 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
         else:
             forward = BaselineForward(policy, inputs, device, gcn_dtype(config.gcn_precision))
     else:
-        policy = MjolnirO(MjolnirConfig(num_classes=NUM_CLASSES, embed_dim=embeddings.shape[1]),
-                          embeddings, setup.prior.adjacency).to(device)
+        network = MjolnirConfig(num_classes=NUM_CLASSES, embed_dim=embeddings.shape[1],
+                                action_feedback=config.action_feedback)
+        policy = MjolnirO(network, embeddings, setup.prior.adjacency).to(device)
         forward = PolicyForward(policy, config.train_gcn, device, gcn_dtype(config.gcn_precision))
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad],
                                  lr=config.learning_rate, amsgrad=config.amsgrad)
     learner = Learner(
         policy=policy, forward=forward, optimizer=optimizer,
         envs=TrainingEpisodes(setup.train_scenes, parent_table(setup.prior, setup.train_scenes),
-                              config.num_envs, config.max_episode_steps),
+                              config.num_envs, EpisodeRules.of(config)),
         hidden=tuple(t.to(device) for t in policy.initial_state(config.num_envs)),
-        prev_probs=torch.zeros(config.num_envs, NUM_ACTIONS, device=device),
+        prev_probs=torch.zeros(config.num_envs, NUM_ACTIONS + int(config.action_feedback), device=device),
         rng=np.random.default_rng(np.random.SeedSequence([options.seed, 0x7A1])))
     if options.agent == "dita":
         frame_dim = setup.encoder.frame_dim(setup.train_scenes[0])
@@ -179,6 +183,31 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
                                                    lr=config.judge_learning_rate)
         learner.buffer = JudgeBuffer(config.judge_buffer, learner.judge.config.input_dim)
     return learner
+
+
+# The levers that change what MJOLNIR-o's network reads (its boxes, its last action): the
+# baselines' networks read the frame map (which a mirror would have to flip) and take no
+# failure bit.
+MJOLNIR_ONLY_LEVERS = ("mirror_share", "action_feedback")
+
+
+def _refuse_mjolnir_only_levers(agent: str, config: TrainConfig) -> None:
+    """One line for a baseline asked to train with a lever only MJOLNIR-o and DITA have."""
+    for name in MJOLNIR_ONLY_LEVERS:
+        if agent in BASELINE_AGENTS and getattr(config, name):
+            raise DitaevalError(f"{name} applies to mjolnir-o and dita only; {agent} trains without it")
+
+
+def same_config(recorded: str, config: TrainConfig) -> bool:
+    """Whether ``recorded`` (the JSON of a resume state's config) is ``config``; a setting
+    added since it was written counts as recorded at its default (so a run started before
+    the navigation levers resumes while they stay off)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    current = json.loads(dumps_json(config.to_json()))
+    stored = json.loads(recorded)
+    missing = {name: json.loads(dumps_json(defaults[name])) for name in set(current) - set(stored)
+               if name in defaults}
+    return {**missing, **stored} == current
 
 
 WARM_START_AGENTS = ("mjolnir-o", "dita")
@@ -205,6 +234,9 @@ def warm_start(options: TrainOptions, learner: Learner, setup: Setup) -> dict:
     if embedding_hash(setup.embeddings) != policy.metadata.get("embedding_sha256"):
         raise DitaevalError(f"--init-from {folder}: its policy was trained on other class embeddings "
                             f"than this world's")
+    if policy.model.config != learner.policy.config:
+        raise DitaevalError(f"--init-from {folder}: its policy has another network config than this run's "
+                            f"(action_feedback {policy.model.config.action_feedback}); use a matching setting")
     learner.policy.load_state_dict(policy.model.state_dict())
     record = {"path": folder.as_posix(), "policy_sha256": tensors_sha256(policy.model.state_dict()),
               "episodes": policy.metadata.get("steps", {}).get("episodes")}
@@ -223,11 +255,22 @@ def warm_start(options: TrainOptions, learner: Learner, setup: Setup) -> dict:
     return record
 
 
-def resume_payload(options: TrainOptions, learner: Learner, counters: Counters,
-                   validations: list[dict], init_from: dict | None = None) -> dict:
-    """Everything ``--resume`` needs to continue exactly where the run stopped (``init_from``:
-    the warm start's record, ``Setup.init_from``)."""
-    payload = {"policy": learner.policy.state_dict(), "optimizer": learner.optimizer.state_dict(),
+def world_record(options: TrainOptions, setup: Setup) -> dict:
+    """The world a training runs in (data, world seed, train and val scenes): a resume in
+    another one is refused."""
+    builtin = options.data_dir is None
+    return {"data_dir": None if builtin else portable_path(options.data_dir),
+            "world_seed": options.world_seed if builtin else None, "train_scenes": list(setup.train_names),
+            "val_scenes": list(setup.val_names)}
+
+
+def resume_payload(options: TrainOptions, setup: Setup, learner: Learner, counters: Counters,
+                   validations: list[dict]) -> dict:
+    """Everything ``--resume`` needs to continue exactly where the run stopped, with the
+    world it ran in and the warm start's record (``Setup.init_from``)."""
+    init_from = setup.init_from
+    payload = {"world": json.dumps(world_record(options, setup)),
+               "policy": learner.policy.state_dict(), "optimizer": learner.optimizer.state_dict(),
                "envs": learner.envs.state_dict(), "h": learner.hidden[0].cpu(),
                "c": learner.hidden[1].cpu(), "prev_probs": learner.prev_probs.cpu(),
                "rng": json.dumps(learner.rng.bit_generator.state),
@@ -243,15 +286,34 @@ def resume_payload(options: TrainOptions, learner: Learner, counters: Counters,
     return payload
 
 
-def restore(options: TrainOptions, learner: Learner, device: torch.device
+def _refuse_another_world(options: TrainOptions, setup: Setup, state: dict) -> None:
+    """A resume state made in another world (data, world seed, train or val scenes) is a
+    one-line refusal: its episodes index other scenes, and its validations are of other
+    episodes. (States written before the world was recorded are not checked.)"""
+    if "world" not in state:
+        return
+    made, now = json.loads(state["world"]), world_record(options, setup)
+    for key, flag in (("data_dir", "--data-dir"), ("world_seed", "--world-seed"),
+                      ("train_scenes", "--train-scenes"), ("val_scenes", "--val-scenes")):
+        if made[key] != now[key]:
+            def shown(value):
+                return ",".join(value) if isinstance(value, list) else value
+
+            raise DitaevalError(f"{options.out}: was trained with {flag} {shown(made[key])}, not "
+                                f"{shown(now[key])}; resume with the same one, or use a new --out")
+
+
+def restore(options: TrainOptions, setup: Setup, learner: Learner, device: torch.device
             ) -> tuple[Counters, list[dict], dict | None]:
-    """Load the resume state into ``learner``; refuse one made with other settings. Returns
-    the counters, the validations so far and the warm start's record (None: seeded init)."""
+    """Load the resume state into ``learner``; refuse one made with other settings or in
+    another world. Returns the counters, the validations so far and the warm start's record
+    (None: seeded init)."""
     state = load_resume(Path(options.out) / RESUME_FILE)
+    _refuse_another_world(options, setup, state)
     init_from = json.loads(state.get("init_from", "null"))
     started_from = None if init_from is None else init_from["path"]
     asked_from = None if options.init_from is None else Path(options.init_from).as_posix()
-    if state["config"] != dumps_json(options.config.to_json()) or state["agent"] != options.agent \
+    if not same_config(state["config"], options.config) or state["agent"] != options.agent \
             or state["box_rule"] != options.box or int(state["seed"]) != options.seed \
             or started_from != asked_from:
         raise DitaevalError(f"{options.out}: was trained with other settings (agent, preset, box, "

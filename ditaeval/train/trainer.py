@@ -28,6 +28,12 @@ first ``judge_joint_fraction`` of the episodes, then stays frozen. With
 ``bootstrap_truncated`` an episode cut by the step limit bootstraps its last value
 instead of counting as ended there.
 
+The navigation levers (``config.py``, all off by default) act here: ``mirror_share``
+(mirrored episodes' context and actions, ``mirror.py``), ``action_feedback`` (the failure
+bit in the previous-action input), ``entropy_coef_final`` (the entropy weight per update,
+``losses.entropy_coefficient``); ``blocked_move_penalty`` in ``rewards.py`` and
+``long_horizon_share`` in ``training_episodes.py``.
+
 ``train_gcn = False`` keeps the GCN's weights (A, W0-W3) at their seeded initial values:
 its detection-only part then depends on the detection pattern alone and is read from a
 per-scene table (``forward.PolicyForward``). With ``train_gcn`` every weight learns; its
@@ -49,7 +55,7 @@ import torch.nn.functional as F
 
 from ditaeval.agents.base import sample_categorical
 from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update, stop_if_non_finite
-from ditaeval.agents.networks import JudgeConfig
+from ditaeval.agents.networks import JudgeConfig, previous_action_input
 from ditaeval.errors import DitaevalError
 from ditaeval.io import LOCK_FILE, atomic_write_json, exclusive_folder
 from ditaeval.native_memory import release_freed_memory
@@ -57,7 +63,15 @@ from ditaeval.train import logs
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.distributed import Workers, joined
 from ditaeval.train.forward import Groups, encode
-from ditaeval.train.losses import a2c_losses, generalized_advantages, ppo_losses
+from ditaeval.train.losses import (
+    a2c_losses,
+    entropy_coefficient,
+    explained_variance,
+    generalized_advantages,
+    ppo_losses,
+    variance_sums,
+)
+from ditaeval.train.mirror import mirror_context, scene_actions
 from ditaeval.train.resume import RESUME_FILE, save_resume
 from ditaeval.train.rewards import step_rewards
 from ditaeval.train.state import (
@@ -97,7 +111,8 @@ class Rollout:
     """T steps of B episodes, collected without gradients: what the update replays.
 
     Per step t (arrays [T, B, ...]): the observation (scene index, state, target, detection
-    [N], context [N, 5], the previous action distribution [6]), the action, its
+    [N], context [N, 5] as the policy saw it (mirrored in mirrored episodes), the previous
+    action distribution [6] (+ the failure bit with ``action_feedback``)), the policy's action, its
     log-probability and value under the collecting weights, the reward and whether the
     episode ended there. ``h0, c0`` [B, H]: the memory at the rollout's start.
     ``judge_samples``: (judge inputs, labels, episodes finished when they were seen, the
@@ -138,7 +153,7 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
     for _ in range(config.rollout_steps):
         groups = env.groups(rows)
         states, targets = env.state.copy(), env.target.copy()
-        detection, context, target_detected = encode(setup.encoder, groups, states, targets)
+        detection, context, target_detected = observe(setup, envs.mirrored, groups, states, targets)
         detection_t, context_t = torch.from_numpy(detection).to(device), torch.from_numpy(context).to(device)
         logits, value, learner.hidden = learner.forward.step(groups, states, targets, detection_t, context_t,
                                                              learner.prev_probs, learner.hidden)
@@ -156,13 +171,13 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
                                  .squeeze(1))
         rollout.values.append(value.squeeze(1))
 
-        transition = env.step(rows, actions)
+        transition = env.step(rows, scene_actions(actions, envs.mirrored))  # a mirror's turns swapped
         learner.forward.end_step(transition.done)  # SAVN: inner steps, restarts
         area = next_area = None
         if config.dita_shaping:  # the target's box area share (context column 3), before and after
             _, next_context, _ = encode(setup.encoder, groups, transition.next_state, targets)
             area, next_area = context[rows, targets, 3], next_context[rows, targets, 3]
-        reward = step_rewards(actions, states, transition.next_state, transition.success,
+        reward = step_rewards(transition.action, states, transition.next_state, transition.success,
                               transition.visible_next, envs.parent_probs, envs.seen_parents,
                               setup.rewards, area, next_area)
         if judge_active:
@@ -170,11 +185,12 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
                                    reward, learner.judge.config, counters, config)
 
         envs.returns += reward
-        rollout.rewards.append(reward + _truncation_bootstrap(setup, learner, transition, targets, probs,
+        next_input = previous_action_input(probs, transition.failed if config.action_feedback else None)
+        rollout.rewards.append(reward + _truncation_bootstrap(setup, learner, transition, targets, next_input,
                                                                config))
         rollout.dones.append(transition.done)
         counters.env_steps += len(rows)
-        learner.prev_probs = probs
+        learner.prev_probs = next_input
         finished = np.flatnonzero(transition.done)
         if len(finished):
             rollout.finished_returns.extend(envs.returns[finished].tolist())
@@ -189,14 +205,22 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
     return rollout
 
 
+def observe(setup: Setup, mirrored: np.ndarray, groups: Groups, states: np.ndarray, targets: np.ndarray):
+    """``encode``'s detection [B, N], context [B, N, 5] and target detected [B], the context
+    as the episodes see it: mirrored where ``mirrored`` (bool [B], ``mirror.py``)."""
+    detection, context, detected = encode(setup.encoder, groups, states, targets)
+    return detection, mirror_context(context, mirrored), detected
+
+
 def _truncation_bootstrap(setup: Setup, learner: Learner, transition: Transition, targets: np.ndarray,
-                          probs: torch.Tensor, config: TrainConfig) -> np.ndarray:
+                          next_input: torch.Tensor, config: TrainConfig) -> np.ndarray:
     """float32 [B]: gamma V(s') where the step limit cut an episode, else 0.
 
     With ``bootstrap_truncated`` a cut episode is not treated as ended at its last state:
     its value there stands in for the return it would have had (Pardo et al. 2018, time
     limits in RL), so the 30-step training horizon does not teach the policy to gamble on
-    Done before it runs out. Without it (the original), a cut is terminal.
+    Done before it runs out. Without it (the original), a cut is terminal. ``next_input``:
+    the previous-action input [B, ...] the next step would read.
     """
     extra = np.zeros(len(transition.done), dtype=np.float32)
     cut = np.flatnonzero(transition.done & (transition.action != DONE))
@@ -205,10 +229,10 @@ def _truncation_bootstrap(setup: Setup, learner: Learner, transition: Transition
     env, device = learner.envs.env, setup.device
     groups = env.groups(cut)
     states = transition.next_state[cut]
-    detection, context, _ = encode(setup.encoder, groups, states, targets[cut])
+    detection, context, _ = observe(setup, learner.envs.mirrored[cut], groups, states, targets[cut])
     index = torch.from_numpy(cut).to(device)
     _, value, _ = learner.forward.step(groups, states, targets[cut], torch.from_numpy(detection).to(device),
-                                       torch.from_numpy(context).to(device), probs[index],
+                                       torch.from_numpy(context).to(device), next_input[index],
                                        (learner.hidden[0][index], learner.hidden[1][index]))
     extra[cut] = config.gamma * value.squeeze(1).cpu().numpy()
     return extra
@@ -239,7 +263,7 @@ def bootstrap_value(setup: Setup, learner: Learner) -> torch.Tensor:
     """The critic's value [B] of the states after the rollout."""
     env, rows = learner.envs.env, learner.envs.rows
     groups = env.groups(rows)
-    detection, context, _ = encode(setup.encoder, groups, env.state, env.target)
+    detection, context, _ = observe(setup, learner.envs.mirrored, groups, env.state, env.target)
     _, value, _ = learner.forward.step(groups, env.state, env.target, torch.from_numpy(detection).to(setup.device),
                                        torch.from_numpy(context).to(setup.device),
                                        learner.prev_probs, learner.hidden)
@@ -267,8 +291,12 @@ def advantages_and_returns(rollout: Rollout, next_value: torch.Tensor, config: T
 
 
 def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
-                  config: TrainConfig, device: torch.device, workers: Workers | None = None) -> dict[str, float]:
+                  config: TrainConfig, device: torch.device, workers: Workers | None = None,
+                  entropy_coef: float | None = None) -> dict[str, float]:
     """The gradient steps of one rollout; returns the mean of each loss and the grad norm.
+
+    ``entropy_coef``: this update's weight of the entropy bonus (None: ``config.entropy_coef``;
+    the trainer passes ``losses.entropy_coefficient``).
 
     ``a2c``: one step on the whole rollout (the original's update). ``ppo``:
     ``ppo_epochs`` passes, each over ``ppo_minibatches`` minibatches of whole episode
@@ -277,12 +305,13 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
     summed before the step (``distributed``).
     """
     advantages, returns = advantages_and_returns(rollout, next_value, config, device)
+    entropy_coef = config.entropy_coef if entropy_coef is None else entropy_coef
     actions = torch.from_numpy(np.stack(rollout.actions)).to(device)
     old_log_probs = torch.stack(rollout.log_probs)
     workers = workers or Workers(actions.shape[1])
     num_envs = workers.num_envs
-    names = ("loss", "policy_loss", "value_loss", "entropy") + (("clip_fraction",) if config.algorithm == "ppo"
-                                                                 else ())
+    names = ("loss", "policy_loss", "value_loss", "entropy") + (("clip_fraction", "approx_kl")
+                                                                 if config.algorithm == "ppo" else ())
     if config.algorithm == "a2c":
         schedule = [[np.arange(num_envs)]]
     else:
@@ -302,10 +331,10 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
                 log_probs_all, values = replay(learner, rollout, mine)
                 if config.algorithm == "a2c":
                     losses = a2c_losses(log_probs_all, values, actions[:, index], advantages[:, index],
-                                        returns[:, index], config)
+                                        returns[:, index], config, entropy_coef)
                 else:
                     losses = ppo_losses(log_probs_all, values, actions[:, index], old_log_probs[:, index],
-                                        minibatch_advantages, returns[:, index], config)
+                                        minibatch_advantages, returns[:, index], config, entropy_coef)
                 losses["loss"].backward()
             losses = workers.summed_gradients(parameters, losses, len(mine) / len(columns), names)
             losses["grad_norm"] = torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
@@ -317,7 +346,11 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
     stop_if_non_finite(dict(learner.policy.named_parameters()), "the policy's weight")
     learner.hidden = (learner.hidden[0].detach(), learner.hidden[1].detach())
     steps = sum(len(epoch) for epoch in schedule)
-    return {name: total / steps for name, total in totals.items()}
+    means = {name: total / steps for name, total in totals.items()}
+    # Of the value targets by the values the rollout was collected with (every process's columns).
+    means["explained_variance"] = explained_variance(workers.summed(variance_sums(torch.stack(rollout.values),
+                                                                                  returns)))
+    return means
 
 
 def _set_learning_rate(learner: Learner, config: TrainConfig, counters: Counters) -> None:
@@ -353,6 +386,7 @@ def update_line(counters: Counters, rollout: Rollout, losses: dict[str, float],
             "episodes": counters.episodes, "policy_loss": losses["policy_loss"],
             "value_loss": losses["value_loss"], "entropy": losses["entropy"],
             "grad_norm": losses["grad_norm"], "clip_fraction": losses.get("clip_fraction"),
+            "approx_kl": losses.get("approx_kl"), "explained_variance": losses.get("explained_variance"),
             "finished": len(rollout.finished_returns),
             "train_sr": mean(rollout.finished_success), "mean_return": mean(rollout.finished_returns),
             "mean_length": mean(rollout.finished_lengths), "judge_active": bool(judge_active)}
@@ -419,7 +453,7 @@ def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, co
         save_checkpoint(out, learner.policy, learner.judge, options.box, setup.prior,
                         setup.embeddings, checkpoint_metadata(options, setup, counters,
                                                               validations, val))
-    save_resume(out / RESUME_FILE, resume_payload(options, learner, counters, validations, setup.init_from))
+    save_resume(out / RESUME_FILE, resume_payload(options, setup, learner, counters, validations))
     logs.write_tables_and_figures(out)
     if progress is not None:
         progress({"validation": val})
@@ -455,7 +489,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
     if writes:
         out.mkdir(parents=True, exist_ok=True)
     if options.resume:
-        counters, validations, setup.init_from = restore(options, learner, device)
+        counters, validations, setup.init_from = restore(options, setup, learner, device)
         if writes:
             logs.truncate(out, counters.updates)
     else:
@@ -479,7 +513,8 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
         # 2. Advantages (GAE, bootstrapped after the rollout); the rollout replayed with
         #    gradients: one A2C step, or PPO's clipped epochs.
         _set_learning_rate(learner, config, counters)
-        losses = update_policy(learner, rollout, bootstrap_value(setup, learner), config, device, workers)
+        losses = update_policy(learner, rollout, bootstrap_value(setup, learner), config, device, workers,
+                               entropy_coefficient(config, counters.episodes))
         counters.updates += 1
         line = update_line(counters, rollout, losses, judge_active)
         del rollout
@@ -508,7 +543,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
             "best_val_sr": counters.best_val_sr, "best_episodes": counters.best_episodes,
             "device": str(device), "threads": TRAIN_THREADS, "processes": workers.size,
             "gcn_dtype": str(learner.forward.gcn_dtype).removeprefix("torch.")})
-        (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing to resume (and ~60 MB less)
+        (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing to resume (and the largest file gone)
     return TrainResult(out=out, updates=counters.updates, env_steps=counters.env_steps,
                        episodes=counters.episodes, wall_seconds=counters.wall_seconds,
                        best_val_sr=counters.best_val_sr, best_episodes=counters.best_episodes,

@@ -7,17 +7,19 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, count, user_errors
+from ditaeval.cliutil import App, CacheDir, DataDir, count, user_errors
 from ditaeval.errors import DitaevalError
 
-view_app = typer.Typer(no_args_is_help=True, help="Look at logged episodes in a 3D viewer (viser, in the browser).")
+view_app = App(no_args_is_help=True, help="Look at logged episodes in a 3D browser viewer (viser).")
 
 
 @view_app.command("episode")
 @user_errors
 def episode_command(
     episode_id: Annotated[int, typer.Argument(metavar="ID", help="Episode id (the `id` of episodes.jsonl).")],
-    run: Annotated[Path | None, typer.Option("--run", help="Run folder; default: the latest under runs/.")] = None,
+    run: Annotated[Path | None, typer.Option(
+        "--run", help="Run folder; default: the main job's (runs/dita-test-s0) if it is there, else "
+                      "the run written last under runs/.")] = None,
     host: Annotated[str, typer.Option("--host", help="Address to listen on (loopback by default).")] = "127.0.0.1",
     port: Annotated[int, count("--port", help="Port (0: any free one); a busy one moves to the next free port.",
                                low=0, high=65535)] = 8080,
@@ -26,13 +28,21 @@ def episode_command(
     data_dir: DataDir = None,
     cache_dir: CacheDir = None,
 ) -> None:
-    """Show one episode: scene, trajectory with S/E/R markers, shortest path, agent, step by step.
+    """Show one episode in the browser, step by step.
+
+    The scene, the trajectory with S/E/R markers, the shortest path and the agent.
 
     R marks a run of at least 4 consecutive rotations (RotateLeft/RotateRight) at one position.
     """
-    from ditaeval.evaluate.run_folder import latest_run, load_run
+    from ditaeval.evaluate.run_folder import load_run
+    from ditaeval.io import check_output_file
 
-    loaded = load_run(run if run is not None else latest_run(), allow_unfinished=True)  # a run going on too
+    if export_html is not None:
+        check_output_file(export_html, "--export-html")
+    if run is None:
+        run, why = _default_run()
+        typer.echo(f"no --run given: opening {run} ({why})", err=True)
+    loaded = load_run(run, allow_unfinished=True)  # a run going on too
     loaded.record(episode_id)
     # The scenes' hashes are checked after the page is up (that loads every scene of the run).
     world = loaded.open_world(data_dir, cache_dir, check_scenes=False)
@@ -71,3 +81,15 @@ def episode_command(
     finally:
         viewer.close()
     typer.echo("viewer stopped")
+
+
+def _default_run() -> tuple[Path, str]:
+    """The run ``view`` opens without ``--run``, and why that one: the main job's run
+    (``ditaeval run --split test``'s default folder) when it is there, else the newest."""
+    from ditaeval.evaluate.run_folder import EPISODES_FILE, RUNS_ROOT, latest_run
+    from ditaeval.evaluate.runner import RunConfig, default_run_name
+
+    main = Path(RUNS_ROOT) / default_run_name(RunConfig())
+    if (main / EPISODES_FILE).is_file():
+        return main, "the main job's run, from `ditaeval run --split test`"
+    return latest_run(), "the run written last under runs/"

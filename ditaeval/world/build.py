@@ -15,6 +15,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from ditaeval.errors import DitaevalError
+from ditaeval.lifetime import exit_with_parent
 from ditaeval.world.source import World
 
 
@@ -81,7 +82,7 @@ def _build_in_processes(tasks: list[tuple[str, int, str, str]], jobs: int, done)
     env_threads = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        with ProcessPoolExecutor(max_workers=jobs, initializer=exit_with_parent) as pool:
             futures = [pool.submit(_build_one, item) for item in tasks]
             for future in as_completed(futures):
                 done(*future.result())

@@ -9,7 +9,19 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from ditaeval.cliutil import CacheDir, DataDir, Json, PerScene, Seed, WorldSeed, user_errors
+from ditaeval.cliutil import (
+    App,
+    CacheDir,
+    DataDir,
+    Json,
+    PerScene,
+    Scenes,
+    Seed,
+    WorldSeed,
+    scene_list,
+    scenes_option,
+    user_errors,
+)
 from ditaeval.world.build import build_builtin
 from ditaeval.world.classes import CLASS_INDEX, ROOM_TARGETS
 from ditaeval.world.episodes import (
@@ -21,7 +33,7 @@ from ditaeval.world.episodes import (
 )
 from ditaeval.world.source import World
 
-world_app = typer.Typer(no_args_is_help=True, help="Inspect, build and export scenes.")
+world_app = App(no_args_is_help=True, help="Inspect, build and export scenes.")
 
 
 def scene_info(scene) -> dict:
@@ -53,7 +65,9 @@ def scene_info(scene) -> dict:
 def info_command(scene: Annotated[str, typer.Option("--scene", help="Scene name, e.g. FloorPlan227.")],
                  data_dir: DataDir = None, cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
                  as_json: Json = False) -> None:
-    """States, grid points, edges, instances and per-target goal statistics of a scene."""
+    """Statistics of one scene.
+
+    States, grid points, edges, instances and per-target goal statistics."""
     world = World.open(data_dir, cache_dir, world_seed)
     info = scene_info(world.load(world.scene_names(scenes=[scene])[0]))
     if as_json:
@@ -77,15 +91,17 @@ def info_command(scene: Annotated[str, typer.Option("--scene", help="Scene name,
 def episodes_command(
     split: Annotated[str, typer.Option("--split", help="train, test or val.")] = "test",
     data_dir: DataDir = None,
-    scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
+    scenes: Scenes = None,
     per_scene: PerScene = DEFAULT_PER_SCENE,
     seed: Seed = 0,
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
     as_json: Json = False,
 ) -> None:
-    """List the seeded episodes of a split (one JSON object per line with --json)."""
+    """List the seeded episodes of a split.
+
+    One JSON object per line with --json."""
     world = World.open(data_dir, cache_dir, world_seed)
-    names = world.scene_names(split, scenes)
+    names = world.scene_names(split, scene_list(scenes))
     specs = sample_episodes(world, names, per_scene, seed)
     if as_json:
         for spec in specs:
@@ -109,16 +125,18 @@ def episodes_command(
 @user_errors
 def build_command(
     split: Annotated[str | None, typer.Option("--split", help="train, test or val (default: all 140).")] = None,
-    scenes: Annotated[list[str] | None, typer.Option("--scenes", help="Only these scenes.")] = None,
+    scenes: Scenes = None,
     jobs: Annotated[int | None, typer.Option(
         "--jobs", help="Parallel build processes (default: one per CPU).")] = None,
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
 ) -> None:
-    """Generate built-in scenes into the cache (a second run is a cache hit)."""
+    """Generate built-in scenes into the cache.
+
+    A second run is a cache hit."""
     import time
 
     world = World.open(None, cache_dir, world_seed)
-    names = world.scene_names(split, scenes)
+    names = world.scene_names(split, scene_list(scenes))
     start = time.perf_counter()
     seconds = build_builtin(world, names, jobs)
     built = [n for n, s in seconds.items() if s > 0]
@@ -133,7 +151,9 @@ def export_command(
     out: Annotated[Path, typer.Option("--out", help="Folder to write; the scene lands in OUT/NAME.")],
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0,
 ) -> None:
-    """Copy a built-in scene to OUT/NAME in the offline format (read it back with --data-dir OUT)."""
+    """Copy a built-in scene out in the offline format.
+
+    It lands in OUT/NAME; read it back with --data-dir OUT."""
     import shutil
 
     from ditaeval.errors import DitaevalError
@@ -163,13 +183,15 @@ def compare_command(
     reference: Annotated[Path, typer.Option("--reference", help="A thor_v1_offline_data folder.")],
     scene: Annotated[str | None, typer.Option("--scene", help="Reference scene (default: its first).")] = None,
     split: Annotated[str, typer.Option("--split", help="Built-in scenes of this split.")] = "test",
-    builtin_scenes: Annotated[list[str] | None, typer.Option(
+    builtin_scenes: Annotated[list[str] | None, scenes_option(
         "--builtin-scenes", help="Only these built-in scenes (default: the split's scenes of the room).")] = None,
     jobs: Annotated[int | None, typer.Option(
         "--jobs", help="Parallel build processes (default: one per CPU).")] = None,
     cache_dir: CacheDir = None, world_seed: WorldSeed = 0, as_json: Json = False,
 ) -> None:
-    """Realism statistics of built-in scenes beside a real scene of the same room type."""
+    """Built-in scenes beside a real scene of their room.
+
+    Realism statistics of built-in scenes beside a real scene of the same room type."""
     from ditaeval.errors import DitaevalError
     from ditaeval.world.builtin.stats import realism
     from ditaeval.world.classes import room_of
@@ -178,7 +200,7 @@ def compare_command(
     real_name = real.scene_names(scenes=[scene] if scene else None)[0]
     real_scene = real.load(real_name)
     builtin = World.open(None, cache_dir, world_seed)
-    names = builtin.scene_names(split, builtin_scenes)
+    names = builtin.scene_names(split, scene_list(builtin_scenes, "--builtin-scenes"))
     if not builtin_scenes:
         names = [n for n in names if room_of(n) == real_scene.room]
     if not names or any(room_of(n) != real_scene.room for n in names):

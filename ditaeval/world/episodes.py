@@ -5,8 +5,8 @@ visible. The optimal length of a start is the graph distance to the nearest goal
 plus one (the Done action), i.e. ``len(nx.shortest_path(G, start, goal))`` minimised
 over goals, as the original code counts it. One reverse multi-source breadth-first
 search per (scene, target) serves every start (SciPy's compiled ``csgraph`` search over the
-reversed move table: networkx's, which the tests compare it with, took ~75 ms a scene in
-Python). Unreachable starts get ``UNREACHABLE`` (-1).
+reversed move table; the tests compare it with networkx's, which is slower in Python).
+Unreachable starts get ``UNREACHABLE`` (-1).
 """
 
 from __future__ import annotations

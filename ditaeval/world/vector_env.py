@@ -61,6 +61,12 @@ class Transition:
     success: np.ndarray
     done: np.ndarray
 
+    @property
+    def failed(self) -> np.ndarray:
+        """bool [K]: the action left the state unchanged (a blocked MoveAhead, a look past
+        its limit: AI2-THOR's ``lastActionSuccess`` false). Never Done, which ends the episode."""
+        return (self.next_state == self.state) & (self.action != DONE)
+
 
 class VectorEnv:
     """``num_envs`` episode slots over ``scenes`` (a list; slots name a scene by index).

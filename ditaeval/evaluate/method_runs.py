@@ -1,0 +1,185 @@
+"""A method as several run folders, one per training seed, and its rliable-style estimates.
+
+``--method NAME=RUN[,RUN...]`` (``parse_method``) names a method by its runs; ``load_method``
+loads them (``run_folder.load_run``) and refuses runs that do not share the episode set (the
+same episodes and world hash) and the same run twice (the same folder or checkpoints).
+
+``Method.scores(metric)`` is rliable's score matrix, float [R, T]: the R runs x the T tasks,
+a task one test scene (sorted by name), a score the run's SR (or SPL) over that scene's
+episodes. ``method_summary``: per run SR and SPL over its episodes, then over the matrix the
+mean (``stats.aggregate_mean``: equal to the mean of the runs' SR where every scene has
+the same number of episodes, as ``--per-scene`` samples) and the IQM, each with a 95%
+stratified bootstrap interval (runs resampled within every scene). ``improvement``: P(X > Y)
+(``stats.probability_of_improvement``) with its interval, X's and Y's runs resampled
+independently within every scene.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.metrics import outcome_frame
+from ditaeval.evaluate.run_folder import Run, load_run
+from ditaeval.evaluate.stats import (
+    CONFIDENCE,
+    aggregate_mean,
+    interquartile_mean,
+    probability_of_improvement,
+    stratified_bootstrap,
+)
+from ditaeval.evaluate.sweep import interval, pct
+
+SPEC_FIELDS = ("scene", "room", "target", "index", "start", "optimal_length", "max_steps", "seed")
+"""What makes two records the same episode (besides the key)."""
+METRICS = {"sr": "success", "spl": "spl"}
+"""A score's name -> its column of ``metrics.outcome_frame``."""
+ESTIMATORS = {"mean": aggregate_mean, "iqm": interquartile_mean}
+
+
+def parse_method(text: str) -> tuple[str, list[Path]]:
+    """``NAME=RUN[,RUN...]`` -> (NAME, the run folders); a one-line error otherwise."""
+    name, equals, folders = text.partition("=")
+    runs = [Path(part.strip()) for part in folders.split(",") if part.strip()]
+    if not equals or not name.strip() or not runs:
+        raise DitaevalError(f"--method {text!r}: expected NAME=RUN[,RUN...], e.g. "
+                            "DITA=runs/dita-s0,runs/dita-s1 (one run folder per training seed)")
+    return name.strip(), runs
+
+
+def bootstrap_settings(run: Run) -> tuple[int, int]:
+    """The bootstrap resamples and seed the run was made with (its manifest's config)."""
+    config = run.manifest["config"]
+    return config["bootstrap_resamples"], config["bootstrap_seed"]
+
+
+def episode_set(run: Run) -> list[tuple]:
+    """The run's episodes, each as (key, *SPEC_FIELDS), in file order."""
+    return [(record["key"], *(record[name] for name in SPEC_FIELDS)) for record in run.records]
+
+
+def scene_scores(records: list[dict] | tuple[dict, ...], metric: str) -> tuple[tuple[str, ...], np.ndarray]:
+    """The scenes of ``records`` (sorted) and float [T]: the mean of ``metric`` (sr / spl) over
+    each scene's episodes."""
+    frame = outcome_frame(list(records))
+    means = frame.groupby("scene", sort=True)[METRICS[metric]].mean()
+    return tuple(means.index), means.to_numpy(np.float64)
+
+
+@dataclass(frozen=True)
+class Method:
+    """A method's name and its runs (one per training seed), checked to share their episodes."""
+
+    name: str
+    runs: tuple[Run, ...]
+
+    @property
+    def scenes(self) -> tuple[str, ...]:
+        return scene_scores(self.runs[0].records, "sr")[0]
+
+    @property
+    def world_hash(self) -> str:
+        return self.runs[0].manifest["world"]["hash"]
+
+    def scores(self, metric: str) -> np.ndarray:
+        """float [R, T]: run r's ``metric`` (sr / spl) on scene t (``scenes``' order)."""
+        return np.stack([scene_scores(run.records, metric)[1] for run in self.runs])
+
+
+def _hashes(run: Run) -> dict[str, str]:
+    return {kind: checkpoint.sha256 for kind, checkpoint in run.checkpoints.items()}
+
+
+def load_method(name: str, folders: list[Path]) -> Method:
+    """The finished runs of ``folders``; refuses runs of other episodes or another world, and a
+    run twice (the same folder, or a folder of the same checkpoints: not another seed)."""
+    runs = [load_run(Path(folder)) for folder in folders]
+    first = runs[0]
+    for run in runs[1:]:
+        if run.manifest["world"]["hash"] != first.manifest["world"]["hash"]:
+            raise DitaevalError(f"method {name}: {run.folder} was run on other data than {first.folder} "
+                                "(world hash); a method's runs must share the episode set")
+        if episode_set(run) != episode_set(first):
+            raise DitaevalError(f"method {name}: {run.folder} ran other episodes than {first.folder}; "
+                                "evaluate every seed with the same --seed, --per-scene and scenes")
+    for index, run in enumerate(runs):
+        for earlier in runs[:index]:
+            if run.folder.resolve() == earlier.folder.resolve() or _hashes(run) == _hashes(earlier):
+                raise DitaevalError(f"method {name}: {earlier.folder} and {run.folder} are the same run "
+                                    "(same folder or checkpoints); give one run per training seed")
+    return Method(name=name, runs=tuple(runs))
+
+
+def check_same_tasks(methods: list[Method]) -> None:
+    """Methods compared on tasks must share the world and the test scenes (one-line error)."""
+    first = methods[0]
+    for method in methods[1:]:
+        if method.world_hash != first.world_hash or method.scenes != first.scenes:
+            raise DitaevalError(f"methods {first.name} and {method.name} were run on other data or "
+                                "scenes; method-level statistics need the same test scenes")
+
+
+def _estimate_json(estimate) -> dict:
+    return {"value": estimate.value, "low": estimate.low, "high": estimate.high}
+
+
+def method_summary(method: Method, resamples: int, seed: int) -> dict:
+    """Per run: n, SR, SPL (over its episodes); per metric (sr, spl): ``mean`` and ``iqm`` over
+    the score matrix, each ``{value, low, high}`` (95% stratified bootstrap)."""
+    summary = {"method": method.name, "scenes": len(method.scenes), "confidence": CONFIDENCE,
+               "runs": [{"run": str(run.folder), "agent": run.manifest["config"]["agent"], "n": len(run.records),
+                         **{metric: float(outcome_frame(list(run.records))[column].mean())
+                            for metric, column in METRICS.items()}} for run in method.runs]}
+    for metric in METRICS:
+        scores = method.scores(metric)
+        summary[metric] = {name: _estimate_json(stratified_bootstrap(estimator, (scores,), resamples, seed))
+                           for name, estimator in ESTIMATORS.items()}
+    return summary
+
+
+def improvement(x: Method, y: Method, resamples: int, seed: int) -> dict:
+    """P(X > Y) per metric (sr, spl) as ``{value, low, high}``, on their shared test scenes."""
+    check_same_tasks([x, y])
+    return {"x": x.name, "y": y.name,
+            **{metric: _estimate_json(stratified_bootstrap(probability_of_improvement,
+                                                           (x.scores(metric), y.scores(metric)), resamples, seed))
+               for metric in METRICS}}
+
+
+def run_pairs(a: Method, b: Method) -> list[tuple[Run, Run]]:
+    """The per-checkpoint pairs: A's k-th run with B's k-th run, as listed (the shorter list's)."""
+    return list(zip(a.runs, b.runs, strict=False))
+
+
+# -- tables (cells as strings; ``terminal.text_table`` / ``markdown_table`` lay them out) --------
+def _with_interval(estimate: dict, scale: float = 100.0) -> str:
+    """``{value, low, high}`` of a fraction: percent (scale 100) or a probability (scale 1)."""
+    if scale == 1.0:
+        return f"{estimate['value']:.2f} [{estimate['low']:.2f}, {estimate['high']:.2f}]"
+    return f"{pct(estimate['value'])} {interval(estimate['low'], estimate['high'])}"
+
+
+def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """Headers and one row per ``method_summary``: runs, per-run SR, SR mean and IQM with their
+    intervals, the same for SPL (percent)."""
+    headers = ["method", "runs"]
+    for metric in ("SR", "SPL"):
+        headers += [f"{metric} per run", f"{metric} mean [95% CI]", f"{metric} IQM [95% CI]"]
+    rows = []
+    for summary in summaries:
+        cells = [summary["method"], str(len(summary["runs"]))]
+        for metric in METRICS:
+            cells += [" ".join(pct(run[metric]) for run in summary["runs"]),
+                      *(_with_interval(summary[metric][name]) for name in ESTIMATORS)]
+        rows.append(cells)
+    return headers, rows
+
+
+def improvement_table(improvements: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """Headers and one row per ``improvement``: P(X > Y) of SR and of SPL with intervals."""
+    return (["probability of improvement", "SR [95% CI]", "SPL [95% CI]"],
+            [[f"P({item['x']} > {item['y']})", *(_with_interval(item[metric], 1.0) for metric in METRICS)]
+             for item in improvements])

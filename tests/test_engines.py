@@ -8,10 +8,12 @@ import json
 import sys
 
 import pytest
+from cli_checks import one_line_error
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate import engines
 from ditaeval.evaluate.engines import Engine
 from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
 
@@ -84,6 +86,19 @@ def test_engine_options_are_checked_before_any_work(tmp_path):
     assert not (tmp_path / "x").exists()
     result = invoke("ablate", "threshold", "--address", "auto", "--out", tmp_path / "y")
     assert result.exit_code == 2 and "--address applies to --engine ray only" in result.output
+
+
+@pytest.mark.parametrize(("address", "fragment"), [("127.0.0.1:1", "no Ray cluster answers there"),
+                                                   ("localhost", "give auto or HOST:PORT")])
+def test_a_ray_address_that_does_not_answer_fails_at_once_in_one_line(tmp_path, address, fragment):
+    import time
+
+    started = time.monotonic()
+    out = tmp_path / "x"
+    result = invoke("ablate", "threshold", "--engine", "ray", "--address", address, "--out", out)
+    assert time.monotonic() - started < 3 * engines.ADDRESS_TIMEOUT_SECONDS
+    one_line_error(result, f"--address {address}" if ":" in address else "--address 'localhost'", fragment)
+    assert not out.exists()
 
 
 # -- ditaeval sweep train -------------------------------------------------------------------------

@@ -16,6 +16,7 @@ its error once the others have finished (and been saved).
 from __future__ import annotations
 
 import os
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,6 +38,8 @@ class Engine:
             raise DitaevalError(f"unknown engine {self.name!r}: use one of {', '.join(ENGINES)}")
         if self.address is not None and self.name != "ray":
             raise DitaevalError("--address applies to --engine ray only")
+        if self.address is not None:  # at once, before the command does any work
+            _check_address(self.address)
 
 
 LOCAL = Engine()
@@ -79,6 +82,24 @@ def _ray():
     except ImportError:
         raise DitaevalError('--engine ray needs Ray: pip install -e ".[ray]" (or pip install ray)') from None
     return ray
+
+
+ADDRESS_TIMEOUT_SECONDS = 5.0
+
+
+def _check_address(address: str) -> None:
+    """A one-line error, within ``ADDRESS_TIMEOUT_SECONDS``, when nothing answers at
+    ``HOST:PORT`` (``ray.init`` would retry for minutes); ``auto`` is left to Ray."""
+    if address == "auto":
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise DitaevalError(f"--address {address!r}: give auto or HOST:PORT (e.g. 127.0.0.1:6379)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=ADDRESS_TIMEOUT_SECONDS).close()
+    except OSError as err:
+        raise DitaevalError(f"--address {address}: no Ray cluster answers there ({err.strerror or err}); "
+                            f"start one (ray start --head) or run with --engine local") from None
 
 
 def _run_on_ray(engine: Engine, cells: list, evaluate: Callable, finished: Callable,

@@ -245,10 +245,12 @@ def judge_ablation(setup: SweepSetup, out: Path, split: str = "test", policy: Pa
     box_rule = load_judge(checkpoints["judge"]).metadata["box_rule"]
     episodes = SweepEpisodes(setup, (split,), cache_dir, frame_features=True)
     train_names = episodes.scene_names("train", frame_features=False)
-    first = episodes.specs[split][0]
-    for spec in arms.values():  # a broken plug-in fails before anything is written
-        probe_stop_rule(load_stop_rule(spec), spec, episodes.world.load(first.scene), CLASS_INDEX[first.target],
-                        load_policy(checkpoints["policy"]).box_rule, DEFAULT_THRESHOLD)
+    if arms:  # a broken plug-in fails before anything is written
+        first = episodes.specs[split][0]
+        policy_box_rule = load_policy(checkpoints["policy"]).box_rule
+        for spec in arms.values():
+            probe_stop_rule(load_stop_rule(spec), spec, episodes.world.load(first.scene),
+                            CLASS_INDEX[first.target], policy_box_rule, DEFAULT_THRESHOLD)
     store = _store(out, resume, split, episodes, checkpoints, train_names, box_rule)
     _plugin_arms(out, arms)
     calibration = box_calibration(out, episodes, train_names, box_rule)

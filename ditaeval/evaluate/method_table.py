@@ -19,7 +19,7 @@ import json
 from pathlib import Path
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.formatting import fold
+from ditaeval.evaluate.formatting import fold, p_value, percent_interval, signed_interval
 from ditaeval.evaluate.method_runs import (
     Method,
     bootstrap_settings,
@@ -78,10 +78,6 @@ def method_rows(runs: list[Path], reference: Path | None = None) -> list[dict]:
     return paired_rows([(folder, reference) for folder in runs])
 
 
-def _percent(value: float, interval: list[float]) -> str:
-    return f"{100 * value:.1f} [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
-
-
 def method_table_cells(rows: list[dict], reference_agent: str | None,
                        labels: dict[str, str] | None = None) -> tuple[list[str], list[list[str]]]:
     """Headers and cells of ``paired_rows`` (a row's name: its ``label``, else ``labels`` of its
@@ -95,10 +91,11 @@ def method_table_cells(rows: list[dict], reference_agent: str | None,
         paired, test = "-", "-"
         if "mcnemar_p" in row:
             d = row["d_sr"]
-            paired = (f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]")
-            test = f"{row['mcnemar_p']:.2g} ({row['holm_p']:.2g})"
+            paired = signed_interval(d["difference"], d["low"], d["high"])
+            test = f"{p_value(row['mcnemar_p'])} ({p_value(row['holm_p'])})"
         cells.append([row.get("label") or labels.get(row["agent"], row["agent"]),
-                      _percent(row["sr_all"], row["sr_ci_all"]), _percent(row["spl_all"], row["spl_ci_all"]),
+                      percent_interval(row["sr_all"], row["sr_ci_all"]),
+                      percent_interval(row["spl_all"], row["spl_ci_all"]),
                       f"{100 * row['sr_long']:.1f}", f"{100 * row['spl_long']:.1f}", paired, test])
     return headers, cells
 

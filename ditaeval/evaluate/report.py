@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.formatting import fold
+from ditaeval.evaluate.formatting import fold, signed_interval
 from ditaeval.evaluate.method_runs import (
     SPEC_FIELDS,
     Method,
@@ -111,7 +111,7 @@ COMPARE_HEADERS = ["episodes", "n", "SR A", "SR B", "SR B-A [95% CI]", "only A /
 
 def _difference(diff: dict) -> str:
     """A paired difference of fractions in points with its interval, e.g. ``+12.5 [+3.0, +22.0]``."""
-    return f"{100 * diff['difference']:+.1f} [{100 * diff['low']:+.1f}, {100 * diff['high']:+.1f}]"
+    return signed_interval(diff["difference"], diff["low"], diff["high"])
 
 
 def compare_cells(comparison: dict) -> list[list[str]]:

@@ -150,7 +150,8 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
         raise DitaevalError(f"unknown box rule {box!r}: use largest or mean")
     if device not in ("cpu", "cuda"):
         raise DitaevalError(f"unknown device {device!r}: use cpu or cuda")
-    overrides = _settings(settings)
+    typed_settings = _settings(settings)
+    overrides = dict(typed_settings)
     if focal_gamma is not None:
         overrides["focal_gamma"] = focal_gamma
     if total_episodes is not None:
@@ -172,7 +173,7 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
     command = _command_line([
         ("--agent", agent), ("--preset", preset_name), ("--box", box),
         ("--focal-gamma", focal_gamma), ("--episodes", total_episodes),
-        ("--set", [f"{field}={_setting_text(value)}" for field, value in _settings(settings).items()]),
+        ("--set", [f"{field}={_setting_text(value)}" for field, value in typed_settings.items()]),
         ("--seed", seed), ("--out", portable_path(out)),
         ("--init-from", portable_path(init_from) if init_from is not None else None),
         ("--device", device if device != "cpu" else None), ("--dita-shaping", dita_shaping),

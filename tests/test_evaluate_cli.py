@@ -317,6 +317,9 @@ def test_an_unfinished_run_without_resume_is_refused(reference_data, tmp_path):
     one_line_error(invoke(*run_args(reference_data, tmp_path / "half")), "unfinished run", "--resume")
     result = invoke(*run_args(reference_data, tmp_path / "half", "random", "--resume"))
     assert result.exit_code == 0, result.output
+    (tmp_path / "half" / "summary.json").unlink()  # a kill between the last episode and the summary
+    one_line_error(invoke(*run_args(reference_data, tmp_path / "half")), "every episode but no readable summary",
+                   "--resume")
 
 
 @pytest.mark.parametrize("columns", [80, 120])

@@ -232,8 +232,10 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
     with exclusive_folder(out, "run"):  # one writer: a second run on --out is refused
         existing, finished = _finished_part(out, fingerprint, specs)
         if existing and not resume:
-            raise DitaevalError(f"{out} holds an unfinished run ({len(finished)} of {len(specs)} episodes) "
-                                f"with these settings; pass --resume to finish it, or --out for a new folder")
+            state = (f"an unfinished run ({len(finished)} of {len(specs)} episodes)" if len(finished) < len(specs)
+                     else "a run of every episode but no readable summary.json")
+            raise DitaevalError(f"{out} holds {state} with these settings; pass --resume to finish it, "
+                                f"or --out for a new folder")
         agent = make_agent(config.agent, min(batch_size, max(1, len(specs) - len(finished))),
                            checkpoints, config.threshold, config.device, config.agent_options)
         _preflight(agent, world, specs)

@@ -13,3 +13,17 @@ def one_line_error(result, *fragments) -> str:
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
     return lines[0]
+
+
+def processes_with(environment_entry: str) -> list[int]:
+    """Pids of the live processes whose environment holds ``environment_entry`` (Linux's /proc)."""
+    from pathlib import Path
+
+    found = []
+    for folder in Path("/proc").iterdir():
+        try:
+            if folder.name.isdigit() and environment_entry.encode() in (folder / "environ").read_bytes().split(b"\0"):
+                found.append(int(folder.name))
+        except OSError:  # gone meanwhile, or not ours
+            continue
+    return found

@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
-from cli_checks import one_line_error
+from cli_checks import one_line_error, processes_with
 from typer.testing import CliRunner
 
 from ditaeval.agents import shipped
@@ -377,9 +377,9 @@ def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
     process.wait()
     if sys.platform == "linux":  # its spawned evaluation process (2500 episodes: two) ends with it
         deadline = time.monotonic() + 30
-        while _processes_with(mark) and time.monotonic() < deadline:
+        while processes_with(mark) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _processes_with(mark), "an evaluation process outlived the killed run"
+        assert not processes_with(mark), "an evaluation process outlived the killed run"
     logged = len(log.read_text().splitlines())
     assert 0 < logged < 2500 and not (killed / "summary.json").exists(), "the run ended before the kill"
     resumed = invoke("run", *args, "--resume", "--out", killed)
@@ -388,18 +388,6 @@ def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
     assert whole.exit_code == 0, whole.output
     for name in RESULT_FILES:
         assert (killed / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
-
-
-def _processes_with(environment_entry: str) -> list[int]:
-    """Pids of the live processes whose environment holds ``environment_entry`` (Linux)."""
-    found = []
-    for folder in Path("/proc").iterdir():
-        try:
-            if folder.name.isdigit() and environment_entry.encode() in (folder / "environ").read_bytes().split(b"\0"):
-                found.append(int(folder.name))
-        except OSError:  # gone meanwhile, or not ours
-            pass
-    return found
 
 
 def _copy_run(source: Path, target: Path) -> Path:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cli_checks import one_line_error
+from cli_checks import one_line_error, processes_with
 from typer.testing import CliRunner
 
 from ditaeval.agents.checkpoints import (
@@ -495,18 +495,6 @@ def test_table_json_beside_the_markdown_never_lands_on_a_run_file(finished, tmp_
 
 
 # -- no process outlives its command ---------------------------------------------------------------
-def _processes_marked(mark: str) -> list[int]:
-    """Pids of the live processes whose environment holds ``mark`` (Linux's /proc)."""
-    found = []
-    for folder in Path("/proc").iterdir():
-        try:
-            if folder.name.isdigit() and mark.encode() in (folder / "environ").read_bytes().split(b"\0"):
-                found.append(int(folder.name))
-        except OSError:  # gone meanwhile, or not ours
-            continue
-    return found
-
-
 def _kill_once_its_workers_run(args: list[str], tmp_path: Path, workers: int) -> None:
     """Start ``ditaeval ARGS``, SIGKILL it once ``workers`` processes of its own run, and
     check that none of them survives it."""
@@ -520,17 +508,17 @@ def _kill_once_its_workers_run(args: list[str], tmp_path: Path, workers: int) ->
                                                               "DITAEVAL_TEST_PARENT": str(tmp_path)})
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and parent.poll() is None:
-        if len([pid for pid in _processes_marked(mark) if pid != parent.pid]) >= workers:
+        if len([pid for pid in processes_with(mark) if pid != parent.pid]) >= workers:
             break
         time.sleep(0.05)
-    children = [pid for pid in _processes_marked(mark) if pid != parent.pid]
+    children = [pid for pid in processes_with(mark) if pid != parent.pid]
     assert len(children) >= workers and parent.poll() is None, "the command ended before its workers ran"
     parent.send_signal(signal.SIGKILL)
     parent.wait()
     deadline = time.monotonic() + 30
-    while _processes_marked(mark) and time.monotonic() < deadline:
+    while processes_with(mark) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not _processes_marked(mark), "a worker process outlived its killed command"
+    assert not processes_with(mark), "a worker process outlived its killed command"
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")

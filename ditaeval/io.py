@@ -147,8 +147,9 @@ def portable_path(path: str | os.PathLike) -> str:
 
 # Files that mark a folder as a command's own (a run, a training, a sweep or an ablation):
 # another command's --out may not write into it.
-OWNED_FOLDER_MARKERS = {"manifest.json": "run", "episodes.jsonl": "run", "training.json": "training",
-                        "resume.pt": "training", "sweep.json": "sweep or ablation"}
+RUN, TRAINING, SWEEP = "run", "training", "sweep or ablation"
+OWNED_FOLDER_MARKERS = {"manifest.json": RUN, "episodes.jsonl": RUN, "training.json": TRAINING,
+                        "resume.pt": TRAINING, "sweep.json": SWEEP}
 
 
 def check_output_file(path: str | os.PathLike, flag: str = "--out") -> Path:
@@ -167,4 +168,21 @@ def check_output_file(path: str | os.PathLike, flag: str = "--out") -> Path:
         if (path.parent / marker).is_file():
             raise DitaevalError(f"{flag} {path}: {path.parent} is a {kind} folder ({marker}); write the file "
                                 f"elsewhere, so nothing of the {kind} is replaced")
+    return path
+
+
+def check_output_folder(path: str | os.PathLike, kind: str, flag: str = "--out") -> Path:
+    """``path`` if a command that writes a folder of ``kind`` (``RUN``, ``TRAINING``,
+    ``SWEEP``) may write there, else a one-line error: the path must be a folder or nothing,
+    and not another kind's folder (a run written into a training folder would mix their
+    files; its checks would find nothing of its own kind there to refuse)."""
+    from ditaeval.errors import DitaevalError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DitaevalError(f"{flag} {path}: is a file, not a folder; give the folder to write the {kind} in")
+    for marker, owner in OWNED_FOLDER_MARKERS.items():
+        if owner != kind and (path / marker).is_file():
+            raise DitaevalError(f"{flag} {path}: is a {owner} folder ({marker}), not a {kind} folder; choose "
+                                f"another {flag} for the {kind}")
     return path

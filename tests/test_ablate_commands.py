@@ -132,6 +132,38 @@ def test_gamma_ablation_retrains_the_judge_per_gamma(tmp_path, tiny_data, checkp
     invoke(*more_epochs)
     assert (out / "effective_states" / "train.npz").stat().st_mtime_ns == states
     assert len(list((out / "judges").iterdir())) == 4
+    # A damaged cache is a one-line refusal naming it, never a table: a cut-off states
+    # archive, then a cached judge of another gamma under gamma 0's name.
+    cached, table_now = out / "effective_states" / "val.npz", (out / "gamma.csv").read_bytes()
+    kept = cached.read_bytes()
+    cached.write_bytes(kept[: len(kept) // 2])
+    refused(args, f"{cached}: not a readable .npz archive")
+    cached.write_bytes(kept)
+    (out / "judges" / judges[0]).write_bytes((out / "judges" / judges[1]).read_bytes())
+    refused(args, f"{out / 'judges' / judges[0]}: a judge trained with other settings than focal gamma 0.0")
+    assert (out / "gamma.csv").read_bytes() == table_now  # nothing written by the refused commands
+
+
+def refused(args, fragment):
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 2 and fragment in " ".join(result.output.split()), result.output
+    assert "Traceback" not in result.output
+
+
+def test_an_ablation_refused_on_a_broken_checkpoint_leaves_nothing(tmp_path, tiny_data, checkpoints, cache_dir):
+    """The corrected command then starts clean (no sweep.json or calibration of the refused one)."""
+    broken = tmp_path / "broken.safetensors"
+    broken.write_bytes(b"not a checkpoint")
+    common = ["--judge", checkpoints["judge"], "--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 1]
+    for name, extra in (("threshold", ["--values", "1.5"]),
+                        ("judge", ["--train-scenes", "FloorPlan227", "--split", "val"])):
+        out = tmp_path / name
+        refused(["ablate", name, "--policy", broken, *common, *extra, "--out", out],
+                f"{broken}: truncated or not a safetensors checkpoint")
+        assert not out.exists(), sorted(out.rglob("*"))
+    out = tmp_path / "threshold"
+    invoke("ablate", "threshold", "--policy", checkpoints["policy-largest"], *common, "--values", "1.5", "--out", out)
+    assert (out / "threshold.csv").is_file()
 
 
 def test_gamma_ablation_refuses_too_few_effective_states(tmp_path, tiny_data, checkpoints, cache_dir):

@@ -6,12 +6,15 @@ test_evaluate_stats.py.)
 
 from __future__ import annotations
 
+import re
+
 import pandas as pd
 import pytest
 
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.ablate_threshold import choose_best
 from ditaeval.evaluate.sweep import Cell, CellStore, parse_values, run_cells, value_label, with_reference
+from ditaeval.io import read_jsonl
 
 
 def test_parse_values_range_and_list():
@@ -38,6 +41,11 @@ def test_choose_best_ties():
     assert value_label(1.5) == "1.5" and value_label(0.1 + 0.2) == "0.3"
 
 
+def summary_store(folder, sweep):
+    """A store of plain records {"id", "v"} (as a sweep of trainings keeps its summaries)."""
+    return CellStore(folder, sweep, reader=read_jsonl, identity=lambda record: (record["id"],))
+
+
 def test_cells_are_reused_and_other_sweeps_refused(tmp_path):
     cells = [Cell(f"v={k}", "val", {"v": k}) for k in range(3)]
     calls = []
@@ -49,26 +57,43 @@ def test_cells_are_reused_and_other_sweeps_refused(tmp_path):
             on_record(record)
         return records
 
-    store = CellStore(tmp_path, {"kind": "test", "seed": 0})
-    first = run_cells(store, cells, lambda cell: 2, evaluate, "test")
+    def planned(cell):
+        return [(0,), (1,)]
+
+    store = summary_store(tmp_path, {"kind": "test", "seed": 0})
+    first = run_cells(store, cells, planned, evaluate, "test")
     assert calls == ["v=0", "v=1", "v=2"]
     (tmp_path / "cells" / "v=1.jsonl").unlink()  # as if interrupted during that cell
-    again = run_cells(CellStore(tmp_path, {"kind": "test", "seed": 0}), cells, lambda c: 2, evaluate, "t")
+    again = run_cells(summary_store(tmp_path, {"kind": "test", "seed": 0}), cells, planned, evaluate, "t")
     assert calls[3:] == ["v=1"] and again == first
     with pytest.raises(DitaevalError, match="other settings"):
         CellStore(tmp_path, {"kind": "test", "seed": 1})
 
 
-def test_a_damaged_cell_file_is_refused(tmp_path):
+def test_a_cell_of_other_records_than_planned_is_refused(tmp_path):
     cell = Cell("only", "val", {})
-    store = CellStore(tmp_path, {"kind": "test"})
-    store.save(cell, [{"id": 0}])
+    store = summary_store(tmp_path, {"kind": "test"})
+    store.save(cell, [{"id": 0}, {"id": 5}])
 
     def evaluate(cell, on_record):
         raise AssertionError("a finished cell must not be recomputed")
 
-    with pytest.raises(DitaevalError, match="delete the file"):
-        run_cells(store, [cell], lambda c: 2, evaluate, "t")
+    path = tmp_path / "cells" / "only.jsonl"
+    with pytest.raises(DitaevalError, match=re.escape(f"{path}: holds 2 records, the cell plans 3; delete the file")):
+        run_cells(store, [cell], lambda c: [(0,), (1,), (2,)], evaluate, "t")
+    with pytest.raises(DitaevalError, match=re.escape(f"{path}: line 2 is (5,), the cell plans (1,) there")):
+        run_cells(store, [cell], lambda c: [(0,), (1,)], evaluate, "t")
+
+
+def test_an_episode_cell_is_read_with_the_run_record_schema(tmp_path):
+    cell = Cell("only", "val", {})
+    store = CellStore(tmp_path, {"kind": "test"})  # episode records: run_folder's schema
+    store.save(cell, [{"id": 0, "success": "yes", "spl": 5.0}])
+    with pytest.raises(DitaevalError, match=r"only.jsonl: line 1: the episode record lacks 'key'; delete the file"):
+        run_cells(store, [cell], lambda c: [(0, "FloorPlan1/0")], lambda c, r: [], "t")
+    (tmp_path / "cells" / "only.jsonl").write_bytes(b"\xff\xfe[]\n")
+    with pytest.raises(DitaevalError, match="line 1 is not UTF-8 text"):
+        run_cells(store, [cell], lambda c: [(0, "FloorPlan1/0")], lambda c, r: [], "t")
 
 
 def test_parse_values_refuses_infinite_huge_and_gappy_input():

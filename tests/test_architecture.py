@@ -15,7 +15,7 @@ import ditaeval
 
 PACKAGE_ROOT = Path(ditaeval.__file__).resolve().parent
 SHARED = {"ditaeval", "ditaeval.io", "ditaeval.errors", "ditaeval.cliutil", "ditaeval.native_memory",
-          "ditaeval.lifetime"}
+          "ditaeval.lifetime", "ditaeval.schema"}
 LAYERS = ("world", "agents", "evaluate", "train", "viewer", "gym")
 # layer -> the layers it may import (besides itself and the shared modules)
 ALLOWED = {

@@ -16,6 +16,7 @@ from ditaeval.errors import DitaevalError
 from ditaeval.evaluate import engines
 from ditaeval.evaluate.engines import Engine
 from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
+from ditaeval.io import read_jsonl
 
 ray = pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')
 
@@ -71,10 +72,10 @@ def _fails_on_b(cell: Cell, on_record):
 
 
 def test_a_failing_cell_is_reported_and_the_others_are_saved(ray_instance, tmp_path):
-    store = CellStore(tmp_path, {"sweep": "synthetic"})
+    store = CellStore(tmp_path, {"sweep": "synthetic"}, reader=read_jsonl, identity=lambda record: (record["cell"],))
     cells = [Cell(name, "test", {"value": k}) for k, name in enumerate("abc")]
     with pytest.raises(DitaevalError, match=r"1 of 3 cells failed on Ray \(first: b: ValueError: cell b"):
-        run_cells(store, cells, lambda cell: 1, _fails_on_b, "synthetic", engine=Engine("ray"))
+        run_cells(store, cells, lambda cell: [(cell.name,)], _fails_on_b, "synthetic", engine=Engine("ray"))
     assert store.done(cells[0]) and store.done(cells[2]) and not store.done(cells[1])
     assert [json.loads(line) for line in store.path(cells[2]).read_text().splitlines()] == [
         {"cell": "c", "value": 2}]
@@ -133,6 +134,25 @@ def test_sweep_train_on_ray_equals_local_and_skips_finished_seeds(ray_instance, 
     kept = (on_ray / "seed-0" / "policy.safetensors").stat().st_mtime_ns
     assert _sweep_train(on_ray, reference_data, cache_dir, "--engine", "ray").exit_code == 0
     assert (on_ray / "seed-0" / "policy.safetensors").stat().st_mtime_ns == kept
+
+
+def test_sweep_train_refuses_a_damaged_or_foreign_training_in_a_seed_folder(tmp_path, reference_data, cache_dir):
+    """A seed folder holding a damaged training.json, or another agent's or seed's training,
+    is a one-line refusal, never a row of the table (and nothing is trained)."""
+    out = tmp_path / "sweep"
+    record = out / "seed-0" / "training.json"
+    record.parent.mkdir(parents=True)
+    foreign = {"best_val_sr": 0.5, "best_episodes": 8, "training": {"agent": "dita", "seed": 0},
+               "steps": {"episodes": 8, "env_steps": 80, "updates": 1}}
+    for content, fragment in (("{not json", f"{record}: not valid JSON text"),
+                              (json.dumps(foreign), "holds a training of dita with seed 0, this sweep trains "
+                                                    "mjolnir-o with seed 0"),
+                              (json.dumps({**foreign, "best_val_sr": "high"}), "'best_val_sr' is \"high\"")):
+        record.write_text(content)
+        result = _sweep_train(out, reference_data, cache_dir)  # (its progress bar is on stderr too)
+        assert result.exit_code == 2 and fragment in " ".join(result.output.split()), result.output
+        assert "Traceback" not in result.output
+    assert not (out / "seed-1").exists() and not (out / "train_sweep.csv").exists()
 
 
 def test_sweep_train_refuses_bad_seed_lists(tmp_path):

@@ -289,7 +289,7 @@ def test_failures_command_on_a_real_run(tmp_path, reference_data, cache_dir):
     assert stale.exit_code == 2 and "counts" in stale.output
     (out / "summary.json").write_text("{not json")
     broken = CliRunner().invoke(app, ["failures", str(out), "--cache-dir", str(cache_dir)])
-    assert broken.exit_code == 2 and "not a ditaeval summary" in broken.output
+    assert broken.exit_code == 2 and "summary.json: not valid JSON text" in broken.output
 
 
 def test_failures_command_refuses_a_missing_run(tmp_path):

@@ -1,8 +1,10 @@
-"""Property-based fuzzing of the two readers of outside files: the offline scene reader
-(``world/offline.py``, through ``ditaeval world info``) and the run-folder reader
-(``evaluate/run_folder.py``, through ``ditaeval compare``). Any mutation of a valid scene or
-run folder (a value replaced by any JSON value, an entry deleted, the file cut or a byte
-changed) gives a result or a one-line error with exit code 2, never a traceback.
+"""Property-based fuzzing of the readers of outside files: the offline scene reader
+(``world/offline.py``, through ``ditaeval world info``), the run-folder reader
+(``evaluate/run_folder.py``, through ``ditaeval compare``) and the ablation reader (its
+``sweep.json`` and cells, through ``ditaeval ablate summary``). Any mutation of a valid
+scene, run or ablation folder (a value replaced by any JSON value, an entry deleted, the
+file cut or a byte changed) gives a result or a one-line error with exit code 2, never a
+traceback.
 
 Examples are few (``max_examples``) and small (a 3 x 3 grid cut out of the real FloorPlan227),
 so the suite stays fast; hypothesis still shrinks any failure to a small mutation.
@@ -168,3 +170,38 @@ def test_any_mutation_of_a_run_folder_is_read_or_refused_with_one_line(small_run
         shutil.copytree(small_run, mutated)
         (mutated / name).write_bytes(content)
         check_refusal(CliRunner().invoke(app, ["compare", str(small_run), str(mutated)]))
+
+
+# -- the ablation reader (cells and sweep.json, through `ablate summary`) ------------------------
+@pytest.fixture(scope="module")
+def small_ablation(tiny_data, tiny_checkpoints, cache_dir, tmp_path_factory) -> Path:
+    """A finished judge ablation: 1 episode per test scene of the tiny world."""
+    out = tmp_path_factory.mktemp("fuzz-ablation") / "judge"
+    result = CliRunner().invoke(app, [str(a) for a in (
+        "ablate", "judge", "--policy", tiny_checkpoints["policy-largest"], "--judge", tiny_checkpoints["judge"],
+        "--data-dir", tiny_data, "--cache-dir", cache_dir, "--train-scenes", "FloorPlan231", "--per-scene", 2,
+        "--out", out)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@FUZZ
+@given(data=st.data())
+def test_any_mutation_of_an_ablation_is_read_or_refused_with_one_line(small_ablation, data):
+    cells = sorted(p.relative_to(small_ablation).as_posix() for p in (small_ablation / "cells").iterdir())
+    name = data.draw(st.sampled_from(["sweep.json", *cells]))
+    content = (small_ablation / name).read_bytes()
+    if not data.draw(st.booleans()):
+        content = data.draw(byte_mutation(content))
+    elif name == "sweep.json":
+        content = json.dumps(data.draw(document_mutation(json.loads(content)))).encode()
+    else:
+        lines = content.splitlines(keepends=True)
+        line = data.draw(st.integers(0, len(lines) - 1))
+        lines[line] = json.dumps(data.draw(document_mutation(json.loads(lines[line])))).encode() + b"\n"
+        content = b"".join(lines)
+    with tempfile.TemporaryDirectory() as root:
+        mutated = Path(root) / "mutated"
+        shutil.copytree(small_ablation, mutated)
+        (mutated / name).write_bytes(content)
+        check_refusal(CliRunner().invoke(app, ["ablate", "summary", str(mutated)]))

@@ -446,11 +446,13 @@ def _writers(finished: Path, target: Path) -> dict[str, list]:
         "table --out": ["table", finished, "--out", target],
         "view --export-html": ["view", "episode", 0, "--run", finished, "--export-html", target],
         "checkpoints calibrate-servo --out": ["checkpoints", "calibrate-servo", "--out", target],
+        "checkpoints import --out": ["checkpoints", "import", finished / "absent.dat", "--from", "judge",
+                                     "--out", target],
     }
 
 
 @pytest.mark.parametrize("writer", ["compare --out", "table --out", "view --export-html",
-                                    "checkpoints calibrate-servo --out"])
+                                    "checkpoints calibrate-servo --out", "checkpoints import --out"])
 def test_no_writer_replaces_a_folder_fifo_or_link(finished, tmp_path, writer):
     import os
 
@@ -466,7 +468,7 @@ def test_no_writer_replaces_a_folder_fifo_or_link(finished, tmp_path, writer):
 
 
 @pytest.mark.parametrize("writer", ["compare --out", "table --out", "view --export-html",
-                                    "checkpoints calibrate-servo --out"])
+                                    "checkpoints calibrate-servo --out", "checkpoints import --out"])
 def test_no_writer_writes_into_a_run_folder(finished, tmp_path, writer):
     run = tmp_path / "run"
     shutil.copytree(finished, run)
@@ -474,6 +476,30 @@ def test_no_writer_writes_into_a_run_folder(finished, tmp_path, writer):
     for name in ("episodes.jsonl", "manifest.md", "new.md"):  # a run's file, a name beside one, a new one
         one_line_error(invoke(*_writers(run, run / name)[writer]), "is a run folder", "write the file elsewhere")
     assert snapshot(run) == before
+
+
+def test_no_folder_writer_writes_into_another_commands_folder(finished, tmp_path, reference_data, cache_dir):
+    """A run, an ablation, a sweep or a seed summary written into a folder of another kind
+    would mix with its files: one line, nothing written."""
+    run, training, ablation = tmp_path / "run", tmp_path / "training", tmp_path / "ablation"
+    shutil.copytree(finished, run)
+    for folder, marker in ((training, "training.json"), (ablation, "sweep.json")):
+        folder.mkdir()
+        (folder / marker).write_text("{}")
+    before = {folder: snapshot(folder) for folder in (run, training, ablation)}
+    data = ["--data-dir", reference_data, "--cache-dir", cache_dir]
+    for args, refusal in (
+            (run_args(reference_data, training, cache_dir), f"--out {training}: is a training folder"),
+            (run_args(reference_data, ablation, cache_dir), "is a sweep or ablation folder"),
+            (["ablate", "threshold", *data, "--out", run], f"--out {run}: is a run folder"),
+            (["ablate", "judge", *data, "--out", training], "is a training folder"),
+            (["sweep", "train", "--seeds", "0", *data, "--out", run], "is a run folder"),
+            (["ablate", "summary", ablation, "--out", run], "is a run folder"),
+            (["ablate", "summary", ablation, "--out", ablation], "is a sweep or ablation folder")):
+        result = invoke(*args)
+        assert result.exit_code == 2 and refusal in " ".join(result.output.split()), (args, result.output)
+        assert "Traceback" not in result.output
+    assert {folder: snapshot(folder) for folder in (run, training, ablation)} == before
 
 
 def test_report_refuses_a_run_folder_as_its_folder(finished, tmp_path):

@@ -243,12 +243,17 @@ def test_a_world_of_another_version_or_data_is_refused(finished, tmp_path, cache
         **run.manifest["world"], "path": str(tmp_path / "moved")}})
     with pytest.raises(DitaevalError, match="which is not there any more; pass --data-dir"):
         gone.open_world(cache_dir=cache_dir)
-    other = dataclasses.replace(run, manifest={**run.manifest, "world": {**run.manifest["world"], "hash": "0" * 64}})
-    with pytest.raises(DitaevalError, match=re.escape(f"differ from those {finished} was made on")) as caught:
-        other.open_world(cache_dir=cache_dir)
-    assert "\n" not in str(caught.value)
-    world = other.open_world(cache_dir=cache_dir, check_scenes=False)  # the viewer: it warns later
-    assert not other.scenes_match(world)
+    content = {name: "0" * 64 for name in run.manifest["world"]["scene_content"]}
+    older = {key: value for key, value in run.manifest["world"].items() if key != "scene_content"}
+    for world_record in ({**run.manifest["world"], "scene_content": content},  # other frames or arrays
+                         {**older, "hash": "0" * 64}):  # a manifest without content hashes: other files
+        other = dataclasses.replace(run, manifest={**run.manifest, "world": world_record})
+        with pytest.raises(DitaevalError, match=re.escape(f"differ from those {finished} was made on")) as caught:
+            other.open_world(cache_dir=cache_dir)
+        assert "\n" not in str(caught.value)
+        world = other.open_world(cache_dir=cache_dir, check_scenes=False)  # the viewer: it warns later
+        assert not other.scenes_match(world)
+    assert dataclasses.replace(run, manifest={**run.manifest, "world": older}).scenes_match(world)
 
 
 # -- through the command line ----------------------------------------------------------------------
@@ -266,7 +271,7 @@ def test_commands_refuse_bad_run_folders_with_one_line(finished, tmp_path, cache
                                          f"at its end): the run was interrupted; finish it with `ditaeval run "
                                          f"... --resume --out {killed}`")
     manifest = json.loads((finished / "manifest.json").read_text())
-    manifest["world"]["hash"] = "0" * 64
+    manifest["world"]["scene_content"] = {name: "0" * 64 for name in manifest["world"]["scene_content"]}
     other = copy_run(finished, tmp_path / "other", manifest=json.dumps(manifest).encode())
     result = invoke("failures", other, "--cache-dir", cache_dir)
     assert result.exit_code == 2 and "differ from those" in result.stderr
@@ -282,3 +287,82 @@ def test_the_viewer_shows_an_unfinished_run(finished, tmp_path, cache_dir):
     assert out.read_text().startswith("<!doctype html>")
     result = invoke("view", "episode", 2, "--run", killed, "--export-html", out, "--cache-dir", cache_dir)
     assert result.exit_code == 2 and "no episode 2" in result.stderr and "ids 0..1" in result.stderr
+
+
+# -- the data a run was made on ---------------------------------------------------------------------
+def test_the_scene_content_hash_covers_frame_features_and_cached_arrays(tiny_data, tmp_path):
+    """Frame features edited in the hdf5, or a cached array edited in place, change a scene's
+    content hash; the hash of its JSON source files does not see either."""
+    import shutil
+
+    import h5py
+    import numpy as np
+
+    from ditaeval.world.source import World
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_data, data, symlinks=True)  # the JSON files stay links; the features are copied
+    cache = tmp_path / "cache"
+    before = World.open(data, cache).describe(["FloorPlan227"])
+    features = data / "FloorPlan227" / "frame_features.hdf5"
+    with h5py.File(features, "r+") as handle:
+        key = sorted(handle.keys())[0]
+        handle[key][...] = np.asarray(handle[key]) + 1.0
+    edited = World.open(data, cache).describe(["FloorPlan227"])
+    assert edited["hash"] == before["hash"]  # the JSON files are the same
+    assert edited["scene_content"] != before["scene_content"]
+    (array,) = (cache / "scenes").glob("FloorPlan227-*-frames-*.npy")
+    rows = np.load(array, mmap_mode="r+")
+    rows[0, 0] += 1.0  # the kept array changed in place: same name, same size
+    rows.flush()
+    del rows
+    assert World.open(data, cache).describe(["FloorPlan227"])["scene_content"] != edited["scene_content"]
+
+
+def other_data_run(finished: Path, target: Path) -> Path:
+    """A copy of ``finished`` whose manifest records another content for its scene."""
+    manifest = json.loads((finished / "manifest.json").read_text())
+    manifest["world"]["scene_content"] = {name: "0" * 64 for name in manifest["world"]["scene_content"]}
+    return copy_run(finished, target, manifest=json.dumps(manifest).encode())
+
+
+def test_compare_and_table_refuse_runs_on_other_data(finished, tmp_path):
+    other = other_data_run(finished, tmp_path / "other")
+    for args in (["compare", finished, other], ["table", finished, other, "--against", finished],
+                 ["table", "--method", f"A={finished}", "--method", f"B={other}"]):
+        result = invoke(*args)
+        assert result.exit_code == 2, result.output
+        error = result.stderr.strip()
+        assert len(error.splitlines()) == 1 and "other data" in error and "FloorPlan227" in error, error
+
+
+def test_table_says_when_a_row_is_paired_on_fewer_episodes(finished, tmp_path, reference_data, cache_dir):
+    from ditaeval.evaluate.runner import RunConfig, run
+
+    fewer = tmp_path / "fewer"
+    run(RunConfig(split=None, agent="random", scenes=["FloorPlan227"], per_scene=EPISODES // 2,
+                  data_dir=str(reference_data), bootstrap_resamples=20), out=fewer, cache_dir=cache_dir,
+        progress=False)
+    out = tmp_path / "table.md"
+    result = invoke("table", finished, fewer, "--against", finished, "--out", out)
+    assert result.exit_code == 0, result.output
+    note = (f"paired on the {EPISODES // 2} episodes it shares with the reference (it ran {EPISODES // 2}, "
+            f"the reference {EPISODES})")
+    assert note in " ".join(result.output.split()) and note in out.read_text()
+    assert json.loads(out.with_suffix(".json").read_text())["rows"][1]["paired_n"] == EPISODES // 2
+    alone = invoke("table", finished, "--against", finished)
+    assert alone.exit_code == 0 and "Note:" not in alone.output
+
+
+def test_a_summary_that_is_not_of_the_runs_episodes_is_refused(finished, tmp_path):
+    summary = json.loads((finished / "summary.json").read_text())
+    for edit, fragment in ((lambda s: s["all"].update(sr="yes"), "'all.sr' is \"yes\""),
+                           (lambda s: s["all"].update(successes=s["all"]["successes"] + 1), "successes"),
+                           (lambda s: s.pop("L>=5"), "lacks 'L>=5'")):
+        changed = json.loads(json.dumps(summary))
+        edit(changed)
+        folder = copy_run(finished, tmp_path / f"run-{len(list(tmp_path.iterdir()))}")
+        (folder / "summary.json").write_text(json.dumps(changed))
+        result = invoke("table", folder)
+        assert result.exit_code == 2 and fragment in result.stderr, result.output
+        assert len(result.stderr.strip().splitlines()) == 1

@@ -78,7 +78,9 @@ def import_command(
     from ditaeval.agents.checkpoints import import_original
     from ditaeval.agents.embeddings import glove_embeddings
     from ditaeval.agents.relations import RelationPrior
+    from ditaeval.io import check_output_file
 
+    check_output_file(out)
     embeddings = glove_embeddings(glove) if glove is not None else None
     table = RelationPrior.from_files_c2p(c2p) if c2p is not None else None
     header = import_original(kind, source, out, box_rule=box_rule, embeddings=embeddings, c2p=table)

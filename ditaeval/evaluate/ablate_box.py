@@ -24,6 +24,7 @@ from ditaeval.evaluate.sweep import (
     json_number,
     paired_table,
     run_cells,
+    spec_identities,
     table_markdown,
     write_table_csv,
 )
@@ -88,7 +89,7 @@ def box_ablation(setup: SweepSetup, out: Path, policy_largest: Path | None = Non
         return episodes.evaluate("test", lambda slots: box_agent(
             agent, slots, path, cell.settings["evaluated"], checkpoints.get("judge")), on_record)
 
-    results = run_cells(store, cells, lambda cell: len(episodes.specs["test"]), evaluate, "box ablation",
+    results = run_cells(store, cells, lambda cell: spec_identities(episodes.specs["test"]), evaluate, "box ablation",
                         engine=setup.engine)
     labels = {cell.name: f"{cell.settings['trained']} / {cell.settings['evaluated']}" for cell in cells}
     table = paired_table({labels[c.name]: results[c.name] for c in cells}, REFERENCE,

@@ -75,12 +75,14 @@ def threshold_command(
 
     Every value runs on the same episodes; the one chosen on val is reported on test."""
     from ditaeval.evaluate.ablate_threshold import threshold_ablation
-    from ditaeval.evaluate.sweep import parse_values
+    from ditaeval.evaluate.sweep import ablation_folder, parse_values
 
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size,
                    engine=engine, address=address)
     out = out or Path("runs") / f"ablate-threshold-s{seed}"
-    report = threshold_ablation(parse_values(values, bounds=THRESHOLD_RANGE), setup, out, policy, judge, cache_dir)
+    with ablation_folder(out):
+        report = threshold_ablation(parse_values(values, bounds=THRESHOLD_RANGE), setup, out, policy, judge,
+                                    cache_dir)
     typer.echo((Path(out) / "threshold.md").read_text(encoding="utf-8"))
     typer.echo(f"best on val: {report['best_on_val']:g} -> {out}/threshold.md, threshold.csv, "
                "threshold.png")
@@ -106,11 +108,13 @@ def box_command(
 
     Each policy as trained and with the other rule, on the same episodes."""
     from ditaeval.evaluate.ablate_box import box_ablation
+    from ditaeval.evaluate.sweep import ablation_folder
 
     setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size,
                    engine=engine, address=address)
     out = out or Path("runs") / f"ablate-box-{agent}-s{seed}"
-    box_ablation(setup, out, policy_largest, policy_mean, agent, judge, cache_dir)
+    with ablation_folder(out):
+        box_ablation(setup, out, policy_largest, policy_mean, agent, judge, cache_dir)
     typer.echo((Path(out) / "box.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/box.md, box.csv, box.png")
 
@@ -151,7 +155,7 @@ def gamma_command(
     Only the judge, on cached effective states of the frozen policy; each is evaluated."""
     from ditaeval.agents.networks import AREA_SCALES
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
-    from ditaeval.evaluate.sweep import parse_values
+    from ditaeval.evaluate.sweep import ablation_folder, parse_values
 
     if area_scale not in AREA_SCALES:
         raise DitaevalError(f"--area-scale must be one of {', '.join(AREA_SCALES)} (got {area_scale!r})")
@@ -161,7 +165,8 @@ def gamma_command(
                              area_scale=area_scale, box_geometry=box_geometry,
                              collect_per_scene=collect_per_scene)
     out = out or Path("runs") / f"ablate-gamma-s{seed}"
-    gamma_ablation(parse_values(values, bounds=FOCAL_GAMMA_RANGE), setup, out, training, policy, cache_dir)
+    with ablation_folder(out):
+        gamma_ablation(parse_values(values, bounds=FOCAL_GAMMA_RANGE), setup, out, training, policy, cache_dir)
     typer.echo((Path(out) / "gamma.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/gamma.md, gamma.csv, gamma_reliability.csv, gamma.png")
 
@@ -193,12 +198,14 @@ def judge_command(
     oracle-judge, oracle-stop, and each --arm), paired against judge, and the decomposition
     they imply."""
     from ditaeval.evaluate.ablate_judge import judge_ablation, parse_arms
+    from ditaeval.evaluate.sweep import ablation_folder
 
     plugin_arms = parse_arms(arms)
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes,
                    engine=engine, address=address)
     out = out or Path("runs") / f"ablate-judge-{split}-s{seed}"
-    judge_ablation(setup, out, split, policy, judge, cache_dir, resume, plugin_arms)
+    with ablation_folder(out):
+        judge_ablation(setup, out, split, policy, judge, cache_dir, resume, plugin_arms)
     typer.echo((Path(out) / "judge.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/judge.md, judge.csv, judge_decomposition.csv, judge.png, box_judge.json")
 
@@ -223,10 +230,14 @@ def summary_command(
     )
     from ditaeval.evaluate.formatting import fold, terminal_width
     from ditaeval.evaluate.stats import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
+    from ditaeval.io import check_output_file
 
     for folder in folders:
         if not folder.is_dir():
             raise DitaevalError(f"{folder}: no such ablation folder")
+    if out is not None:  # not into one of the ablations, a run or a training
+        for name in ("judge_seeds.md", "judge_seeds.csv"):
+            check_output_file(out / name)
     rows = seed_decomposition(folders, DEFAULT_RESAMPLES, DEFAULT_BOOTSTRAP_SEED)
     note = seed_decomposition_note(len(folders), DEFAULT_RESAMPLES, DEFAULT_BOOTSTRAP_SEED)
     typer.echo(seed_decomposition_text(rows, note, terminal_width()), nl=False)

@@ -8,6 +8,7 @@ with each judge is one cell on the test episodes.
 from __future__ import annotations
 
 import io
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -38,6 +39,7 @@ from ditaeval.evaluate.sweep import (
     progress,
     pyplot,
     run_cells,
+    spec_identities,
     table_markdown,
     value_label,
     with_reference,
@@ -51,6 +53,7 @@ from ditaeval.io import (
     portable_path,
     sha256_bytes,
 )
+from ditaeval.schema import read_npz
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.episodes import sample_episodes
 
@@ -135,6 +138,10 @@ def collect_effective_states(world, names: list[str], policy_path: Path, per_sce
             "episodes": np.asarray(len(records))}
 
 
+EFFECTIVE_STATE_ARRAYS = {"inputs": "f", "labels": "i", "where": "U"}
+"""The arrays of ``effective_states/<split>.npz`` and their dtype kinds (``schema.read_npz``)."""
+
+
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
@@ -190,8 +197,7 @@ def _effective_states(out: Path, world, collect: dict[str, list[str]], policy_pa
                 setup.seed + (0 if split == "train" else 1), training.collect_max_steps,
                 setup.batch_size, lambda _r, task=task: bar.advance(task), training.box_geometry)
             _save_npz(path, arrays)
-        with np.load(path) as data:
-            samples[split] = {name: data[name] for name in data.files}
+        samples[split] = read_npz(path, EFFECTIVE_STATE_ARRAYS, f"delete {path} to collect the states again")
     found = len(samples["train"]["labels"])
     if found < training.batch:
         raise DitaevalError(f"the frozen policy chose Done with the target detected only {found} "
@@ -217,6 +223,11 @@ def _judges(out: Path, values: list[float], samples: dict[str, dict], policy: Po
                                               "final_loss": losses[-1] if losses else None,
                                               "training": training.judge_settings()}})
         loaded = load_judge(path)
+        made = loaded.metadata.get("ablation") if isinstance(loaded.metadata, dict) else None
+        wanted = {"focal_gamma": gamma, "training": training.judge_settings()}
+        if not isinstance(made, dict) or {key: made.get(key) for key in wanted} != json.loads(dumps_json(wanted)):
+            raise DitaevalError(f"{path}: a judge trained with other settings than focal gamma {gamma} and "
+                                f"these judge settings; delete it to train it again")
         quality[gamma] = judge_quality(loaded.model, samples["val"]["inputs"], samples["val"]["labels"])
         quality[gamma]["updates"] = loaded.metadata["ablation"]["updates"]
         bar.advance(task)
@@ -263,7 +274,7 @@ def gamma_ablation(values: list[float], setup: SweepSetup, out: Path, training: 
         return episodes.evaluate("test", lambda slots: build_agent(
             "dita", slots, policy=policy_path, judge=path), on_record)
 
-    results = run_cells(store, cells, lambda cell: len(episodes.specs["test"]), evaluate, "gamma sweep",
+    results = run_cells(store, cells, lambda cell: spec_identities(episodes.specs["test"]), evaluate, "gamma sweep",
                         engine=setup.engine)
     table = paired_table({value_label(c.settings["gamma"]): results[c.name] for c in cells},
                          value_label(REFERENCE_GAMMA), setup.bootstrap_resamples, setup.bootstrap_seed)

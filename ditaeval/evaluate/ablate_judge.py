@@ -29,7 +29,6 @@ stratified bootstrap interval (seeds resampled within each scene, as rliable).
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -58,7 +57,6 @@ from ditaeval.evaluate.failures import save_figure
 from ditaeval.evaluate.formatting import fold
 from ditaeval.evaluate.method_runs import METRICS, scene_scores
 from ditaeval.evaluate.metrics import TABLE2_ROOMS, outcome_frame
-from ditaeval.evaluate.run_folder import read_records
 from ditaeval.evaluate.stats import (
     DEFAULT_BOOTSTRAP_SEED,
     DEFAULT_RESAMPLES,
@@ -75,18 +73,23 @@ from ditaeval.evaluate.sweep import (
     add_decision_rates,
     bars_figure,
     cell_path,
+    check_planned,
     checkpoint_hashes,
+    episode_identity,
     interval,
     json_number,
     paired_table,
     pct,
     per_thousand,
+    read_cell,
     run_cells,
+    spec_identities,
     table_markdown,
     write_table_csv,
 )
 from ditaeval.evaluate.terminal import markdown_table, text_table
 from ditaeval.io import atomic_write_json, atomic_write_text
+from ditaeval.schema import INT, OBJECT, POSITIVE, TEXT, one_of, read_json
 from ditaeval.world.classes import CLASS_INDEX, ROOM_LABELS
 
 ARMS = {
@@ -181,11 +184,12 @@ def box_calibration(out: Path, episodes: SweepEpisodes, train_names: list[str],
         pairs = detected_target_pairs([episodes.world.load(name) for name in train_names], box_rule)
         calibration = calibrate_box_thresholds(pairs, box_rule)
         atomic_write_json(path, {"train_scenes": train_names, **calibration.to_json()})
+    remedy = "delete it to calibrate the box judge again"
+    data = read_json(path, "a box-judge calibration", remedy)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
         calibration = BoxCalibration.from_json(data)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-        raise DitaevalError(f"{path} is corrupt; delete it to calibrate the box judge again") from None
+    except (KeyError, TypeError, ValueError):
+        raise DitaevalError(f"{path}: not a box-judge calibration; {remedy}") from None
     if data.get("train_scenes") != train_names or calibration.box_rule != box_rule:
         raise DitaevalError(f"{path} was calibrated on other scenes or another box rule; delete it "
                             "or choose another --out")
@@ -200,7 +204,7 @@ def _store(out: Path, resume: bool, split: str, episodes: SweepEpisodes, checkpo
                             "or choose another --out")
     calibration = {"train_scenes": train_names, "box_rule": box_rule, "min_samples": MIN_CELL_SAMPLES,
                    "false_stop_cost": FALSE_STOP_COST,
-                   "train_world_sha256": episodes.world.describe(train_names)["hash"]}
+                   "train_scene_content": episodes.world.describe(train_names)["scene_content"]}
     return CellStore(out, {"ablation": "judge", "split": split, "arms": list(ARMS),
                            "checkpoint_sha256": checkpoint_hashes(checkpoints),
                            "calibration": calibration, **episodes.fingerprint()})
@@ -211,10 +215,10 @@ def _plugin_arms(out: Path, arms: dict[str, str]) -> None:
     path = Path(out) / PLUGIN_ARMS_FILE
     known = {}
     if path.is_file():
-        try:
-            known = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            raise DitaevalError(f"{path} is corrupt; delete it and the cells of its arms") from None
+        known = read_json(path, "a record of plug-in arms", "delete it and the cells of its arms")
+        if not all(isinstance(spec, str) for spec in known.values()):
+            raise DitaevalError(f"{path}: not a record of plug-in arms (name -> spec); delete it and "
+                                f"the cells of its arms")
     for name, spec in arms.items():
         if known.get(name, spec) != spec:
             raise DitaevalError(f"{out}: arm {name} was made with {known[name]}, not {spec}; name the arm "
@@ -243,11 +247,11 @@ def judge_ablation(setup: SweepSetup, out: Path, split: str = "test", policy: Pa
                             "judge is calibrated on train")
     checkpoints = resolve_checkpoints("dita", policy, judge)
     box_rule = load_judge(checkpoints["judge"]).metadata["box_rule"]
+    policy_box_rule = load_policy(checkpoints["policy"]).box_rule  # a broken policy fails before any file
     episodes = SweepEpisodes(setup, (split,), cache_dir, frame_features=True)
     train_names = episodes.scene_names("train", frame_features=False)
     if arms:  # a broken plug-in fails before anything is written
         first = episodes.specs[split][0]
-        policy_box_rule = load_policy(checkpoints["policy"]).box_rule
         for spec in arms.values():
             probe_stop_rule(load_stop_rule(spec), spec, episodes.world.load(first.scene),
                             CLASS_INDEX[first.target], policy_box_rule, DEFAULT_THRESHOLD)
@@ -260,7 +264,7 @@ def judge_ablation(setup: SweepSetup, out: Path, split: str = "test", policy: Pa
         return episodes.evaluate(split, lambda slots: arm_agent(cell.settings["arm"], slots, checkpoints,
                                                                 calibration, arms), on_record)
 
-    results = run_cells(store, cells, lambda cell: len(episodes.specs[split]), evaluate, "judge ablation",
+    results = run_cells(store, cells, lambda cell: spec_identities(episodes.specs[split]), evaluate, "judge ablation",
                         engine=setup.engine)
     by_arm = {cell.settings["arm"]: results[cell.name] for cell in cells}
     table = arm_table(by_arm, setup.bootstrap_resamples, setup.bootstrap_seed)
@@ -408,6 +412,8 @@ def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> st
 # -- over training seeds: several ablation folders -------------------------------------------------
 SAME_EPISODES = ("split", "world", "episode_specs_sha256", "per_scene", "seed")
 """What the ablations summarised together must share (their ``sweep.json``)."""
+JUDGE_SWEEP_FIELDS = {"ablation": one_of("judge"), "split": TEXT, "world": OBJECT,
+                      "episode_specs_sha256": OBJECT, "per_scene": POSITIVE, "seed": INT}
 
 
 def finished_ablation(folder: Path) -> tuple[dict, dict[str, list[dict]]]:
@@ -417,19 +423,17 @@ def finished_ablation(folder: Path) -> tuple[dict, dict[str, list[dict]]]:
     if not marker.is_file():
         raise DitaevalError(f"{folder}: not an ablation folder (no sweep.json); make one with "
                             "`ditaeval ablate judge --out FOLDER`")
-    try:
-        sweep = json.loads(marker.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise DitaevalError(f"{marker} is corrupt; make the ablation again") from None
-    if not isinstance(sweep, dict) or sweep.get("ablation") != "judge":
-        raise DitaevalError(f"{folder}: not a judge ablation (ditaeval ablate judge)")
-    records = {}
+    sweep = read_json(marker, "a judge ablation's sweep record", "make the ablation again",
+                      JUDGE_SWEEP_FIELDS)
+    records: dict[str, list[dict]] = {}
     for arm in ARMS:
         path = cell_path(folder, arm_cell(sweep["split"], arm))
         if not path.is_file():
             raise DitaevalError(f"{folder}: arm {arm} is not finished; finish it with `ditaeval ablate judge "
                                 f"--resume --out {folder}` (and its other options)")
-        records[arm] = read_records(path)
+        records[arm] = read_cell(path)
+        first = [episode_identity(record) for record in records[next(iter(ARMS))]]
+        check_planned(path, records[arm], first)  # every arm on the episodes of the first
     return sweep, records
 
 

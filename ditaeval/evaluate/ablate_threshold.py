@@ -25,6 +25,7 @@ from ditaeval.evaluate.sweep import (
     percent_with_errors,
     pyplot,
     run_cells,
+    spec_identities,
     table_markdown,
     value_label,
     with_reference,
@@ -68,7 +69,7 @@ def threshold_ablation(values: list[float], setup: SweepSetup, out: Path, policy
         return episodes.evaluate(cell.split, lambda slots: make_agent("dita", slots, checkpoints,
                                                                        threshold), on_record)
 
-    results = run_cells(store, cells, lambda cell: len(episodes.specs[cell.split]), evaluate,
+    results = run_cells(store, cells, lambda cell: spec_identities(episodes.specs[cell.split]), evaluate,
                         "threshold sweep", engine=setup.engine)
     tables = {}
     for split in SPLITS:

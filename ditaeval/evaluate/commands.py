@@ -215,12 +215,13 @@ def table_command(
 def _runs_table(runs: list[Path], against: str | None) -> tuple[str, str, dict]:
     """Terminal text, markdown and JSON of Table 1 over single runs (``method_table.method_rows``)."""
     from ditaeval.evaluate.formatting import terminal_width
-    from ditaeval.evaluate.method_table import method_rows, method_table_markdown, method_table_text, run_summary
+    from ditaeval.evaluate.method_table import method_rows, method_table_markdown, method_table_text
+    from ditaeval.evaluate.run_folder import read_manifest
 
     reference = Path(against) if against is not None else None
     _require_folders([*runs, *([reference] if reference else [])])
     rows = method_rows(runs, reference)
-    reference_agent = run_summary(reference)["agent"] if reference is not None else None
+    reference_agent = read_manifest(reference / "manifest.json")["config"]["agent"] if reference else None
     return (method_table_text(rows, reference_agent, terminal_width()), method_table_markdown(rows, reference_agent),
             {"against": str(reference) if reference else None, "rows": rows})
 

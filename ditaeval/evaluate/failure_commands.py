@@ -10,7 +10,6 @@ from typing import Annotated
 import typer
 
 from ditaeval.cliutil import CacheDir, DataDir, Json, count, number, user_errors
-from ditaeval.errors import DitaevalError
 
 
 @user_errors
@@ -46,17 +45,18 @@ def failures_command(
         goal_regions,
         write_failure_report,
     )
-    from ditaeval.evaluate.run_folder import load_run
+    from ditaeval.evaluate.run_folder import SUMMARY_FILE, load_run, read_summary
 
     if narrow_goal_positions is None:
         narrow_goal_positions = DEFAULT_NARROW_GOAL_POSITIONS
     if stuck_share is None:
         stuck_share = DEFAULT_STUCK_SHARE
     loaded = load_run(run)
+    if (loaded.folder / SUMMARY_FILE).is_file():
+        read_summary(loaded)  # a summary of other episodes than episodes.jsonl is refused
     records = list(loaded.records)
     world = loaded.open_world(data_dir, cache_dir)  # the same scenes as the run's, or refused
     failures = categorize_records(records, goal_regions(world, records), narrow_goal_positions, stuck_share)
-    _check_summary(loaded.folder / "summary.json", len(failures))
     counts = category_counts(failures)
     mix = action_mix_table(records)
     paths = write_failure_report(loaded.folder, failures, counts, mix, loaded.name, narrow_goal_positions,
@@ -71,21 +71,6 @@ def failures_command(
 
     typer.echo(report_text(run, len(records), failures, counts, mix, examples_per_category, paths,
                            terminal_width()))
-
-
-def _check_summary(summary_path: Path, failed: int) -> None:
-    """Refuse a run whose summary.json counts other failures than its episodes.jsonl."""
-    if not summary_path.is_file():
-        return
-    try:
-        overall = json.loads(summary_path.read_text(encoding="utf-8"))["all"]
-        expected = int(overall["n"]) - int(overall["successes"])
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-        raise DitaevalError(f"{summary_path} is not a ditaeval summary; rerun "
-                            "`ditaeval run --resume` to rewrite it") from None
-    if expected != failed:
-        raise DitaevalError(f"{summary_path} counts {expected} failures, episodes.jsonl "
-                            f"{failed}; rerun `ditaeval run --resume` to refresh it")
 
 
 def report_text(run: Path, episodes: int, failures, counts, mix, examples_per_category: int,

@@ -23,7 +23,7 @@ import numpy as np
 
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.metrics import outcome_frame
-from ditaeval.evaluate.run_folder import Run, load_run
+from ditaeval.evaluate.run_folder import Run, load_run, world_difference
 from ditaeval.evaluate.stats import (
     CONFIDENCE,
     aggregate_mean,
@@ -80,10 +80,6 @@ class Method:
     def scenes(self) -> tuple[str, ...]:
         return scene_scores(self.runs[0].records, "sr")[0]
 
-    @property
-    def world_hash(self) -> str:
-        return self.runs[0].manifest["world"]["hash"]
-
     def scores(self, metric: str) -> np.ndarray:
         """float [R, T]: run r's ``metric`` (sr / spl) on scene t (``scenes``' order)."""
         return np.stack([scene_scores(run.records, metric)[1] for run in self.runs])
@@ -99,9 +95,10 @@ def load_method(name: str, folders: list[Path]) -> Method:
     runs = [load_run(Path(folder)) for folder in folders]
     first = runs[0]
     for run in runs[1:]:
-        if run.manifest["world"]["hash"] != first.manifest["world"]["hash"]:
+        difference = world_difference(first, run)
+        if difference is not None:
             raise DitaevalError(f"method {name}: {run.folder} was run on other data than {first.folder} "
-                                "(world hash); a method's runs must share the episode set")
+                                f"({difference}); a method's runs must share the episode set")
         if episode_set(run) != episode_set(first):
             raise DitaevalError(f"method {name}: {run.folder} ran other episodes than {first.folder}; "
                                 "evaluate every seed with the same --seed, --per-scene and scenes")
@@ -117,9 +114,11 @@ def check_same_tasks(methods: list[Method]) -> None:
     """Methods compared on tasks must share the world and the test scenes (one-line error)."""
     first = methods[0]
     for method in methods[1:]:
-        if method.world_hash != first.world_hash or method.scenes != first.scenes:
+        difference = world_difference(first.runs[0], method.runs[0])
+        if difference is not None or method.scenes != first.scenes:
             raise DitaevalError(f"methods {first.name} and {method.name} were run on other data or "
-                                "scenes; method-level statistics need the same test scenes")
+                                f"scenes ({difference or 'other scenes'}); method-level statistics need "
+                                f"the same test scenes")
 
 
 def _estimate_json(estimate) -> dict:

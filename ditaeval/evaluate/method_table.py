@@ -15,11 +15,9 @@ intervals, and P(method > reference). ``*_text``: the terminal's plain-text vers
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.formatting import fold, p_value, percent_interval, signed_interval
+from ditaeval.evaluate.formatting import fold, p_value, percent, percent_interval, signed_interval
 from ditaeval.evaluate.method_runs import (
     Method,
     bootstrap_settings,
@@ -30,19 +28,10 @@ from ditaeval.evaluate.method_runs import (
     summary_table,
 )
 from ditaeval.evaluate.report import compare_runs
-from ditaeval.evaluate.run_folder import Run
+from ditaeval.evaluate.run_folder import LONG_GROUP as LONG
+from ditaeval.evaluate.run_folder import Run, load_run, read_summary
 from ditaeval.evaluate.stats import holm_adjust
 from ditaeval.evaluate.terminal import markdown_table, text_table
-
-LONG = "L>=5"
-
-
-def run_summary(folder: Path) -> dict:
-    """A finished run's ``summary.json``."""
-    path = Path(folder) / "summary.json"
-    if not path.is_file():
-        raise DitaevalError(f"{folder}: no summary.json; finish the run first (ditaeval run ... --resume)")
-    return json.loads(path.read_text(encoding="utf-8"))
 
 
 def _folder(run: Path | Run) -> Path:
@@ -56,13 +45,17 @@ def paired_rows(pairs: list[tuple[Path | Run, Path | Run | None]]) -> list[dict]
     (Holm over every row with a reference)."""
     rows = []
     for run, reference in pairs:
-        folder = _folder(run)
-        summary = run_summary(folder)
+        run = run if isinstance(run, Run) else load_run(run)
+        folder, summary = run.folder, read_summary(run)
         row = {"run": str(folder), "agent": summary["agent"], "n": summary["all"]["n"],
                **{f"{part}_{group}": summary[key][part] for group, key in (("all", "all"), ("long", LONG))
                   for part in ("sr", "sr_ci", "spl", "spl_ci")}}
         if reference is not None and _folder(reference).resolve() != folder.resolve():
             everything = compare_runs(reference, run)["rows"][0]
+            reference_n = len(reference.records) if isinstance(reference, Run) else None
+            if everything["n"] != row["n"] or everything["n"] != (reference_n or everything["n"]):
+                row["paired_note"] = (f"paired on the {everything['n']} episodes it shares with the reference "
+                                      f"(it ran {row['n']}, the reference {reference_n})")
             row.update(paired_n=everything["n"], d_sr=everything["sr_diff"],
                        only_reference=everything["mcnemar"]["a_only"], only_this=everything["mcnemar"]["b_only"],
                        mcnemar_p=everything["mcnemar"]["p_value"])
@@ -75,7 +68,8 @@ def paired_rows(pairs: list[tuple[Path | Run, Path | Run | None]]) -> list[dict]
 
 def method_rows(runs: list[Path], reference: Path | None = None) -> list[dict]:
     """``paired_rows`` of every run against ``reference`` (None: no paired columns)."""
-    return paired_rows([(folder, reference) for folder in runs])
+    loaded = load_run(reference) if reference is not None else None
+    return paired_rows([(folder, loaded) for folder in runs])
 
 
 def method_table_cells(rows: list[dict], reference_agent: str | None,
@@ -96,18 +90,28 @@ def method_table_cells(rows: list[dict], reference_agent: str | None,
         cells.append([row.get("label") or labels.get(row["agent"], row["agent"]),
                       percent_interval(row["sr_all"], row["sr_ci_all"]),
                       percent_interval(row["spl_all"], row["spl_ci_all"]),
-                      f"{100 * row['sr_long']:.1f}", f"{100 * row['spl_long']:.1f}", paired, test])
+                      percent(row["sr_long"]), percent(row["spl_long"]), paired, test])
     return headers, cells
+
+
+def paired_notes(rows: list[dict], labels: dict[str, str] | None = None) -> str:
+    """A line per row paired on fewer episodes than it or the reference ran (else "")."""
+    labels = labels or {}
+    notes = [f"Note: {row.get('label') or labels.get(row['agent'], row['agent'])} is "
+             f"{row['paired_note']}." for row in rows if "paired_note" in row]
+    return "".join(f"\n{note}\n" for note in notes)
 
 
 def method_table_markdown(rows: list[dict], reference_agent: str | None, labels: dict[str, str] | None = None) -> str:
     """The markdown table of ``method_rows`` (``labels``: agent -> the row's name)."""
-    return markdown_table(*method_table_cells(rows, reference_agent, labels))
+    return markdown_table(*method_table_cells(rows, reference_agent, labels)) + paired_notes(rows, labels)
 
 
 def method_table_text(rows: list[dict], reference_agent: str | None, width: int) -> str:
     """``method_table_markdown`` as plain text of at most ``width`` columns."""
-    return text_table(*method_table_cells(rows, reference_agent), width) + "\n"
+    notes = paired_notes(rows)
+    return text_table(*method_table_cells(rows, reference_agent), width) + "\n" + (
+        fold(notes, width) + "\n" if notes else "")
 
 
 # -- methods of several runs (one per training seed) ---------------------------------------------

@@ -39,7 +39,7 @@ from ditaeval.evaluate.metrics import (
     termination_categories_markdown,
     termination_markdown,
 )
-from ditaeval.evaluate.run_folder import Run, load_run
+from ditaeval.evaluate.run_folder import Run, load_run, world_difference
 from ditaeval.evaluate.stats import holm_adjust, mcnemar_exact, paired_bootstrap
 from ditaeval.evaluate.terminal import markdown_table, text_table
 from ditaeval.io import atomic_write_bytes, atomic_write_text
@@ -71,6 +71,10 @@ def compare_runs(run_a: Path | Run, run_b: Path | Run) -> dict:
     if not pairs:
         raise DitaevalError(f"{loaded_a.folder} and {loaded_b.folder} share no episode (same scene, index and spec); "
                             f"compare runs made with the same --seed and scenes")
+    difference = world_difference(loaded_a, loaded_b, {a["scene"] for a, _ in pairs})
+    if difference is not None:
+        raise DitaevalError(f"{loaded_a.folder} and {loaded_b.folder} were made on other data ({difference}); "
+                            f"a paired comparison needs runs on the same world")
     resamples, seed = bootstrap_settings(loaded_a)
     frame_a = outcome_frame([a for a, _ in pairs])
     frame_b = outcome_frame([b for _, b in pairs])

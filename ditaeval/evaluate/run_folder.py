@@ -15,12 +15,26 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ditaeval.agents.base import DECISIONS
 from ditaeval.errors import DitaevalError
+from ditaeval.schema import (
+    BOOL,
+    COUNT,
+    FRACTION,
+    INT,
+    LIST,
+    OBJECT,
+    POSITIVE,
+    PROBABILITY,
+    TEXT,
+    Check,
+    field_problem,
+    one_of,
+    read_json,
+)
 from ditaeval.world.scene import NUM_ACTIONS
 from ditaeval.world.source import World
 
@@ -30,28 +44,12 @@ EPISODES_FILE = "episodes.jsonl"
 REMAKE = "make the run again with `ditaeval run` into a new --out"
 
 
-# -- field checks ---------------------------------------------------------------------------------
-Check = tuple[Callable[[object], bool], str]  # (accepts the value, what is expected)
-
-
-def _is_fraction(value: object) -> bool:  # a finite number in [0, 1] (NaN fails the comparisons)
-    return type(value) in (int, float) and 0 <= value <= 1
-
-
-INT: Check = (lambda v: type(v) is int, "an integer")
-COUNT: Check = (lambda v: type(v) is int and v >= 0, "an integer >= 0")
-POSITIVE: Check = (lambda v: type(v) is int and v >= 1, "an integer >= 1")
-TEXT: Check = (lambda v: type(v) is str, "a string")
-BOOL: Check = (lambda v: type(v) is bool, "true or false")
-OBJECT: Check = (lambda v: isinstance(v, dict), "an object")
-PROBABILITY: Check = (lambda v: v is None or _is_fraction(v), "null or a number in [0, 1]")
-
+# -- episode records -----------------------------------------------------------------------------
 RECORD_FIELDS: dict[str, Check] = {
     "id": COUNT, "key": TEXT, "scene": TEXT, "room": TEXT, "target": TEXT, "index": COUNT,
     "start": TEXT, "optimal_length": POSITIVE, "max_steps": POSITIVE, "seed": INT, "agent": TEXT,
-    "steps": (lambda v: isinstance(v, list), "a list of steps"), "final_state": TEXT,
-    "success": BOOL, "length": COUNT, "spl": (_is_fraction, "a number in [0, 1]"),
-    "ended_by": (lambda v: v in ("done", "max_steps"), '"done" or "max_steps"'),
+    "steps": (LIST[0], "a list of steps"), "final_state": TEXT,
+    "success": BOOL, "length": COUNT, "spl": FRACTION, "ended_by": one_of("done", "max_steps"),
 }
 """The fields of an episode record (docs/ARCHITECTURE.md) and what each must hold."""
 
@@ -66,21 +64,11 @@ STEP_FIELDS: dict[str, Check] = {
 }
 
 
-def _problem(values: dict, fields: dict[str, Check], prefix: str = "") -> str | None:
-    """What is wrong with ``values`` against ``fields``, or None (``prefix`` names the object)."""
-    for name, (accepts, expected) in fields.items():
-        if name not in values:
-            return f"lacks {prefix + name!r}"
-        if not accepts(values[name]):
-            return f"{prefix + name!r} is {json.dumps(values[name])[:40]}, not {expected}"
-    return None
-
-
 def _steps_problem(steps: list) -> str | None:
     for t, step in enumerate(steps):
         if not isinstance(step, dict):
             return f"step {t} is not an object"
-        problem = _problem(step, STEP_FIELDS)
+        problem = field_problem(step, STEP_FIELDS)
         if problem is not None:
             return f"step {t} {problem}"
         if step["t"] != t:
@@ -88,7 +76,7 @@ def _steps_problem(steps: list) -> str | None:
     return None
 
 
-def validate_record(record: object, where: str) -> dict:
+def validate_record(record: object, where: str, remedy: str = REMAKE) -> dict:
     """``record`` if it is an episode record of docs/ARCHITECTURE.md, else a one-line
     ``DitaevalError`` starting with ``where`` (e.g. ``"runs/x/episodes.jsonl: line 3"``).
 
@@ -97,8 +85,8 @@ def validate_record(record: object, where: str) -> dict:
     SPL of 0 for a failure. Extra fields are allowed.
     """
     if not isinstance(record, dict):
-        raise DitaevalError(f"{where} is not an episode record (a JSON object); {REMAKE}")
-    problem = _problem(record, RECORD_FIELDS) or _steps_problem(record["steps"])
+        raise DitaevalError(f"{where} is not an episode record (a JSON object); {remedy}")
+    problem = field_problem(record, RECORD_FIELDS) or _steps_problem(record["steps"])
     if problem is None and record["length"] != len(record["steps"]):
         problem = f"'length' is {record['length']}, its 'steps' hold {len(record['steps'])}"
     if problem is None and record["length"] > record["max_steps"]:
@@ -106,31 +94,35 @@ def validate_record(record: object, where: str) -> dict:
     if problem is None and not record["success"] and record["spl"] != 0:
         problem = f"'spl' is {record['spl']} for a failed episode (must be 0)"
     if problem is not None:
-        raise DitaevalError(f"{where}: the episode record {problem}; {REMAKE}")
+        raise DitaevalError(f"{where}: the episode record {problem}; {remedy}")
     return record
 
 
-def read_records(path: str | os.PathLike, allow_cut_last_line: bool = False) -> list[dict]:
+def read_records(path: str | os.PathLike, allow_cut_last_line: bool = False,
+                 remedy: str | None = None) -> list[dict]:
     """The checked episode records of an ``episodes.jsonl`` (``validate_record``), in file order.
 
     Refuses (one line naming the file and line) a file that is not UTF-8, a line that is
     not JSON or not a record, and ids that do not increase. A last line without its
     newline was cut off by a kill: refused, or dropped when ``allow_cut_last_line``.
-    Blank lines are skipped.
+    Blank lines are skipped. ``remedy`` ends each error (default: make the run again, or
+    finish it for a cut line).
     """
     path = Path(path)
+    cut_remedy = remedy or (f"the run was interrupted; finish it with `ditaeval run ... --resume "
+                            f"--out {path.parent}`")
+    remedy = remedy or REMAKE
     data = path.read_bytes()
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as err:
         line = data.count(b"\n", 0, err.start) + 1
         raise DitaevalError(f"{path}: line {line} is not UTF-8 text (a binary or damaged file); "
-                            f"{REMAKE}") from None
+                            f"{remedy}") from None
     lines = text.split("\n")
     if lines.pop() and not allow_cut_last_line:  # "" when the file ends with a newline
-        raise DitaevalError(f"{path}: line {len(lines) + 1} is cut off (no newline at its end): the run "
-                            f"was interrupted; finish it with `ditaeval run ... --resume --out "
-                            f"{path.parent}`")
+        raise DitaevalError(f"{path}: line {len(lines) + 1} is cut off (no newline at its end): "
+                            f"{cut_remedy}")
     records: list[dict] = []
     for number, line in enumerate(lines, start=1):
         if not line.strip():
@@ -140,11 +132,11 @@ def read_records(path: str | os.PathLike, allow_cut_last_line: bool = False) -> 
             value = json.loads(line)
         except json.JSONDecodeError as err:
             raise DitaevalError(f"{where} is not valid JSON ({err.msg}); the file is damaged, "
-                                f"{REMAKE}") from None
-        record = validate_record(value, where)
+                                f"{remedy}") from None
+        record = validate_record(value, where, remedy)
         if records and record["id"] <= records[-1]["id"]:
             raise DitaevalError(f"{where}: episode id {record['id']} follows id {records[-1]['id']}; "
-                                f"episode ids must increase (each episode once), {REMAKE}")
+                                f"episode ids must increase (each episode once), {remedy}")
         records.append(record)
     return records
 
@@ -170,16 +162,19 @@ CHECKPOINT_FIELDS: dict[str, Check] = {"path": TEXT, "sha256": TEXT}
 def _manifest_problem(manifest: object) -> str | None:
     if not isinstance(manifest, dict):
         return "not a JSON object"
-    problem = (_problem(manifest, MANIFEST_FIELDS)
-               or _problem(manifest["config"], CONFIG_FIELDS, "config.")
-               or _problem(manifest["world"], WORLD_FIELDS, "world."))
+    problem = (field_problem(manifest, MANIFEST_FIELDS)
+               or field_problem(manifest["config"], CONFIG_FIELDS, "config.")
+               or field_problem(manifest["world"], WORLD_FIELDS, "world."))
     if problem is not None:
         return problem
     world, checkpoints = manifest["world"], manifest["checkpoints"]
-    problem = (_problem(world, SOURCE_FIELDS[world["kind"]], "world.")
-               or _problem(checkpoints, dict.fromkeys(checkpoints, OBJECT), "checkpoints."))
+    content = world.get("scene_content", {})
+    if not isinstance(content, dict) or not all(type(h) is str for h in content.values()):
+        return "'world.scene_content' is not an object of scene -> hash"
+    problem = (field_problem(world, SOURCE_FIELDS[world["kind"]], "world.")
+               or field_problem(checkpoints, dict.fromkeys(checkpoints, OBJECT), "checkpoints."))
     for kind, checkpoint in checkpoints.items():
-        problem = problem or _problem(checkpoint, CHECKPOINT_FIELDS, f"checkpoints.{kind}.")
+        problem = problem or field_problem(checkpoint, CHECKPOINT_FIELDS, f"checkpoints.{kind}.")
     return problem
 
 
@@ -272,9 +267,44 @@ class Run:
                                 f"`ditaeval run` to make it on this version")
         return World.open(None, cache_dir, source["world_seed"])
 
+    @property
+    def scene_content(self) -> dict[str, str] | None:
+        """Each scene's content hash as the run recorded it (``World.describe``), or None
+        for a run made before manifests recorded them."""
+        return self.manifest["world"].get("scene_content")
+
     def scenes_match(self, world: World) -> bool:
-        """Whether the run's scenes in ``world`` hash as those it was made on (loads them all)."""
-        return world.describe(list(self.manifest["scenes"]))["hash"] == self.manifest["world"]["hash"]
+        """Whether the run's scenes in ``world`` are those it was made on (loads them all):
+        by content where the manifest records it, else by the hash of their source files."""
+        described = world.describe(list(self.manifest["scenes"]))
+        if self.scene_content is not None:
+            return described["scene_content"] == self.scene_content
+        return described["hash"] == self.manifest["world"]["hash"]
+
+
+def world_difference(run_a: Run, run_b: Run, scenes: set[str] | None = None) -> str | None:
+    """How the data ``run_a`` and ``run_b`` were made on differ on ``scenes`` (default:
+    the scenes both ran), as a phrase, or None when it is the same: the kind of world,
+    the built-in world's seed and version, then each scene's content hash (or, for a run
+    that did not record them, the hash of the scenes' source files over the same scenes)."""
+    world_a, world_b = run_a.manifest["world"], run_b.manifest["world"]
+    if world_a["kind"] != world_b["kind"]:
+        return f"one was made on {world_a['kind']} data, the other on {world_b['kind']} data"
+    if world_a["kind"] == "builtin":
+        made = {name: (world_a[name], world_b[name]) for name in ("world_seed", "generator_version")}
+        for name, (a, b) in made.items():
+            if a != b:
+                return f"they were made on built-in worlds of {name.replace('_', ' ')} {a} and {b}"
+    if scenes is None:
+        scenes = set(run_a.manifest["scenes"]) & set(run_b.manifest["scenes"])
+    content_a, content_b = run_a.scene_content, run_b.scene_content
+    if content_a is not None and content_b is not None:
+        for scene in sorted(scenes):
+            if content_a.get(scene) != content_b.get(scene):
+                return f"scene {scene} holds other data in one than in the other (its content hash)"
+    elif run_a.manifest["scenes"] == run_b.manifest["scenes"] and world_a["hash"] != world_b["hash"]:
+        return "their scenes' source files hash differently"
+    return None
 
 
 def load_run(folder: str | os.PathLike, allow_unfinished: bool = False) -> Run:
@@ -301,6 +331,38 @@ def load_run(folder: str | os.PathLike, allow_unfinished: bool = False) -> Run:
         raise DitaevalError(f"{episodes_path} holds no episode yet; wait for `ditaeval run` to "
                             f"finish one")
     return Run(folder=folder, manifest=manifest, records=tuple(records))
+
+
+SUMMARY_FILE = "summary.json"
+LONG_GROUP = "L>=5"
+SUMMARY_GROUP: dict[str, Check] = {"n": COUNT, "successes": COUNT, "sr": PROBABILITY, "spl": PROBABILITY,
+                                   "sr_ci": LIST, "spl_ci": LIST}
+"""The fields of each group ("all", "L>=5") of ``summary.json`` that readers show."""
+
+
+def read_summary(run: Run) -> dict:
+    """The checked ``summary.json`` of a finished run: the agent and ``SUMMARY_GROUP`` of
+    each group, intervals of two bounds, and "all" counting the episodes and successes of
+    the run's records (a summary of other episodes is refused)."""
+    path = run.folder / SUMMARY_FILE
+    remedy = f"rewrite it with `ditaeval run ... --resume --out {run.folder}`"
+    if not path.is_file():
+        raise DitaevalError(f"{run.folder}: no {SUMMARY_FILE}; {remedy}")
+    summary = read_json(path, "a run summary", remedy, {"agent": TEXT, "all": OBJECT, LONG_GROUP: OBJECT})
+    problem = None
+    for group in ("all", LONG_GROUP):
+        problem = problem or field_problem(summary[group], SUMMARY_GROUP, f"{group}.")
+        for name in ("sr_ci", "spl_ci"):
+            bounds = [] if problem else summary[group][name]
+            if problem is None and not (len(bounds) == 2 and all(PROBABILITY[0](v) for v in bounds)):
+                problem = f"'{group}.{name}' is not two bounds in [0, 1]"
+    if problem is not None:
+        raise DitaevalError(f"{path}: not a run summary (it {problem}); {remedy}")
+    counted = (len(run.records), sum(record["success"] for record in run.records))
+    if (summary["all"]["n"], summary["all"]["successes"]) != counted:
+        raise DitaevalError(f"{path}: counts {summary['all']['n']} episodes and {summary['all']['successes']} "
+                            f"successes, episodes.jsonl {counted[0]} and {counted[1]}; {remedy}")
+    return summary
 
 
 def latest_run(runs_root: str | os.PathLike = RUNS_ROOT) -> Path:

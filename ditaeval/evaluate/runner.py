@@ -36,10 +36,12 @@ from ditaeval.evaluate.processes import AgentRecipe, evaluate_in_processes, proc
 from ditaeval.evaluate.rollout import episode_uniforms, evaluate_episodes, record_line
 from ditaeval.evaluate.run_folder import read_manifest, read_records
 from ditaeval.io import (
+    RUN,
     append_line,
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    check_output_folder,
     exclusive_folder,
     portable_path,
     sha256_bytes,
@@ -229,6 +231,7 @@ def run(config: RunConfig, out: Path | None = None, resume: bool = False, batch_
         specs = sample_episodes(world, names, config.per_scene, config.seed, on_scene=advance)
     fingerprint = _fingerprint(config, checkpoints, world_info, specs)
     title = _title(config, len(specs), names, world)
+    check_output_folder(out, RUN)  # not into a training's or an ablation's folder
     with exclusive_folder(out, "run"):  # one writer: a second run on --out is refused
         existing, finished = _finished_part(out, fingerprint, specs)
         if existing and not resume:

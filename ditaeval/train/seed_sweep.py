@@ -10,7 +10,6 @@ validation SR per seed, with the mean over seeds and its 95% t-interval.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import replace
@@ -20,17 +19,40 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.engines import LOCAL, Engine
 from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
-from ditaeval.io import atomic_write_text, read_jsonl
+from ditaeval.io import SWEEP, atomic_write_text, check_output_folder, read_jsonl
+from ditaeval.schema import COUNT, FRACTION, INT, OBJECT, TEXT, field_problem, is_fraction, read_json
 from ditaeval.train.resume import RESUME_FILE
 from ditaeval.train.state import TrainOptions
-
-SUMMARY_FIELDS = ("seed", "best_val_sr", "best_episodes", "last_val_sr", "episodes", "env_steps", "updates")
 
 
 def seed_folder(out: Path, seed: int) -> Path:
     return Path(out) / f"seed-{seed}"
+
+
+TRAINING_FIELDS = {"best_val_sr": FRACTION, "best_episodes": COUNT, "training": OBJECT, "steps": OBJECT}
+STEPS_FIELDS = {"episodes": COUNT, "env_steps": COUNT, "updates": COUNT}
+SUMMARY_CHECKS = {"seed": INT, "best_val_sr": FRACTION, "best_episodes": COUNT, "last_val_sr": FRACTION,
+                  "episodes": COUNT, "env_steps": COUNT, "updates": COUNT}
+SUMMARY_FIELDS = tuple(SUMMARY_CHECKS)  # the columns of train_sweep.csv
+
+
+def finished_training(folder: Path, agent: str, seed: int) -> dict:
+    """The checked ``training.json`` of a finished training of ``agent`` with ``seed``;
+    another agent's or seed's training there is refused (one line)."""
+    remedy = f"delete {folder} to train the seed again"
+    record = read_json(folder / "training.json", "a training record", remedy, TRAINING_FIELDS)
+    problem = (field_problem(record["steps"], STEPS_FIELDS, "steps.")
+               or field_problem(record["training"], {"agent": TEXT, "seed": INT}, "training."))
+    if problem is not None:
+        raise DitaevalError(f"{folder / 'training.json'}: not a training record (it {problem}); {remedy}")
+    made = (record["training"]["agent"], record["training"]["seed"])
+    if made != (agent, seed):
+        raise DitaevalError(f"{folder}: holds a training of {made[0]} with seed {made[1]}, this sweep "
+                            f"trains {agent} with seed {seed}; move it away or {remedy}")
+    return record
 
 
 def train_seed(options: TrainOptions) -> dict:
@@ -41,11 +63,26 @@ def train_seed(options: TrainOptions) -> dict:
     folder = Path(options.out)
     if not (folder / "training.json").is_file():
         train(replace(options, resume=(folder / RESUME_FILE).is_file()))
-    record = json.loads((folder / "training.json").read_text(encoding="utf-8"))
+    record = finished_training(folder, options.agent, options.seed)
     validations = read_jsonl(folder / "logs" / "val.jsonl")
+    if not validations or not is_fraction(validations[-1].get("sr")):
+        raise DitaevalError(f"{folder / 'logs' / 'val.jsonl'}: no validation record with an SR; delete "
+                            f"{folder} to train the seed again")
     return {"seed": options.seed, "best_val_sr": record["best_val_sr"], "best_episodes": record["best_episodes"],
             "last_val_sr": validations[-1]["sr"], "episodes": record["steps"]["episodes"],
             "env_steps": record["steps"]["env_steps"], "updates": record["steps"]["updates"]}
+
+
+def read_seed_cell(path: Path) -> list[dict]:
+    """The checked seed summaries of a ``cells/seed=K.jsonl``."""
+    remedy = "delete the file to read the seed's training again"
+    records = read_jsonl(path)
+    for number, record in enumerate(records, start=1):
+        problem = (field_problem(record, SUMMARY_CHECKS) if isinstance(record, dict)
+                   else "is not a JSON object")
+        if problem is not None:
+            raise DitaevalError(f"{path}: line {number}: not a seed summary (it {problem}); {remedy}")
+    return records
 
 
 def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Callable[[int, Path], str],
@@ -53,10 +90,12 @@ def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Cal
     """Train ``base`` once per seed (``base.seed``, ``base.out`` and ``base.command`` are
     replaced; ``command_for(seed, folder)`` is the single-training command each records);
     write ``train_sweep.md`` / ``.csv`` under ``out`` and return the per-seed table."""
+    check_output_folder(out, SWEEP)  # not into a run's or a training's folder
     store = CellStore(out, {"sweep": "train", "agent": base.agent, "box_rule": base.box,
                             "config": base.config.to_json(), "data_dir": str(base.data_dir or ""),
                             "world_seed": base.world_seed, "train_scenes": base.train_scenes,
-                            "val_scenes": base.val_scenes})
+                            "val_scenes": base.val_scenes},
+                      reader=read_seed_cell, identity=lambda summary: (summary["seed"],))
     cells = [Cell(f"seed={seed}", "train", {"seed": seed}) for seed in seeds]
 
     def evaluate(cell: Cell, on_record) -> list[dict]:
@@ -66,8 +105,8 @@ def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Cal
         on_record(summary)
         return [summary]
 
-    results = run_cells(store, cells, lambda cell: 1, evaluate, f"train {base.agent} x {len(seeds)} seeds",
-                        engine=engine)
+    results = run_cells(store, cells, lambda cell: [(cell.settings["seed"],)], evaluate,
+                        f"train {base.agent} x {len(seeds)} seeds", engine=engine)
     table = pd.DataFrame([results[cell.name][0] for cell in cells], columns=list(SUMMARY_FIELDS))
     write_sweep_tables(table, base, out)
     return table

@@ -13,7 +13,6 @@ from __future__ import annotations
 import io
 import os
 import zipfile
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -21,13 +20,10 @@ import numpy as np
 from ditaeval.io import atomic_write_bytes
 from ditaeval.world.classes import NUM_CLASSES
 from ditaeval.world.offline import attach_frame_features, parse_scene, source_hash
-from ditaeval.world.scene import Scene
+from ditaeval.world.scene import CONTENT_FIELDS, Scene
 
 CACHE_FORMAT = 1
-_ARRAYS = [
-    f.name for f in fields(Scene)
-    if f.name not in {"name", "room", "folder", "source_hash", "frame_features", "_cache"}
-]
+_ARRAYS = [name for name in CONTENT_FIELDS if name not in {"name", "room"}]  # name, room: in "meta"
 _STRINGS = {"state_keys", "object_ids"}
 
 

@@ -7,8 +7,10 @@ fancy-indexing operation (``next_state[states, actions]``).
 
 from __future__ import annotations
 
+import hashlib
 import io
-from dataclasses import dataclass, field
+import json
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -155,6 +157,15 @@ class FrameFeatures:
 
         return DitaevalError(f"{self.path}: {message}")
 
+    def content_hash(self) -> str:
+        """sha256 of the rows by content (their width and every float32 value): features
+        changed in the hdf5 file or in the kept array give another hash."""
+        if self._rows is None:
+            self._rows = self._read_all()
+        digest = hashlib.sha256(f"frames:{self.dim}\n".encode())
+        digest.update(np.ascontiguousarray(self._rows, dtype=np.float32).data)
+        return digest.hexdigest()
+
     def close(self) -> None:
         """Let go of the rows (they are read or mapped again by the next ``get``)."""
         if self.array_path is not None:
@@ -276,6 +287,25 @@ class Scene:
         boxes = self.box_xyxy[low:high]
         return {int(c): boxes[classes == c] for c in np.unique(classes)}
 
+    def content_hash(self) -> str:
+        """sha256 of everything an episode in the scene reads, by content: every array and
+        string of the scene and its frame features (``FrameFeatures.content_hash``). Data
+        changed in place (a cached array, a feature file) gets another hash; the source
+        hash alone covers the scene's JSON files only."""
+        if "content_hash" not in self._cache:
+            digest = hashlib.sha256()
+            for name in CONTENT_FIELDS:
+                value = getattr(self, name)
+                if isinstance(value, np.ndarray):
+                    digest.update(f"{name}:{value.dtype.str}:{value.shape}\n".encode())
+                    digest.update(np.ascontiguousarray(value).data)
+                else:
+                    digest.update(f"{name}:{json.dumps(value)}\n".encode())
+            frames = "none" if self.frame_features is None else self.frame_features.content_hash()
+            digest.update(f"frame_features:{frames}".encode())
+            self._cache["content_hash"] = digest.hexdigest()
+        return self._cache["content_hash"]
+
     def graph(self) -> nx.DiGraph:
         """The navigation graph: an edge for every action that changes the state."""
         import networkx as nx  # here: the command line imports this module before checking arguments
@@ -293,3 +323,8 @@ class Scene:
         import networkx as nx
 
         return nx.relabel_nodes(self.graph(), dict(enumerate(self.state_keys)))
+
+
+CONTENT_FIELDS = tuple(f.name for f in fields(Scene)
+                       if f.name not in {"folder", "source_hash", "frame_features", "_cache"})
+"""The fields of a scene that are its data (``Scene.content_hash``, the scene cache)."""

@@ -131,10 +131,14 @@ class World:
         return str(self.root)
 
     def describe(self, scene_names: list[str]) -> dict:
-        """Data source and a hash of the scenes used (for manifests)."""
-        digests = [f"{name}:{self.load(name).source_hash}" for name in scene_names]
+        """Data source and hashes of the scenes used (for manifests): ``hash`` of the scenes'
+        source files, ``scene_content`` each scene's ``Scene.content_hash`` (its arrays and
+        frame features by content, so runs on data changed in place are told apart)."""
+        scenes = [self.load(name) for name in scene_names]
+        digests = [f"{scene.name}:{scene.source_hash}" for scene in scenes]
         info = {"kind": self.kind, "scenes": len(scene_names),
-                "hash": sha256_bytes("\n".join(digests).encode())}
+                "hash": sha256_bytes("\n".join(digests).encode()),
+                "scene_content": {scene.name: scene.content_hash() for scene in scenes}}
         if self.kind == "builtin":
             from ditaeval.world.builtin import GENERATOR_VERSION
 

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import torch
 
-from ditaeval.agents.shipped import BASELINE_AGENTS, make_agent, resolve_checkpoints
+from ditaeval.agents.baselines import BASELINE_AGENTS
+from ditaeval.agents.registry import make_agent, resolve_checkpoints
 from ditaeval.evaluate.processes import AgentRecipe, evaluate_in_processes
 from ditaeval.evaluate.rollout import (
     evaluate_episodes,

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ditaeval.agents.embeddings import builtin_embeddings
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
 from ditaeval.world.classes import CLASS_INDEX
 
 REFERENCE_SCENE = (Path(__file__).resolve().parents[2] / "shared" / "reference" / "thor_v1_offline_data"
@@ -132,7 +132,7 @@ def main() -> None:
             (f"fast forward, batch {b}, no cache (train mode)", uncached_s, b),
             (f"fast forward, batch {b}, eval cached", cached_s, b)]
     if scene is not None:
-        from ditaeval.agents.agents import build_agent
+        from ditaeval.agents.registry import build_agent
         from ditaeval.world.episodes import scene_episodes
 
         agent = build_agent("mjolnir-o", b, policy=model)

@@ -31,10 +31,10 @@ import torch.nn.functional as F  # noqa: E402
 from training_marks import rates, update_marks  # noqa: E402
 
 from ditaeval.agents.base import sample_categorical  # noqa: E402
-from ditaeval.agents.embeddings import world_embeddings  # noqa: E402
-from ditaeval.agents.encoding import ObservationEncoder  # noqa: E402
-from ditaeval.agents.networks import MjolnirConfig, MjolnirO  # noqa: E402
-from ditaeval.agents.relations import RelationPrior  # noqa: E402
+from ditaeval.agents.mjolnir.embeddings import world_embeddings  # noqa: E402
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder  # noqa: E402
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO  # noqa: E402
+from ditaeval.agents.mjolnir.relations import RelationPrior  # noqa: E402
 from ditaeval.train.config import REDUCED  # noqa: E402
 from ditaeval.train.forward import encode  # noqa: E402
 from ditaeval.train.rewards import RewardConfig, step_rewards  # noqa: E402

@@ -22,7 +22,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 from training_marks import rates, update_marks  # noqa: E402
 
-from ditaeval.agents.shipped import BASELINE_AGENTS  # noqa: E402
+from ditaeval.agents.baselines import BASELINE_AGENTS  # noqa: E402
 from ditaeval.train.commands import UNSHAPED_AGENTS  # noqa: E402
 from ditaeval.train.config import REDUCED  # noqa: E402
 from ditaeval.world.source import World  # noqa: E402

@@ -49,9 +49,10 @@ import numpy as np
 import torch
 from scipy.optimize import minimize
 
-from ditaeval.agents.checkpoints import load_judge, load_policy
-from ditaeval.agents.judge_training import STOP
-from ditaeval.agents.shipped import resolve_checkpoints
+from ditaeval.agents.judge.checkpoint import load_judge
+from ditaeval.agents.judge.training import STOP
+from ditaeval.agents.mjolnir.checkpoint import load_policy
+from ditaeval.agents.registry import resolve_checkpoints
 from ditaeval.evaluate.ablate_gamma import JudgeTraining, collect_effective_states, train_judge
 from ditaeval.evaluate.stats import auc_score, expected_calibration_error, precision_recall
 from ditaeval.evaluate.sweep import json_number

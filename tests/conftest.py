@@ -83,9 +83,10 @@ def tiny_checkpoints(tmp_path_factory):
     import numpy as np
     import torch
 
-    from ditaeval.agents.checkpoints import save_judge, save_policy
-    from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
-    from ditaeval.agents.relations import RelationPrior
+    from ditaeval.agents.judge.checkpoint import save_judge
+    from ditaeval.agents.mjolnir.checkpoint import save_policy
+    from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+    from ditaeval.agents.mjolnir.relations import RelationPrior
     from ditaeval.world.classes import NUM_CLASSES
 
     folder = tmp_path_factory.mktemp("checkpoints")

@@ -11,12 +11,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from ditaeval.agents.stop_rules import (
-    AreaPairs,
-    BoxCalibration,
-    best_area_threshold,
-    calibrate_box_thresholds,
-)
+from ditaeval.agents.judge.stop_rules import AreaPairs, BoxCalibration, best_area_threshold, calibrate_box_thresholds
 from ditaeval.cli import app
 from ditaeval.evaluate.sweep import decision_rates
 from ditaeval.world.classes import CLASS_INDEX

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from ditaeval.agents.agents import build_agent
 from ditaeval.agents.base import DECISION_INDEX, DECISIONS
-from ditaeval.agents.checkpoints import load_policy, save_judge, save_policy
-from ditaeval.agents.embeddings import builtin_embeddings
-from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
-from ditaeval.agents.relations import RelationPrior
+from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.mjolnir.checkpoint import load_policy, save_policy
+from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
+from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.relations import RelationPrior
+from ditaeval.agents.registry import build_agent
 from ditaeval.errors import DitaevalError
 from ditaeval.world.episodes import scene_episodes
 from ditaeval.world.scene import DONE, FrameFeatures
@@ -150,7 +151,7 @@ def test_dita_consults_the_judge_only_when_the_target_is_detected(scene, episode
 
 def _box_rule_at(scene, threshold: float):
     """A box judge whose every (class, horizon) threshold is ``threshold``."""
-    from ditaeval.agents.stop_rules import BoxAreaRule, BoxCalibration
+    from ditaeval.agents.judge.stop_rules import BoxAreaRule, BoxCalibration
     from ditaeval.world.scene import HORIZONS
 
     shape = (101, len(HORIZONS))
@@ -161,8 +162,8 @@ def _box_rule_at(scene, threshold: float):
 @pytest.mark.parametrize("rule_name", ["gate", "oracle-judge", "box-judge"])
 def test_stop_rules_give_p_d_on_constructed_states(scene, rule_name):
     """gate: 1 where detected; oracle: visible; box: the target's box area >= the threshold."""
-    from ditaeval.agents.encoding import scene_box_features
-    from ditaeval.agents.stop_rules import GateRule, OracleRule
+    from ditaeval.agents.judge.stop_rules import GateRule, OracleRule
+    from ditaeval.agents.mjolnir.encoding import scene_box_features
 
     detected_pairs = np.argwhere(scene.detected)
     picked = detected_pairs[np.random.default_rng(0).choice(len(detected_pairs), 40, replace=False)]
@@ -183,9 +184,9 @@ def test_stop_rules_give_p_d_on_constructed_states(scene, rule_name):
 
 @pytest.mark.parametrize("rule_name", ["gate", "oracle-judge", "box-judge", "judge-argmax"])
 def test_dita_with_another_stop_rule_keeps_eq2_and_reports_its_p_d(scene, episodes, networks, rule_name):
-    from ditaeval.agents.agents import DitaAgent
-    from ditaeval.agents.encoding import ObservationEncoder
-    from ditaeval.agents.stop_rules import GateRule, OracleRule
+    from ditaeval.agents.judge.agent import DitaAgent
+    from ditaeval.agents.judge.stop_rules import GateRule, OracleRule
+    from ditaeval.agents.mjolnir.encoding import ObservationEncoder
 
     policy, judge = networks
     encoder = ObservationEncoder(policy.all_glove.numpy(), "largest")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ditaeval.agents.base import DECISION_INDEX, DECISIONS
-from ditaeval.agents.control import fused_control
-from ditaeval.agents.relations import RelationPrior
+from ditaeval.agents.judge.control import fused_control
+from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
 from ditaeval.world.scene import DONE
 
@@ -144,7 +144,7 @@ def test_relation_prior_from_original_files(tmp_path):
 def test_networks_run_on_one_thread_during_evaluation():
     import torch
 
-    from ditaeval.agents.agents import one_thread
+    from ditaeval.agents.mjolnir.agent import one_thread
 
     before = torch.get_num_threads()
     torch.set_num_threads(2)

@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from ditaeval.agents.embeddings import builtin_embeddings, class_list_hash, embedding_hash
-from ditaeval.agents.encoding import ObservationEncoder
+from ditaeval.agents.mjolnir.embeddings import builtin_embeddings, class_list_hash, embedding_hash
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
 from ditaeval.errors import DitaevalError
 from ditaeval.world.cache import load_scene
 from ditaeval.world.classes import CLASS_INDEX, CLASSES
@@ -159,7 +159,7 @@ def test_unknown_box_rule():
 
 
 def test_glove_file_is_used_when_given(tmp_path):
-    from ditaeval.agents.embeddings import class_embeddings
+    from ditaeval.agents.mjolnir.embeddings import class_embeddings
 
     rng = np.random.default_rng(0)
     vectors = rng.standard_normal((len(CLASSES), 300)).astype(np.float32)

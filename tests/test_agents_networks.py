@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from ditaeval.agents.detection_table import DetectionPartTable
-from ditaeval.agents.networks import (
+from ditaeval.agents.mjolnir.detection_table import DetectionPartTable
+from ditaeval.agents.mjolnir.networks import (
     Judge,
     JudgeConfig,
     MjolnirConfig,

@@ -1,4 +1,5 @@
-"""The layering rule of docs/ARCHITECTURE.md ("Layering"), checked on every module's imports.
+"""The layering rule of docs/ARCHITECTURE.md ("Layering"), checked on every module's imports;
+the rule between the families of agents/ ("agents/"); and no circle of imports anywhere.
 
 world -> agents -> evaluate -> viewer; train uses world, agents and evaluate. Every
 ``import`` / ``from ... import`` counts, at module level or inside a function, absolute or
@@ -10,6 +11,8 @@ from __future__ import annotations
 
 import ast
 from pathlib import Path
+
+import networkx as nx
 
 import ditaeval
 
@@ -130,3 +133,93 @@ def test_the_check_sees_nested_relative_and_package_imports(tmp_path):
     ]
     assert found[1].endswith(" in `from ..train.judge_training import STOP`; evaluate may import agents, "
                              "world and the shared modules")
+
+
+# -- the families of agents/ and circles -----------------------------------------------------------
+FAMILIES = ("mjolnir", "judge", "baselines", "servo")
+FAMILY_ALLOWED = {"mjolnir": set(), "judge": {"mjolnir"}, "baselines": {"mjolnir"}, "servo": {"mjolnir", "judge"}}
+"""family -> the families it may import (docs/ARCHITECTURE.md, agents/)."""
+FAMILY_FREE = ("ditaeval.agents.base", "ditaeval.agents.checkpoints")
+"""The modules of agents/ every family builds on: they import no family."""
+
+
+def family_of(module: str) -> str | None:
+    """``ditaeval.agents.judge.agent`` -> ``judge``; None outside the families."""
+    parts = module.split(".")
+    return parts[2] if len(parts) > 2 and parts[:2] == ["ditaeval", "agents"] and parts[2] in FAMILIES else None
+
+
+def family_violations(root: Path) -> list[str]:
+    """One line per import across the families of agents/ that the rule does not allow."""
+    problems = []
+    for path in sorted((root / "agents").rglob("*.py")) if (root / "agents").is_dir() else ():
+        module = module_name(path, root)
+        family = family_of(module)
+        for line, target, statement in imported_modules(path, root):
+            target_family = family_of(target)
+            if target_family is None or target_family == family:
+                continue
+            if module in FAMILY_FREE or (family is not None and target_family not in FAMILY_ALLOWED[family]):
+                where = f"ditaeval/{path.relative_to(root).as_posix()}:{line}"
+                problems.append(f"{where}: {module} imports the {target_family} family in `{statement}`")
+    return problems
+
+
+def import_graph(root: Path) -> nx.DiGraph:
+    """Module -> the modules of the package it imports (function-level imports included);
+    ``from pkg.module import name`` counts as an import of ``pkg.module``."""
+    modules = {module_name(path, root): path for path in sorted(root.rglob("*.py"))}
+    graph = nx.DiGraph()
+    graph.add_nodes_from(modules)
+    for module, path in modules.items():
+        for _, target, _ in imported_modules(path, root):
+            while target not in modules and "." in target:  # an attribute of a module
+                target = target.rsplit(".", 1)[0]
+            if target in modules and target != module and not module.startswith(f"{target}."):
+                graph.add_edge(module, target)
+    return graph
+
+
+def circles(root: Path) -> list[list[str]]:
+    """Every set of modules that import one another round in a circle (sorted)."""
+    return sorted(sorted(group) for group in nx.strongly_connected_components(import_graph(root)) if len(group) > 1)
+
+
+def test_the_families_of_agents_follow_their_rule():
+    problems = family_violations(PACKAGE_ROOT)
+    assert not problems, "agents/ family rule broken (docs/ARCHITECTURE.md, agents/):\n" + "\n".join(problems)
+
+
+def test_no_imports_go_round_in_a_circle():
+    found = circles(PACKAGE_ROOT)
+    assert not found, "import circles (break each by moving what both need below them):\n" + "\n".join(
+        " <-> ".join(group) for group in found)
+
+
+def test_the_checks_see_a_planted_circle_and_a_family_import(tmp_path):
+    root = tmp_path / "ditaeval"
+    files = {
+        "__init__.py": "",
+        "agents/__init__.py": "",
+        "agents/base.py": "from ditaeval.agents.judge import agent\n",
+        "agents/mjolnir/__init__.py": "",
+        "agents/mjolnir/agent.py": "def f():\n    from ..judge.agent import DitaAgent\n",
+        "agents/judge/__init__.py": "",
+        "agents/judge/agent.py": "from ditaeval.agents.mjolnir.agent import f\n",
+        "agents/servo/__init__.py": "",
+        "agents/servo/agent.py": ("from ditaeval.agents.judge import agent\n"
+                                  "from ditaeval.agents.mjolnir import agent as a\n"),
+        "evaluate/__init__.py": "",
+        "evaluate/a.py": "import ditaeval.evaluate.b\n",
+        "evaluate/b.py": "def f():\n    from ditaeval.evaluate.a import x\n",
+        "evaluate/c.py": "from ditaeval.evaluate import a\n",
+    }
+    for name, text in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text(text)
+    assert circles(root) == [["ditaeval.agents.judge.agent", "ditaeval.agents.mjolnir.agent"],
+                             ["ditaeval.evaluate.a", "ditaeval.evaluate.b"]]
+    assert [line.split(" in `")[0] for line in family_violations(root)] == [
+        "ditaeval/agents/base.py:1: ditaeval.agents.base imports the judge family",
+        "ditaeval/agents/mjolnir/agent.py:2: ditaeval.agents.mjolnir.agent imports the judge family",
+    ]

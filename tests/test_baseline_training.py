@@ -31,7 +31,7 @@ def _train_args(agent: str, cache_dir: Path, out: Path) -> list[str]:
 
 @pytest.mark.parametrize("agent", ["tdvn", "scene-prior", "savn", "mjolnir-r"])
 def test_a_trained_baseline_checkpoint_runs_and_its_records_do_not_depend_on_the_batch(agent, cache_dir, tmp_path):
-    from ditaeval.agents.baseline_checkpoints import load_baseline
+    from ditaeval.agents.baselines.checkpoint import load_baseline
 
     out = tmp_path / agent
     trained = runner.invoke(app, _train_args(agent, cache_dir, out))
@@ -108,7 +108,7 @@ def test_savn_rows_meta_gradient_equals_full_weight_copies():
     """An inner step with ``create_graph`` in the per-row form passes the outer loss's
     gradient to every weight but the LSTM's two matrices as ``Savn.adapt`` on full per-row
     copies does (the matrices' second-order term is the one left out)."""
-    from ditaeval.agents.savn import SavnConfig, SavnEpisodes, SavnRows
+    from ditaeval.agents.baselines.savn import SavnConfig, SavnEpisodes, SavnRows
 
     model = small_networks(seed=4)["savn"].train()
     model.config = SavnConfig(visual=model.visual_config, inner_lr=0.5)
@@ -154,7 +154,7 @@ def test_savn_rows_equal_full_weight_copies():
     on full per-row weights with ``Savn.adapt`` gives."""
     import torch.nn.functional as F
 
-    from ditaeval.agents.savn import SavnConfig, SavnRows
+    from ditaeval.agents.baselines.savn import SavnConfig, SavnRows
 
     model = small_networks(seed=4)["savn"].eval()
     model.config = SavnConfig(visual=model.visual_config, inner_lr=0.5)
@@ -200,9 +200,9 @@ def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_p
     """20 episodes: the batched agent (per-row low-rank adaptation, 8 slots) takes exactly the
     actions of the literal reference (full weight copies, ``forward_reference``, one episode at
     a time)."""
-    from ditaeval.agents.baseline_agent import BaselineAgent, training_network
-    from ditaeval.agents.embeddings import world_embeddings
-    from ditaeval.agents.relations import RelationPrior
+    from ditaeval.agents.baselines.agent import BaselineAgent, training_network
+    from ditaeval.agents.mjolnir.embeddings import world_embeddings
+    from ditaeval.agents.mjolnir.relations import RelationPrior
     from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference
     from ditaeval.world.episodes import sample_episodes
     from ditaeval.world.source import World
@@ -236,9 +236,9 @@ def test_evaluation_computes_each_detection_pattern_once_and_equals_the_referenc
     """The batched MJOLNIR-r / Scene Prior agent reads what its GCN takes from a detection
     pattern from a ``DetectionPartTable`` (each pattern computed once) and takes the literal
     reference's actions on 20 episodes."""
-    from ditaeval.agents.baseline_agent import BaselineAgent, training_network
-    from ditaeval.agents.embeddings import world_embeddings
-    from ditaeval.agents.relations import RelationPrior
+    from ditaeval.agents.baselines.agent import BaselineAgent, training_network
+    from ditaeval.agents.mjolnir.embeddings import world_embeddings
+    from ditaeval.agents.mjolnir.relations import RelationPrior
     from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference
     from ditaeval.world.episodes import sample_episodes
     from ditaeval.world.source import World

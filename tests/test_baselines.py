@@ -13,14 +13,14 @@ import torch
 import torch.nn.functional as F
 from typer.testing import CliRunner
 
-from ditaeval.agents.baseline_checkpoints import (
+from ditaeval.agents.baselines.checkpoint import (
     ORIGINAL_NAMES,
     TDVN_NAMES,
     import_baseline,
     load_baseline,
     save_baseline,
 )
-from ditaeval.agents.baselines import (
+from ditaeval.agents.baselines.networks import (
     BUILTIN_FRAME_MAP,
     FrameMapSpec,
     MjolnirR,
@@ -31,9 +31,11 @@ from ditaeval.agents.baselines import (
     TargetDrivenVN,
     frame_map_spec,
 )
-from ditaeval.agents.checkpoints import _save, import_original, inspect_checkpoint, load_policy, read_checkpoint
-from ditaeval.agents.relations import RelationPrior
-from ditaeval.agents.savn import Savn, SavnConfig
+from ditaeval.agents.baselines.savn import Savn, SavnConfig
+from ditaeval.agents.checkpoints import _save, inspect_checkpoint, read_checkpoint
+from ditaeval.agents.importing import import_original
+from ditaeval.agents.mjolnir.checkpoint import load_policy
+from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.world.builtin.render import frame_features

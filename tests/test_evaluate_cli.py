@@ -10,7 +10,7 @@ import pytest
 from cli_checks import one_line_error, processes_with
 from typer.testing import CliRunner
 
-from ditaeval.agents import shipped
+from ditaeval.agents import registry
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate import processes
@@ -163,7 +163,7 @@ def test_a_failing_evaluation_process_is_one_line(cache_dir, tmp_path):
     recipe = processes.AgentRecipe("dita", {"policy": tmp_path / "missing.safetensors",
                                             "judge": tmp_path / "missing.safetensors"}, 1.5, None, cache_dir, 0)
     with pytest.raises(DitaevalError, match="an evaluation process failed: .*missing.safetensors"):
-        processes.evaluate_in_processes(world, shipped.make_agent("random", 8, {}, 1.5), recipe, specs, 8, 2)
+        processes.evaluate_in_processes(world, registry.make_agent("random", 8, {}, 1.5), recipe, specs, 8, 2)
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
@@ -174,7 +174,7 @@ def test_progress_hears_of_episodes_as_they_end_and_the_file_gets_them_in_order(
 
     world = World.open(None, cache_dir)
     specs = sample_episodes(world, ["FloorPlan227"], 24, 0)
-    agent = shipped.make_agent("random", 8, {}, 1.5)
+    agent = registry.make_agent("random", 8, {}, 1.5)
     recipe = processes.AgentRecipe("random", {}, 1.5, None, cache_dir, 0)
     in_order, as_they_end = [], []
     if jobs == 1:
@@ -291,7 +291,7 @@ def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
                    "per-scene")
     one_line_error(invoke("compare", runs / "random", tmp_path), "not a run folder")
     one_line_error(invoke("report", tmp_path / "nothing"), "no such run folder")
-    monkeypatch.setattr(shipped, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
+    monkeypatch.setattr(registry, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
     one_line_error(invoke(*run_args(data, tmp_path / "f", "mjolnir-o")),
                    "checkpoints/mjolnir-o/policy.safetensors",
                    "ditaeval train --agent mjolnir-o")

@@ -9,11 +9,12 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ditaeval.agents.checkpoints import save_judge, save_policy
-from ditaeval.agents.embeddings import builtin_embeddings
-from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
-from ditaeval.agents.relations import RelationPrior
-from ditaeval.agents.shipped import make_agent
+from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.mjolnir.checkpoint import save_policy
+from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
+from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.relations import RelationPrior
+from ditaeval.agents.registry import make_agent
 from ditaeval.cli import app
 from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference, record_line
 from ditaeval.world.episodes import sample_episodes

@@ -16,8 +16,8 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from ditaeval.agents.base import OracleAgent, sample_categorical  # noqa: E402
-from ditaeval.agents.embeddings import builtin_embeddings  # noqa: E402
-from ditaeval.agents.encoding import ObservationEncoder  # noqa: E402
+from ditaeval.agents.mjolnir.embeddings import builtin_embeddings  # noqa: E402
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder  # noqa: E402
 from ditaeval.agents.observations import NO_ACTION, ObservationBuilder, ObservationSlots  # noqa: E402
 from ditaeval.cli import app  # noqa: E402
 from ditaeval.errors import DitaevalError  # noqa: E402

@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 import torch
 
-from ditaeval.agents.agents import PolicyAgent
-from ditaeval.agents.checkpoints import load_policy, save_policy, tensors_sha256
-from ditaeval.agents.embeddings import builtin_embeddings
-from ditaeval.agents.encoding import BOX_RULES, ObservationEncoder
-from ditaeval.agents.networks import MjolnirConfig, MjolnirO, previous_action_input
-from ditaeval.agents.relations import RelationPrior
-from ditaeval.agents.shipped import make_agent
+from ditaeval.agents.checkpoints import tensors_sha256
+from ditaeval.agents.mjolnir.agent import PolicyAgent
+from ditaeval.agents.mjolnir.checkpoint import load_policy, save_policy
+from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
+from ditaeval.agents.mjolnir.encoding import BOX_RULES, ObservationEncoder
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO, previous_action_input
+from ditaeval.agents.mjolnir.relations import RelationPrior
+from ditaeval.agents.registry import make_agent
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference, record_line
 from ditaeval.io import read_jsonl

@@ -19,15 +19,10 @@ import torch
 from cli_checks import one_line_error, processes_with
 from typer.testing import CliRunner
 
-from ditaeval.agents.checkpoints import (
-    HEADER_KEY,
-    _metadata_sha256,
-    read_checkpoint,
-    save_judge,
-    tensors_sha256,
-)
-from ditaeval.agents.judge_training import judge_update
-from ditaeval.agents.networks import Judge, JudgeConfig
+from ditaeval.agents.checkpoints import HEADER_KEY, _metadata_sha256, read_checkpoint, tensors_sha256
+from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.judge.training import judge_update
+from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate import runner as runner_module
@@ -134,7 +129,7 @@ def test_a_judge_update_stops_at_a_nan_loss_keeping_its_weights():
 
 def test_training_stops_at_the_first_nan_keeping_the_last_good_state(reference_data, cache_dir, tmp_path,
                                                                        monkeypatch):
-    from ditaeval.agents.checkpoints import load_policy
+    from ditaeval.agents.mjolnir.checkpoint import load_policy
     from ditaeval.train import trainer as trainer_module
     from ditaeval.train.config import SMOKE
     from ditaeval.train.state import TrainOptions

@@ -14,10 +14,12 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from ditaeval.agents.checkpoints import load_policy, load_servo, read_checkpoint, save_servo
-from ditaeval.agents.encoding import scene_box_features
-from ditaeval.agents.servo import ServoAgent, ServoConfig, _box_heading, _turns_toward, fit_servo
-from ditaeval.agents.stop_rules import horizon_index
+from ditaeval.agents.checkpoints import read_checkpoint
+from ditaeval.agents.judge.stop_rules import horizon_index
+from ditaeval.agents.mjolnir.checkpoint import load_policy
+from ditaeval.agents.mjolnir.encoding import scene_box_features
+from ditaeval.agents.servo.agent import ServoAgent, ServoConfig, _box_heading, _turns_toward
+from ditaeval.agents.servo.checkpoint import fit_servo, load_servo, save_servo
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.rollout import evaluate_episodes, evaluate_episodes_reference

@@ -12,9 +12,9 @@ import pytest
 from cli_checks import one_line_error
 from typer.testing import CliRunner
 
-from ditaeval.agents.encoding import ObservationEncoder, scene_box_features
+from ditaeval.agents.judge.stop_rule_plugins import PluginStopRule, check_p_stop, load_stop_rule, stop_inputs
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder, scene_box_features
 from ditaeval.agents.plugins import PluginError
-from ditaeval.agents.stop_rule_plugins import PluginStopRule, check_p_stop, load_stop_rule, stop_inputs
 from ditaeval.cli import app
 from ditaeval.evaluate.ablate_judge import DECOMPOSITION, parse_arms
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
@@ -139,7 +139,7 @@ def test_an_arm_name_keeps_its_spec(seven, common, tmp_path):
 
 # -- the pieces --------------------------------------------------------------------------------
 def test_stop_inputs_hold_the_targets_box_the_policy_and_the_frame(tiny_data, cache_dir):
-    from ditaeval.agents.embeddings import builtin_embeddings
+    from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
     from ditaeval.world.source import World
 
     scene = World.open(tiny_data, cache_dir).load("FloorPlan227")

@@ -58,8 +58,8 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
     assert result.exit_code == 0, result.output
     assert "best val SR" in result.output
 
-    from ditaeval.agents.agents import build_agent
-    from ditaeval.agents.checkpoints import load_policy
+    from ditaeval.agents.mjolnir.checkpoint import load_policy
+    from ditaeval.agents.registry import build_agent
 
     checkpoint = load_policy(out / "policy.safetensors")
     assert checkpoint.box_rule == "mean"  # mjolnir-o's default
@@ -220,7 +220,8 @@ def test_resume_in_another_world_is_refused_in_one_line(tiny_data, cache_dir, tm
 
 
 def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, cache_dir, tmp_path):
-    from ditaeval.agents.checkpoints import load_policy, tensors_sha256
+    from ditaeval.agents.checkpoints import tensors_sha256
+    from ditaeval.agents.mjolnir.checkpoint import load_policy
 
     first = tmp_path / "first"
     train(_options(reference_data, cache_dir, first))

@@ -20,7 +20,8 @@ def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_pa
                                  "--out", str(out)])
     assert result.exit_code == 0, result.output
 
-    from ditaeval.agents.checkpoints import load_judge, load_policy
+    from ditaeval.agents.judge.checkpoint import load_judge
+    from ditaeval.agents.mjolnir.checkpoint import load_policy
 
     policy = load_policy(out / "policy.safetensors")
     judge = load_judge(out / "judge.safetensors", embedding_sha256=policy.metadata["embedding_sha256"])
@@ -49,7 +50,7 @@ def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_pa
 def test_dita_judge_with_box_geometry_trains_saves_and_evaluates(cache_dir, tmp_path):
     """judge_box_geometry: the trainer feeds the judge the 4 geometry columns, the checkpoint
     records it, and evaluation reads the judge the same way."""
-    from ditaeval.agents.checkpoints import load_judge
+    from ditaeval.agents.judge.checkpoint import load_judge
     from ditaeval.train.state import TrainOptions
     from ditaeval.train.trainer import train
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ditaeval.agents.judge_training import (
+from ditaeval.agents.judge.training import (
     GO_ON,
     STOP,
     JudgeBuffer,
@@ -14,7 +14,7 @@ from ditaeval.agents.judge_training import (
     effective_done,
     judge_labels,
 )
-from ditaeval.agents.networks import MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
 from ditaeval.errors import DitaevalError
 from ditaeval.train.config import PAPER, PAPER_JOINT_FRACTION, PRESETS, preset
 from ditaeval.train.logs import smooth
@@ -167,8 +167,8 @@ def test_limit_per_room_keeps_the_first_scenes_of_each_room():
 
 
 def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir):
-    from ditaeval.agents.embeddings import builtin_embeddings
-    from ditaeval.agents.encoding import ObservationEncoder
+    from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
+    from ditaeval.agents.mjolnir.encoding import ObservationEncoder
     from ditaeval.train.forward import PolicyForward
     from ditaeval.world.source import World
 

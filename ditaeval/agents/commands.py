@@ -75,9 +75,9 @@ def import_command(
     """Convert the original .dat weights.
 
     Loaded with weights_only=True; nothing else is accepted."""
-    from ditaeval.agents.checkpoints import import_original
-    from ditaeval.agents.embeddings import glove_embeddings
-    from ditaeval.agents.relations import RelationPrior
+    from ditaeval.agents.importing import import_original
+    from ditaeval.agents.mjolnir.embeddings import glove_embeddings
+    from ditaeval.agents.mjolnir.relations import RelationPrior
     from ditaeval.io import check_output_file
 
     check_output_file(out)
@@ -107,7 +107,7 @@ def calibrate_servo_command(
     where it is detected."""
     from rich.progress import track
 
-    from ditaeval.agents.servo import fit_servo
+    from ditaeval.agents.servo.checkpoint import fit_servo
     from ditaeval.io import check_output_file
     from ditaeval.world.source import World
 

@@ -5,7 +5,7 @@ byte (tested), and each factory here is a worked example of the signature (docs/
     factory(num_slots, checkpoints, threshold, device, options) -> Agent
 
 num_slots: the slots B the runner steps together; checkpoints: the ``--policy`` / ``--judge``
-paths given (kind -> Path; a missing kind: the shipped file, as ``shipped.resolve_checkpoints``);
+paths given (kind -> Path; a missing kind: the shipped file, as ``registry.resolve_checkpoints``);
 threshold: eq. 2's fusion threshold (dita only); device: ``cpu`` (the shipped agents run
 on the CPU); options: the ``--agent-option KEY=VALUE`` pairs (the shipped agents take none).
 """
@@ -15,12 +15,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from ditaeval.agents.base import Agent
-from ditaeval.agents.shipped import check_shipped_settings, make_agent, resolve_checkpoints
+from ditaeval.agents.registry import check_shipped_settings, make_agent, resolve_checkpoints
 
 
 def shipped(name: str, num_slots: int, checkpoints: dict[str, Path], threshold: float,
             device: str = "cpu", options: dict[str, str] | None = None) -> Agent:
-    """The shipped agent ``name`` (``shipped.AGENT_NAMES``), built as ``--agent NAME`` builds it."""
+    """The shipped agent ``name`` (``registry.AGENT_NAMES``), built as ``--agent NAME`` builds it."""
     check_shipped_settings(name, device, options)
     resolved = resolve_checkpoints(name, checkpoints.get("policy"), checkpoints.get("judge"))
     return make_agent(name, num_slots, resolved, threshold)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ditaeval.agents.encoding import BOX_RULES, scene_box_features
+from ditaeval.agents.mjolnir.encoding import BOX_RULES, scene_box_features
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
 from ditaeval.world.episodes import EpisodeSpec

@@ -1,6 +1,6 @@
 """Agents from outside ditaeval: ``--agent package.module:factory`` or an installed entry point.
 
-An agent name that is not one of ``shipped.AGENT_NAMES`` is a plug-in spec:
+An agent name that is not one of ``registry.AGENT_NAMES`` is a plug-in spec:
 
 - ``package.module:factory`` (``factory`` may be a dotted attribute path): the module is
   imported as ``python -m`` would import it, with the working folder on ``sys.path``;

@@ -6,12 +6,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from ditaeval.agents.agents import DitaAgent, PolicyAgent
-from ditaeval.agents.checkpoints import load_judge, load_policy
-from ditaeval.agents.control import DEFAULT_THRESHOLD
-from ditaeval.agents.embeddings import embedding_hash
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.shipped import resolve_checkpoints
+from ditaeval.agents.judge.agent import DitaAgent
+from ditaeval.agents.judge.checkpoint import load_judge
+from ditaeval.agents.judge.control import DEFAULT_THRESHOLD
+from ditaeval.agents.mjolnir.agent import PolicyAgent
+from ditaeval.agents.mjolnir.checkpoint import load_policy
+from ditaeval.agents.mjolnir.embeddings import embedding_hash
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.registry import resolve_checkpoints
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.failures import save_figure
 from ditaeval.evaluate.sweep import (

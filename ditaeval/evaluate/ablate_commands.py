@@ -153,7 +153,7 @@ def gamma_command(
     """Retrain the judge for each focal gamma.
 
     Only the judge, on cached effective states of the frozen policy; each is evaluated."""
-    from ditaeval.agents.networks import AREA_SCALES
+    from ditaeval.agents.mjolnir.networks import AREA_SCALES
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
     from ditaeval.evaluate.sweep import ablation_folder, parse_values
 

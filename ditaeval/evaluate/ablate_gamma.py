@@ -17,12 +17,12 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ditaeval.agents.agents import build_agent
-from ditaeval.agents.checkpoints import PolicyCheckpoint, load_judge, load_policy, save_judge
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.judge_training import GO_ON, STOP, JudgeBuffer, judge_update
-from ditaeval.agents.networks import Judge, JudgeConfig
-from ditaeval.agents.shipped import resolve_checkpoints
+from ditaeval.agents.judge.checkpoint import load_judge, save_judge
+from ditaeval.agents.judge.training import GO_ON, STOP, JudgeBuffer, judge_update
+from ditaeval.agents.mjolnir.checkpoint import PolicyCheckpoint, load_policy
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig
+from ditaeval.agents.registry import build_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.failures import save_figure
 from ditaeval.evaluate.rollout import evaluate_episodes

@@ -3,7 +3,7 @@
 Seven arms, every one with DITA's policy, run the same episodes with the same random
 streams (paired); each is compared with ``judge`` (DITA as evaluated by default). Only how
 Done is decided changes (``ARMS``); every eq. 2 arm goes through ``agents.control`` with
-its own p_d (``agents/stop_rules.py``). The box judge is calibrated on the train split
+its own p_d (``agents/judge/stop_rules.py``). The box judge is calibrated on the train split
 and cached in ``box_judge.json``.
 
 What the arms imply, in SR points (rows sum to 100): the policy alone, + the gain from the
@@ -14,7 +14,7 @@ sight (oracle-stop - oracle-judge), + the navigation gap (100 - oracle-stop).
 Writes judge.md, judge.csv, judge_decomposition.csv, judge.json, judge.png.
 
 A user's stop rule joins as one more arm (``--arm NAME=package.module:factory``,
-``agents/stop_rule_plugins.py``): eq. 2 with the rule's p_d, on the same episodes and random
+``agents/judge/stop_rule_plugins.py``): eq. 2 with the rule's p_d, on the same episodes and random
 streams, paired against ``judge`` like the others, and two more decomposition terms with it
 in the judge's place (``NAME over the gate``, ``remaining termination gap after NAME``:
 with the policy, gate, eq. 2 and navigation terms they sum to 100 too). Its spec is kept
@@ -35,14 +35,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ditaeval.agents.agents import DitaAgent, build_agent
-from ditaeval.agents.checkpoints import load_judge, load_policy
-from ditaeval.agents.control import DEFAULT_THRESHOLD
-from ditaeval.agents.embeddings import embedding_hash
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.shipped import resolve_checkpoints
-from ditaeval.agents.stop_rule_plugins import PluginStopRule, load_stop_rule, probe_stop_rule
-from ditaeval.agents.stop_rules import (
+from ditaeval.agents.judge.agent import DitaAgent
+from ditaeval.agents.judge.checkpoint import load_judge
+from ditaeval.agents.judge.control import DEFAULT_THRESHOLD
+from ditaeval.agents.judge.stop_rule_plugins import PluginStopRule, load_stop_rule, probe_stop_rule
+from ditaeval.agents.judge.stop_rules import (
     FALSE_STOP_COST,
     MIN_CELL_SAMPLES,
     BoxAreaRule,
@@ -52,6 +49,10 @@ from ditaeval.agents.stop_rules import (
     calibrate_box_thresholds,
     detected_target_pairs,
 )
+from ditaeval.agents.mjolnir.checkpoint import load_policy
+from ditaeval.agents.mjolnir.embeddings import embedding_hash
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.registry import build_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.failures import save_figure
 from ditaeval.evaluate.formatting import fold

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from ditaeval.agents.control import DEFAULT_THRESHOLD
-from ditaeval.agents.shipped import make_agent, resolve_checkpoints
+from ditaeval.agents.judge.control import DEFAULT_THRESHOLD
+from ditaeval.agents.registry import make_agent, resolve_checkpoints
 from ditaeval.evaluate.failures import save_figure
 from ditaeval.evaluate.sweep import (
     Cell,

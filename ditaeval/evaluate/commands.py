@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ditaeval.agents.shipped import AGENT_NAMES
+from ditaeval.agents.registry import AGENT_NAMES
 from ditaeval.cliutil import (
     BatchSize,
     CacheDir,

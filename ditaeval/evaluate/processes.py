@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ditaeval.agents.plugins import PluginError
-from ditaeval.agents.shipped import make_agent
+from ditaeval.agents.registry import make_agent
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.rollout import evaluate_episodes
 from ditaeval.lifetime import exit_with_parent

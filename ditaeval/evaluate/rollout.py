@@ -80,7 +80,7 @@ def episode_uniforms(spec: EpisodeSpec) -> np.ndarray:
 
 
 def _one_torch_thread(function):
-    """Run an evaluation on one torch thread (``agents.agents.one_thread``), set once for
+    """Run an evaluation on one torch thread (``agents.mjolnir.agent.one_thread``), set once for
     the whole loop rather than per network call, so batch-1 loops pay no thread switching.
     Agents without torch (random, oracle) never load it, and then nothing is set."""
 
@@ -88,7 +88,7 @@ def _one_torch_thread(function):
     def wrapper(*args, **kwargs):
         if "torch" not in sys.modules:
             return function(*args, **kwargs)
-        from ditaeval.agents.agents import one_thread
+        from ditaeval.agents.mjolnir.agent import one_thread
 
         with one_thread():
             return function(*args, **kwargs)

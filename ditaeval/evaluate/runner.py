@@ -24,7 +24,7 @@ import numpy as np
 import ditaeval
 from ditaeval.agents.base import Agent
 from ditaeval.agents.plugins import CheckedAgent, PluginError, describe, load_object
-from ditaeval.agents.shipped import (
+from ditaeval.agents.registry import (
     AGENT_NAMES,
     check_frame_features,
     check_shipped_settings,

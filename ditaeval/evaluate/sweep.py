@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ditaeval.agents.shipped import check_frame_features
+from ditaeval.agents.registry import check_frame_features
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.engines import LOCAL, Engine, run_tasks
 from ditaeval.evaluate.metrics import LONG_EPISODE, group_metrics, outcome_frame

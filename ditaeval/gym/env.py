@@ -40,9 +40,9 @@ try:
 except ImportError:  # the optional extra
     raise ImportError('ditaeval.gym needs gymnasium: pip install -e ".[gym]" (or pip install gymnasium)') from None
 
-from ditaeval.agents.encoding import scene_box_features
+from ditaeval.agents.mjolnir.encoding import scene_box_features
+from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.agents.observations import BOX_COLUMNS, NO_ACTION, ObservationBuilder
-from ditaeval.agents.relations import RelationPrior
 from ditaeval.cliutil import check_seed
 from ditaeval.errors import DitaevalError
 from ditaeval.train.rewards import RewardConfig, parent_vector, step_rewards

@@ -2,7 +2,7 @@
 counterpart for Target-driven VN, Scene Prior and MJOLNIR-r; SAVN: ``savn_training.py``).
 
 The network's row inputs (frame map, target embedding, detections, context) are read
-from (scene, state, target) by ``agents.baseline_agent.BaselineInputs``, the same reader
+from (scene, state, target) by ``agents.baselines.agent.BaselineInputs``, the same reader
 evaluation uses, so a trained network sees in training what it sees when evaluated.
 """
 
@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ditaeval.agents.baseline_agent import BaselineInputs, network_step
-from ditaeval.agents.baselines import TargetDrivenVN
+from ditaeval.agents.baselines.agent import BaselineInputs, network_step
+from ditaeval.agents.baselines.networks import TargetDrivenVN
 from ditaeval.train.forward import NoColumnState
 from ditaeval.world.vector_env import group_rows
 

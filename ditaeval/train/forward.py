@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import MjolnirO
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.mjolnir.networks import MjolnirO
 from ditaeval.world.scene import Scene
 from ditaeval.world.vector_env import group_rows
 

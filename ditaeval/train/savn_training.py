@@ -22,8 +22,8 @@ from collections import deque
 import numpy as np
 import torch
 
-from ditaeval.agents.baseline_agent import BaselineInputs
-from ditaeval.agents.savn import Savn, SavnEpisodes, SavnRows
+from ditaeval.agents.baselines.agent import BaselineInputs
+from ditaeval.agents.baselines.savn import Savn, SavnEpisodes, SavnRows
 from ditaeval.errors import DitaevalError
 from ditaeval.world.vector_env import group_rows
 

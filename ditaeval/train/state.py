@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ditaeval.agents.baseline_agent import BaselineInputs, training_network
-from ditaeval.agents.baselines import TargetDrivenVN
-from ditaeval.agents.embeddings import world_embeddings
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.judge_training import JudgeBuffer
-from ditaeval.agents.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
-from ditaeval.agents.relations import RelationPrior
-from ditaeval.agents.shipped import BASELINE_AGENTS
+from ditaeval.agents.baselines import BASELINE_AGENTS
+from ditaeval.agents.baselines.agent import BaselineInputs, training_network
+from ditaeval.agents.baselines.networks import TargetDrivenVN
+from ditaeval.agents.judge.training import JudgeBuffer
+from ditaeval.agents.mjolnir.embeddings import world_embeddings
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.errors import DitaevalError
 from ditaeval.io import dumps_json, portable_path
 from ditaeval.train.baseline_forward import BaselineForward
@@ -217,8 +217,10 @@ def warm_start(options: TrainOptions, learner: Learner, setup: Setup) -> dict:
     """Load ``options.init_from``'s weights into the freshly built ``learner`` (its optimiser
     state stays fresh); refuse a checkpoint of another network, box rule, class embeddings
     or judge config with a one-line error. Returns what the checkpoints record of it."""
-    from ditaeval.agents.checkpoints import load_judge, load_policy, tensors_sha256
-    from ditaeval.agents.embeddings import embedding_hash
+    from ditaeval.agents.checkpoints import tensors_sha256
+    from ditaeval.agents.judge.checkpoint import load_judge
+    from ditaeval.agents.mjolnir.checkpoint import load_policy
+    from ditaeval.agents.mjolnir.embeddings import embedding_hash
 
     folder = Path(options.init_from)
     if options.agent not in WARM_START_AGENTS:

@@ -23,7 +23,7 @@ Training episodes are sampled as the original: a random training scene, a random
 horizon-0 start from which the target is reachable and not yet visible, a random target
 among the room's targets present in the scene, at most 30 actions. The policy's action
 is sampled from its full distribution P_con (the judge never acts in training). The
-judge learns in parallel from the same rollouts (``agents.judge_training``) during the
+judge learns in parallel from the same rollouts (``agents.judge.training``) during the
 first ``judge_joint_fraction`` of the episodes, then stays frozen. With
 ``bootstrap_truncated`` an episode cut by the step limit bootstraps its last value
 instead of counting as ended there.
@@ -54,8 +54,8 @@ import torch
 import torch.nn.functional as F
 
 from ditaeval.agents.base import sample_categorical
-from ditaeval.agents.judge_training import effective_done, judge_labels, judge_update, stop_if_non_finite
-from ditaeval.agents.networks import JudgeConfig, previous_action_input
+from ditaeval.agents.judge.training import effective_done, judge_labels, judge_update, stop_if_non_finite
+from ditaeval.agents.mjolnir.networks import JudgeConfig, previous_action_input
 from ditaeval.errors import DitaevalError
 from ditaeval.io import LOCK_FILE, atomic_write_json, exclusive_folder
 from ditaeval.native_memory import release_freed_memory

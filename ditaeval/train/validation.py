@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ditaeval.agents.agents import build_agent
-from ditaeval.agents.baseline_checkpoints import BaselineCheckpoint, save_baseline
-from ditaeval.agents.baselines import MjolnirR, ScenePrior, TargetDrivenVN
-from ditaeval.agents.networks import Judge, MjolnirO
-from ditaeval.agents.relations import RelationPrior
-from ditaeval.agents.shipped import BASELINE_AGENTS
+from ditaeval.agents.baselines import BASELINE_AGENTS
+from ditaeval.agents.baselines.checkpoint import BaselineCheckpoint, save_baseline
+from ditaeval.agents.baselines.networks import MjolnirR, ScenePrior, TargetDrivenVN
+from ditaeval.agents.mjolnir.networks import Judge, MjolnirO
+from ditaeval.agents.mjolnir.relations import RelationPrior
+from ditaeval.agents.registry import build_agent
 from ditaeval.evaluate.rollout import evaluate_episodes
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.state import Counters, Setup, TrainOptions
@@ -76,18 +76,20 @@ def checkpoint_metadata(options: TrainOptions, setup: Setup, counters: Counters,
 
 def save_checkpoint(out: Path, policy: MjolnirO | TargetDrivenVN, judge: Judge | None, box_rule: str,
                     prior: RelationPrior, embeddings: np.ndarray, metadata: dict) -> None:
-    """policy.safetensors (+ judge.safetensors for dita) in ``out``, via agents.checkpoints
-    (a baseline's: ``baseline_checkpoints.save_baseline``).
+    """policy.safetensors (+ judge.safetensors for dita) in ``out``, in the formats of
+    ``agents/mjolnir/checkpoint.py`` and ``agents/judge/checkpoint.py`` (a baseline's:
+    ``agents/baselines/checkpoint.save_baseline``).
 
     ``metadata`` holds only deterministic facts, so the same command gives the same bytes.
     """
-    from ditaeval.agents import checkpoints
+    from ditaeval.agents.judge.checkpoint import save_judge
+    from ditaeval.agents.mjolnir.checkpoint import save_policy
 
     if isinstance(policy, TargetDrivenVN):
         save_baseline(out / "policy.safetensors", policy, embeddings,
                       prior if isinstance(policy, MjolnirR | ScenePrior) else None,
                       box_rule if isinstance(policy, MjolnirR) else None, metadata)
         return
-    checkpoints.save_policy(out / "policy.safetensors", policy, box_rule, prior, metadata)
+    save_policy(out / "policy.safetensors", policy, box_rule, prior, metadata)
     if judge is not None:
-        checkpoints.save_judge(out / "judge.safetensors", judge, embeddings, box_rule, metadata)
+        save_judge(out / "judge.safetensors", judge, embeddings, box_rule, metadata)

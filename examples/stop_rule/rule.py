@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ditaeval.agents.stop_rule_plugins import StopInputs
+from ditaeval.agents.judge.stop_rule_plugins import StopInputs
 
 FULL_AREA = 0.02  # box area / 300^2 at which p_d reaches 1
 
 
 class BoxSizeRule:
-    """The StopRule protocol (ditaeval.agents.stop_rule_plugins): name, p_stop."""
+    """The StopRule protocol (ditaeval.agents.judge.stop_rule_plugins): name, p_stop."""
 
     name = "box-size"
 

@@ -30,13 +30,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ditaeval.agents.base import DECISION_INDEX, StepResult
-from ditaeval.agents.encoding import scene_box_features
-from ditaeval.agents.stop_rules import (
+from ditaeval.agents.judge.stop_rules import (
     BoxCalibration,
-    calibrate_box_thresholds,
-    detected_target_pairs,
     horizon_index,
 )
+from ditaeval.agents.mjolnir.encoding import scene_box_features
 from ditaeval.world.classes import CLASS_INDEX, c2p_top3
 from ditaeval.world.scene import (
     DONE,
@@ -248,21 +246,3 @@ def _box_heading(heading: int, x_centre: float) -> int:
     """The 45-degree heading nearest to a box's bearing (a 90-degree pinhole frame)."""
     bearing = np.rad2deg(np.arctan(2.0 * (x_centre - 0.5)))
     return int((heading + 45 * round(bearing / 45)) % 360)
-
-
-def servo_agent(num_slots: int, stop_file) -> ServoAgent:
-    """The servo with the thresholds and constants of a servo checkpoint (a path)."""
-    from ditaeval.agents.checkpoints import load_servo
-
-    checkpoint = load_servo(stop_file)
-    return ServoAgent(num_slots, checkpoint.calibration, checkpoint.config)
-
-
-def fit_servo(scenes: list[Scene], out, config: ServoConfig = ServoConfig(),
-              metadata: dict | None = None) -> dict:
-    """Calibrate the stop thresholds on ``scenes`` (the train split's) and write them to
-    ``out`` as a servo checkpoint; returns its metadata."""
-    from ditaeval.agents.checkpoints import save_servo
-
-    calibration = calibrate_box_thresholds(detected_target_pairs(scenes, SERVO_BOX_RULE), SERVO_BOX_RULE)
-    return save_servo(out, calibration, config, metadata)

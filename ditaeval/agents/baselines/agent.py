@@ -11,7 +11,7 @@ then the previous action distribution [6] and the LSTM memory (h, c).
 Like MJOLNIR-o (``agents.PolicyAgent``) a baseline samples its action from its full
 distribution, Done included: none of them has a judge.
 
-SAVN adapts its weights during an episode (``agents/savn.py``): after every 6 steps, at
+SAVN adapts its weights during an episode (``agents/baselines/savn.py``): after every 6 steps, at
 most 4 times, one SGD step on its learned loss over the last 6 steps' [h | softmax]
 rows. ``SavnSlots`` keeps, per slot, the episode's adaptation (``savn.SavnEpisodes``) and
 its steps since the last inner step, which it runs again with gradients (even under
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ditaeval.agents.base import DECISION_INDEX, StepResult, sample_categorical
-from ditaeval.agents.baselines import (
+from ditaeval.agents.baselines.networks import (
     MjolnirR,
     MjolnirRConfig,
     ScenePrior,
@@ -38,9 +38,9 @@ from ditaeval.agents.baselines import (
     frame_map_spec,
     reads_detection,
 )
-from ditaeval.agents.encoding import ObservationEncoder
-from ditaeval.agents.networks import pad_rows
-from ditaeval.agents.savn import Savn, SavnConfig, SavnEpisodes, SavnRows
+from ditaeval.agents.baselines.savn import Savn, SavnConfig, SavnEpisodes, SavnRows
+from ditaeval.agents.mjolnir.encoding import ObservationEncoder
+from ditaeval.agents.mjolnir.networks import pad_rows
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
 from ditaeval.world.scene import DONE, Scene
@@ -364,7 +364,7 @@ class BaselineAgent:
 
 def baseline_agent(name: str, num_slots: int, checkpoint, box_rule: str | None = None) -> BaselineAgent:
     """The agent of a ``BaselineCheckpoint`` (or its path)."""
-    from ditaeval.agents.baseline_checkpoints import BaselineCheckpoint, load_baseline
+    from ditaeval.agents.baselines.checkpoint import BaselineCheckpoint, load_baseline
 
     if not isinstance(checkpoint, BaselineCheckpoint):
         if checkpoint is None:

@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ditaeval.agents.encoding import scene_box_features
+from ditaeval.agents.mjolnir.encoding import scene_box_features
 from ditaeval.agents.plugins import PluginError, kind_of, load_object, one_line, raised_where
 from ditaeval.errors import DitaevalError
 from ditaeval.world.scene import DONE, NUM_ACTIONS, Scene

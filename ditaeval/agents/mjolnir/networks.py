@@ -18,7 +18,7 @@ MJOLNIR-o, for N classes with E-wide class embeddings:
   without the bit the network cannot tell that it was blocked.
 
 The GCN (``A``, ``all_glove``, ``W0``-``W3``, ``final_mapping``) is ``ObjectGraph``, shared
-with MJOLNIR-r (``agents/baselines.py``).
+with MJOLNIR-r (``agents/baselines/networks.py``).
 
 Two ways to compute the same forward pass:
 
@@ -32,7 +32,7 @@ Two ways to compute the same forward pass:
   pattern's row does not depend on the batch) and ``eval_head`` runs the rest with
   ``final_mapping`` folded into the LSTM's input weights (one GEMM per step for all
   gates). Evaluation keeps the detection part of every pattern it met in a table
-  (``agents/detection_table.py``), so a step is a gather plus ``eval_head``.
+  (``agents/mjolnir/detection_table.py``), so a step is a gather plus ``eval_head``.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ditaeval.agents.encoding import GEOMETRY_WIDTH
-from ditaeval.agents.recurrence import lstm_over_rollout
+from ditaeval.agents.mjolnir.encoding import GEOMETRY_WIDTH
+from ditaeval.agents.mjolnir.recurrence import lstm_over_rollout
 from ditaeval.world.scene import FRAME_SIZE, NUM_ACTIONS
 
 CONTEXT_WIDTH = 5  # [detected, x_c, y_c, area, cosine to target]

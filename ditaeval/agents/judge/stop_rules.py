@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ditaeval.agents.encoding import scene_box_features
+from ditaeval.agents.mjolnir.encoding import scene_box_features
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX, CLASSES, NUM_CLASSES
 from ditaeval.world.episodes import scene_targets

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ditaeval.agents.baselines import (
+from ditaeval.agents.baselines import BASELINE_AGENTS
+from ditaeval.agents.baselines.networks import (
     FrameMapSpec,
     MjolnirR,
     MjolnirRConfig,
@@ -36,8 +37,8 @@ from ditaeval.agents.baselines import (
     TargetDrivenVN,
     reads_detection,
 )
+from ditaeval.agents.baselines.savn import Savn, SavnConfig
 from ditaeval.agents.checkpoints import (
-    ADJACENCY_TENSOR,
     _caller_sections,
     _expect_classes,
     _expect_kind,
@@ -46,11 +47,10 @@ from ditaeval.agents.checkpoints import (
     read_checkpoint,
     read_original_state_dict,
 )
-from ditaeval.agents.embeddings import class_list_hash, embedding_hash
-from ditaeval.agents.encoding import BOX_RULES
-from ditaeval.agents.relations import RelationPrior
-from ditaeval.agents.savn import Savn, SavnConfig
-from ditaeval.agents.shipped import BASELINE_AGENTS
+from ditaeval.agents.mjolnir.checkpoint import ADJACENCY_TENSOR
+from ditaeval.agents.mjolnir.embeddings import class_list_hash, embedding_hash
+from ditaeval.agents.mjolnir.encoding import BOX_RULES
+from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.errors import DitaevalError
 from ditaeval.io import sha256_file
 from ditaeval.world.classes import NUM_CLASSES

@@ -31,13 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.func import functional_call, vmap
 
-from ditaeval.agents.baselines import (
-    DictConfig,
-    Hidden,
-    StepOutput,
-    TargetDrivenConfig,
-    TargetDrivenVN,
-)
+from ditaeval.agents.baselines.networks import DictConfig, Hidden, StepOutput, TargetDrivenConfig, TargetDrivenVN
 
 EpisodeWeights = dict[str, torch.Tensor]  # parameter name -> [B, *parameter shape]
 

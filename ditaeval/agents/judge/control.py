@@ -10,7 +10,7 @@ With p_lambda = P_con(Done) (the policy) and p_d = the judge's P(stop), per row:
 The judge's stop / go-on decision is drawn (``judge_draw="sample"``, the default and the
 paper: stop iff u0 < p_d) or taken by argmax (``"argmax"``: stop iff p_d >= 0.5, as the
 original code evaluates). Every judge variant (learned, gate, box, oracle:
-``agents/stop_rules.py``) only changes p_d; this rule is written once, here.
+``agents/judge/stop_rules.py``) only changes p_d; this rule is written once, here.
 
 P_sub is P_con without Done, renormalised. Sampling it directly with its own draw (u2)
 replaces the original's loop that resampled P_con up to 51 times until the sample was

@@ -1,7 +1,11 @@
-"""The agent names, the checkpoints each loads by default, and where shipped ones are found.
+"""The registry: every shipped agent's name, the checkpoints it loads by default, where
+shipped ones are found, and how an agent is made from its name.
 
 Torch-free on purpose: commands check an agent name and resolve its checkpoint files
-before anything heavy is imported; ``make_agent`` loads the networks.
+before anything heavy is imported; ``make_agent`` / ``build_agent`` import the agent's
+family (``mjolnir/``, ``judge/``, ``baselines/``, ``servo/``) only when it is made. A new
+agent lives in its family's folder and takes one line here (its name, its checkpoints)
+and one branch of ``build_agent``.
 """
 
 from __future__ import annotations
@@ -9,11 +13,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import ditaeval
+from ditaeval.agents.baselines import BASELINE_AGENTS  # the paper's Table 1 baselines on the frame map
+from ditaeval.agents.judge.control import DEFAULT_THRESHOLD
 from ditaeval.errors import DitaevalError
 from ditaeval.world.source import World
 
-# The paper's Table 1 baselines that read the frame map (agents/baselines.py, savn.py).
-BASELINE_AGENTS = ("tdvn", "scene-prior", "savn", "mjolnir-r")
 AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", *BASELINE_AGENTS, "servo", "random", "oracle")
 # Checkpoints each agent loads by default, relative to the checkpoints folder.
 DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
@@ -78,7 +82,7 @@ def resolve_checkpoints(agent: str, policy: Path | None = None,
 
 def make_agent(name: str, num_slots: int, checkpoints: dict[str, Path], threshold: float,
                device: str = "cpu", options: dict[str, str] | None = None):
-    """The agent ``name`` for ``num_slots`` slots: a shipped one (``agents.agents.build_agent``;
+    """The agent ``name`` for ``num_slots`` slots: a shipped one (``build_agent``;
     torch), or a plug-in's (``plugins.make_plugin_agent``: ``package.module:factory`` or an
     installed entry point), which alone takes ``device`` and ``options``."""
     if name not in AGENT_NAMES:
@@ -86,8 +90,6 @@ def make_agent(name: str, num_slots: int, checkpoints: dict[str, Path], threshol
 
         return make_plugin_agent(name, num_slots, checkpoints, threshold, device, options, known=AGENT_NAMES)
     check_shipped_settings(name, device, options)
-    from ditaeval.agents.agents import build_agent
-
     return build_agent(name, num_slots, policy=checkpoints.get("policy"),
                        judge=checkpoints.get("judge"), threshold=threshold)
 
@@ -114,3 +116,40 @@ def check_frame_features(agent: str, world: World, scene_names: list[str]) -> No
             f"(resnet18_featuremap.hdf5) and {lacking[0]}"
             f"{f' (and {len(lacking) - 1} more)' if len(lacking) > 1 else ''} has none; "
             f"agents that run there: {others}")
+
+
+def build_agent(name: str, num_slots: int, policy=None, judge=None,
+                threshold: float = DEFAULT_THRESHOLD, box_rule: str | None = None):
+    """An ``Agent`` for ``num_slots`` slots.
+
+    policy / judge: a checkpoint path, a loaded ``PolicyCheckpoint`` / ``JudgeCheckpoint``,
+    or a network (``MjolnirO`` / ``Judge``; box rule then defaults to ``largest``).
+    box_rule: overrides the checkpoints' box rule (ablation). threshold: eq. 2's.
+    """
+    from ditaeval.agents.base import OracleAgent, RandomAgent
+
+    if name == "random":
+        return RandomAgent(num_slots)
+    if name == "oracle":
+        return OracleAgent(num_slots)
+    if name == "servo":  # judge: the servo's stop-threshold file (its stop rule)
+        from ditaeval.agents.servo.checkpoint import servo_agent
+
+        return servo_agent(num_slots, judge)
+    if name not in AGENT_NAMES:
+        raise DitaevalError(f"unknown agent {name!r}: use one of {', '.join(AGENT_NAMES)}")
+    if name in BASELINE_AGENTS:  # policy: a baseline checkpoint (or its path)
+        from ditaeval.agents.baselines.agent import baseline_agent
+
+        return baseline_agent(name, num_slots, policy, box_rule)
+    from ditaeval.agents.mjolnir.agent import OracleStopAgent, PolicyAgent, as_policy
+
+    model, encoder = as_policy(policy, box_rule)
+    if name == "mjolnir-o":
+        return PolicyAgent(num_slots, model, encoder)
+    if name == "mjolnir-o+oracle-stop":
+        return OracleStopAgent(num_slots, model, encoder)
+    from ditaeval.agents.judge.agent import DitaAgent, as_judge
+
+    judge_model, judge_encoder = as_judge(judge, model, box_rule)
+    return DitaAgent(num_slots, model, encoder, judge_model, judge_encoder, threshold)

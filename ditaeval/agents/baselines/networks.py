@@ -1,9 +1,9 @@
 """The paper's Table 1 baselines that read the frame map: Target-driven VN, Scene Prior and
-MJOLNIR-r (SAVN, Target-driven VN plus test-time adaptation, is in ``agents/savn.py``).
+MJOLNIR-r (SAVN, Target-driven VN plus test-time adaptation, is in ``agents/baselines/savn.py``).
 
 Layouts follow the originals (allenai/savn ``models/basemodel.py``, ``models/gcn.py``;
 cassieqiuyd/MJOLNIR ``models/mjolnir_r.py``), so their state dicts map onto these modules
-by renaming (``baseline_checkpoints.py``). For a frame map C x H x W (the ResNet-18 map
+by renaming (``baselines/checkpoint.py``). For a frame map C x H x W (the ResNet-18 map
 512 x 7 x 7 on AI2-THOR data, 16 x 4 x 4 on the built-in world):
 
 - Target-driven VN: relu(1x1 conv C -> 64) (``conv1``), dropout; the target embedding
@@ -39,8 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ditaeval.agents.detection_table import DetectionPartTable
-from ditaeval.agents.networks import (
+from ditaeval.agents.mjolnir.detection_table import DetectionPartTable
+from ditaeval.agents.mjolnir.networks import (
     ObjectGraph,
     in_invariant_blocks,
     linear,
@@ -48,7 +48,7 @@ from ditaeval.agents.networks import (
     pad_rows,
     propagate,
 )
-from ditaeval.agents.recurrence import lstm_over_rollout
+from ditaeval.agents.mjolnir.recurrence import lstm_over_rollout
 from ditaeval.errors import DitaevalError
 from ditaeval.world.offline import FEATURE_FILES
 from ditaeval.world.scene import NUM_ACTIONS, Scene

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ditaeval.agents.networks import MIN_INVARIANT_ROWS, ObjectGraph, weights_version
+from ditaeval.agents.mjolnir.networks import MIN_INVARIANT_ROWS, ObjectGraph, weights_version
 from ditaeval.world.scene import DONE, Scene
 
 

@@ -54,8 +54,8 @@ from ditaeval.agents.judge.training import STOP
 from ditaeval.agents.mjolnir.checkpoint import load_policy
 from ditaeval.agents.registry import resolve_checkpoints
 from ditaeval.evaluate.ablate_gamma import JudgeTraining, collect_effective_states, train_judge
+from ditaeval.evaluate.paired_tables import json_number
 from ditaeval.evaluate.stats import auc_score, expected_calibration_error, precision_recall
-from ditaeval.evaluate.sweep import json_number
 from ditaeval.io import atomic_write_json, atomic_write_text
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.scene import FRAME_SIZE, HORIZONS

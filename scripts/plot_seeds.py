@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.evaluate.failures import save_figure
-from ditaeval.evaluate.sweep import pyplot
+from ditaeval.evaluate.sweep_figures import pyplot
 from ditaeval.train.logs import validation_curves
 
 SEED_FOLDER = re.compile(r"seed-(\d+)")

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from ditaeval.agents.judge.stop_rules import AreaPairs, BoxCalibration, best_area_threshold, calibrate_box_thresholds
 from ditaeval.cli import app
-from ditaeval.evaluate.sweep import decision_rates
+from ditaeval.evaluate.paired_tables import decision_rates
 from ditaeval.world.classes import CLASS_INDEX
 
 ARMS = ["policy", "gate", "judge", "judge-argmax", "box-judge", "oracle-judge", "oracle-stop"]
@@ -124,7 +124,7 @@ def test_judge_arm_equals_ditaeval_run_and_reruns_are_byte_identical(ablation, t
 
 
 def test_an_interrupted_ablation_resumes_to_identical_files(ablation, tmp_path, monkeypatch):
-    from ditaeval.evaluate.sweep import CellStore
+    from ditaeval.evaluate.cells import CellStore
 
     common, out = ablation
     save = CellStore.save

@@ -13,7 +13,8 @@ import pytest
 
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.ablate_threshold import choose_best
-from ditaeval.evaluate.sweep import Cell, CellStore, parse_values, run_cells, value_label, with_reference
+from ditaeval.evaluate.cells import Cell, CellStore, run_cells
+from ditaeval.evaluate.sweep_values import parse_values, value_label, with_reference
 from ditaeval.io import read_jsonl
 
 

@@ -10,6 +10,7 @@ relative. The shared top-level modules (io, errors, cliutil and the package's ow
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import networkx as nx
@@ -223,3 +224,44 @@ def test_the_checks_see_a_planted_circle_and_a_family_import(tmp_path):
         "ditaeval/agents/base.py:1: ditaeval.agents.base imports the judge family",
         "ditaeval/agents/mjolnir/agent.py:2: ditaeval.agents.mjolnir.agent imports the judge family",
     ]
+
+
+# -- the Layering table of docs/ARCHITECTURE.md against the code ------------------------------------
+ARCHITECTURE = PACKAGE_ROOT.parent / "docs" / "ARCHITECTURE.md"
+
+
+def layering_table(text: str) -> dict[str, tuple[set[str], set[str]]]:
+    """layer -> (the layers its row allows, the modules it names in brackets, e.g.
+    ``evaluate.rollout``) from the Layering table."""
+    section = text.split("## Layering", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        found = re.match(r"\| `(\w+)/` \| (.*) \|$", line)
+        if found:
+            names = re.findall(r"`([\w.]+)`", found.group(2))
+            rows[found.group(1)] = ({n for n in names if n in LAYERS}, {n for n in names if "." in n})
+    return rows
+
+
+def imported_from_layers(root: Path, layer: str) -> set[str]:
+    """``other_layer.module`` for every module of another layer that ``layer``'s modules import."""
+    found = set()
+    for path in sorted((root / layer).rglob("*.py")):
+        for _, target, _ in imported_modules(path, root):
+            parts = target.split(".")
+            if layer_of(target) in LAYERS and parts[1] != layer and len(parts) > 2:
+                found.add(".".join(parts[1:3]))
+    return found
+
+
+def test_the_layering_table_says_what_the_code_imports():
+    table = layering_table(ARCHITECTURE.read_text(encoding="utf-8"))
+    assert set(table) == set(LAYERS), sorted(table)
+    for layer, (allowed, named) in table.items():
+        assert allowed == ALLOWED[layer], (layer, allowed)
+        imported = imported_from_layers(PACKAGE_ROOT, layer)
+        for other in {name.split(".")[0] for name in named}:
+            listed = {name for name in named if name.startswith(f"{other}.")}
+            used = {name for name in imported if name.startswith(f"{other}.")}
+            assert listed == used, (f"the {layer}/ row of the Layering table names {sorted(listed)}, "
+                                    f"the code imports {sorted(used)}")

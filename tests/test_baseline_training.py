@@ -81,7 +81,7 @@ def _collected(agent: str, cache_dir: Path, inner_lr: float | None = None):
     learner = build_learner(options, setup)
     if inner_lr is not None:  # large inner steps: the adaptation visibly changes the policy
         learner.policy.config = replace(learner.policy.config, inner_lr=inner_lr)
-    learner.envs.start(learner.envs.rows, learner.rng)
+    learner.episodes.start(learner.episodes.rows, learner.rng)
     rollouts = [trainer.collect_rollout(setup, learner, Counters(), config, False) for _ in range(2)]
     return trainer, learner, rollouts[-1]  # the second: its episodes began in the first
 

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate import engines
+from ditaeval.evaluate.cells import Cell, CellStore, run_cells
 from ditaeval.evaluate.engines import Engine
-from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
 from ditaeval.io import read_jsonl
 
 ray = pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')

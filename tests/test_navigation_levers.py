@@ -250,9 +250,9 @@ def test_the_levers_draw_long_and_mirrored_episodes(scene, reference_data, cache
     options = _options(reference_data, cache_dir, tmp_path,
                        SMOKE.with_overrides(long_horizon_share=1.0, mirror_share=0.5, num_envs=64))
     learner = build_learner(options, build_setup(options))
-    learner.envs.start(learner.envs.rows, learner.rng)
-    assert (learner.envs.env.max_steps == max_steps_for(scene.room)).all()  # the test horizon: 200
-    assert 0 < learner.envs.mirrored.sum() < 64
+    learner.episodes.start(learner.episodes.rows, learner.rng)
+    assert (learner.episodes.env.max_steps == max_steps_for(scene.room)).all()  # the test horizon: 200
+    assert 0 < learner.episodes.mirrored.sum() < 64
 
 
 def test_a_mirrored_rollout_sees_the_mirror_and_acts_in_it(reference_data, cache_dir, tmp_path):
@@ -263,12 +263,12 @@ def test_a_mirrored_rollout_sees_the_mirror_and_acts_in_it(reference_data, cache
     torch.manual_seed(0)
     setup = build_setup(options)
     learner = build_learner(options, setup)
-    learner.envs.start(learner.envs.rows, learner.rng)
+    learner.episodes.start(learner.episodes.rows, learner.rng)
     rollout = collect_rollout(setup, learner, Counters(), config, judge_active=False)
     table = setup.train_scenes[0].next_state
     turned = False
     for t in range(len(rollout.actions) - 1):
-        groups = learner.envs.env.groups(learner.envs.rows)
+        groups = learner.episodes.env.groups(learner.episodes.rows)
         _, plain, _ = encode(setup.encoder, groups, rollout.states[t], rollout.targets[t])
         seen = rollout.context[t].numpy()
         assert (seen == mirror_context(plain, np.ones(len(plain), bool))).all()
@@ -304,7 +304,7 @@ def test_a_feedback_rollout_reads_the_bit_after_a_failed_action(reference_data, 
     setup = build_setup(options)
     learner = build_learner(options, setup)
     assert learner.policy.embed_action.weight.shape == (10, 7)
-    learner.envs.start(learner.envs.rows, learner.rng)
+    learner.episodes.start(learner.episodes.rows, learner.rng)
     rollout = collect_rollout(setup, learner, Counters(), config, judge_active=False)
     failures = 0
     for t in range(1, len(rollout.actions)):

@@ -105,7 +105,7 @@ def test_savn_columns_split_into_blocks_and_join_back(cache_dir):
     torch.manual_seed(0)
     setup = build_setup(options)
     learner = build_learner(options, setup)
-    learner.envs.start(learner.envs.rows, learner.rng)
+    learner.episodes.start(learner.episodes.rows, learner.rng)
     collect_rollout(setup, learner, Counters(), SAVN_CONFIG, False)  # adaptations and windows to split
     forward = learner.forward
     assert forward.episodes.adaptations.any()

@@ -227,7 +227,7 @@ def test_replay_reproduces_the_collected_rollout(reference_data, cache_dir, tmp_
     torch.manual_seed(0)
     setup = build_setup(options)
     learner = build_learner(options, setup)
-    learner.envs.start(learner.envs.rows, learner.rng)
+    learner.episodes.start(learner.episodes.rows, learner.rng)
     rollout = collect_rollout(setup, learner, Counters(), config, judge_active=False)
     assert np.stack(rollout.dones).any()  # some episode ended inside the rollout
     columns = np.array([5, 0, 2])
@@ -253,7 +253,7 @@ def test_truncation_bootstrap_adds_the_discounted_value_where_the_step_limit_cut
         torch.manual_seed(0)
         setup = build_setup(options)
         learner = build_learner(options, setup)
-        learner.envs.start(learner.envs.rows, learner.rng)
+        learner.episodes.start(learner.episodes.rows, learner.rng)
         return collect_rollout(setup, learner, Counters(), config, judge_active=False), config
 
     plain, _ = rollout_of(False)

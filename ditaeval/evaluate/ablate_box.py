@@ -15,21 +15,11 @@ from ditaeval.agents.mjolnir.embeddings import embedding_hash
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder
 from ditaeval.agents.registry import resolve_checkpoints
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.cells import Cell, CellStore, run_cells, spec_identities
 from ditaeval.evaluate.failures import save_figure
-from ditaeval.evaluate.sweep import (
-    Cell,
-    CellStore,
-    SweepEpisodes,
-    SweepSetup,
-    bars_figure,
-    checkpoint_hashes,
-    json_number,
-    paired_table,
-    run_cells,
-    spec_identities,
-    table_markdown,
-    write_table_csv,
-)
+from ditaeval.evaluate.paired_tables import json_number, paired_table, table_markdown, write_table_csv
+from ditaeval.evaluate.sweep import SweepEpisodes, SweepSetup, checkpoint_hashes
+from ditaeval.evaluate.sweep_figures import bars_figure
 from ditaeval.io import atomic_write_json, atomic_write_text
 
 BOX_ROLES = ("largest", "mean")

@@ -75,7 +75,8 @@ def threshold_command(
 
     Every value runs on the same episodes; the one chosen on val is reported on test."""
     from ditaeval.evaluate.ablate_threshold import threshold_ablation
-    from ditaeval.evaluate.sweep import ablation_folder, parse_values
+    from ditaeval.evaluate.cells import ablation_folder
+    from ditaeval.evaluate.sweep_values import parse_values
 
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size,
                    engine=engine, address=address)
@@ -108,7 +109,7 @@ def box_command(
 
     Each policy as trained and with the other rule, on the same episodes."""
     from ditaeval.evaluate.ablate_box import box_ablation
-    from ditaeval.evaluate.sweep import ablation_folder
+    from ditaeval.evaluate.cells import ablation_folder
 
     setup = _setup(per_scene, seed, data_dir, world_seed, None, test_scenes, batch_size,
                    engine=engine, address=address)
@@ -155,7 +156,8 @@ def gamma_command(
     Only the judge, on cached effective states of the frozen policy; each is evaluated."""
     from ditaeval.agents.mjolnir.networks import AREA_SCALES
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
-    from ditaeval.evaluate.sweep import ablation_folder, parse_values
+    from ditaeval.evaluate.cells import ablation_folder
+    from ditaeval.evaluate.sweep_values import parse_values
 
     if area_scale not in AREA_SCALES:
         raise DitaevalError(f"--area-scale must be one of {', '.join(AREA_SCALES)} (got {area_scale!r})")
@@ -198,7 +200,7 @@ def judge_command(
     oracle-judge, oracle-stop, and each --arm), paired against judge, and the decomposition
     they imply."""
     from ditaeval.evaluate.ablate_judge import judge_ablation, parse_arms
-    from ditaeval.evaluate.sweep import ablation_folder
+    from ditaeval.evaluate.cells import ablation_folder
 
     plugin_arms = parse_arms(arms)
     setup = _setup(per_scene, seed, data_dir, world_seed, val_scenes, test_scenes, batch_size, train_scenes,

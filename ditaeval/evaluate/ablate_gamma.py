@@ -24,27 +24,14 @@ from ditaeval.agents.mjolnir.encoding import ObservationEncoder
 from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig
 from ditaeval.agents.registry import build_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.cells import Cell, CellStore, progress, run_cells, spec_identities
 from ditaeval.evaluate.failures import save_figure
+from ditaeval.evaluate.paired_tables import json_number, paired_table, table_markdown, write_table_csv
 from ditaeval.evaluate.rollout import evaluate_episodes
 from ditaeval.evaluate.stats import auc_score, expected_calibration_error, precision_recall, reliability_bins
-from ditaeval.evaluate.sweep import (
-    Cell,
-    CellStore,
-    SweepEpisodes,
-    SweepSetup,
-    checkpoint_hashes,
-    json_number,
-    paired_table,
-    percent_with_errors,
-    progress,
-    pyplot,
-    run_cells,
-    spec_identities,
-    table_markdown,
-    value_label,
-    with_reference,
-    write_table_csv,
-)
+from ditaeval.evaluate.sweep import SweepEpisodes, SweepSetup, checkpoint_hashes
+from ditaeval.evaluate.sweep_figures import percent_with_errors, pyplot
+from ditaeval.evaluate.sweep_values import value_label, with_reference
 from ditaeval.io import (
     atomic_write_bytes,
     atomic_write_json,

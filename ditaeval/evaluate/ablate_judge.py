@@ -54,10 +54,27 @@ from ditaeval.agents.mjolnir.embeddings import embedding_hash
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder
 from ditaeval.agents.registry import build_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.cells import (
+    Cell,
+    CellStore,
+    cell_path,
+    check_planned,
+    episode_identity,
+    read_cell,
+    run_cells,
+    spec_identities,
+)
 from ditaeval.evaluate.failures import save_figure
-from ditaeval.evaluate.formatting import fold
+from ditaeval.evaluate.formatting import fold, interval, per_thousand, percent
 from ditaeval.evaluate.method_runs import METRICS, scene_scores
 from ditaeval.evaluate.metrics import TABLE2_ROOMS, outcome_frame
+from ditaeval.evaluate.paired_tables import (
+    add_decision_rates,
+    json_number,
+    paired_table,
+    table_markdown,
+    write_table_csv,
+)
 from ditaeval.evaluate.stats import (
     DEFAULT_BOOTSTRAP_SEED,
     DEFAULT_RESAMPLES,
@@ -66,28 +83,8 @@ from ditaeval.evaluate.stats import (
     stratified_bootstrap,
     wilson_interval,
 )
-from ditaeval.evaluate.sweep import (
-    Cell,
-    CellStore,
-    SweepEpisodes,
-    SweepSetup,
-    add_decision_rates,
-    bars_figure,
-    cell_path,
-    check_planned,
-    checkpoint_hashes,
-    episode_identity,
-    interval,
-    json_number,
-    paired_table,
-    pct,
-    per_thousand,
-    read_cell,
-    run_cells,
-    spec_identities,
-    table_markdown,
-    write_table_csv,
-)
+from ditaeval.evaluate.sweep import SweepEpisodes, SweepSetup, checkpoint_hashes
+from ditaeval.evaluate.sweep_figures import bars_figure
 from ditaeval.evaluate.terminal import markdown_table, text_table
 from ditaeval.io import atomic_write_json, atomic_write_text
 from ditaeval.schema import INT, OBJECT, POSITIVE, TEXT, one_of, read_json
@@ -299,7 +296,7 @@ def room_columns(records: list[dict]) -> dict:
 
 
 def arm_table(by_arm: dict[str, list[dict]], resamples: int, bootstrap_seed: int) -> pd.DataFrame:
-    """``sweep.paired_table`` against ``judge`` plus fusion counts and SR per room."""
+    """``paired_tables.paired_table`` against ``judge`` plus fusion counts and SR per room."""
     table = add_decision_rates(paired_table(by_arm, REFERENCE, resamples, bootstrap_seed), by_arm, "fused")
     rooms = pd.DataFrame([room_columns(by_arm[arm]) for arm in table["setting"]], index=table.index)
     return pd.concat([table, rooms], axis=1)
@@ -368,7 +365,7 @@ def _count(number: int) -> str:
 
 
 def _points(row: dict, metric: str) -> str:
-    return f"{pct(row[metric])} {interval(row[f'{metric}_low'], row[f'{metric}_high'])}"
+    return f"{percent(row[metric])} {interval((row[f'{metric}_low'], row[f'{metric}_high']))}"
 
 
 def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> str:
@@ -488,7 +485,7 @@ SEED_HEADERS = ["term", "arms", "SR per seed", "SR mean [95% CI]", "SPL per seed
 def seed_decomposition_cells(rows: list[dict]) -> list[list[str]]:
     """``seed_decomposition``'s rows as cells under ``SEED_HEADERS`` (points)."""
     return [[row["term"], row["formula"], *(cell for metric in METRICS for cell in (
-        " ".join(pct(value) for value in row[f"{metric}_seeds"]), _points(row, metric)))] for row in rows]
+        " ".join(percent(value) for value in row[f"{metric}_seeds"]), _points(row, metric)))] for row in rows]
 
 
 def seed_decomposition_note(seeds: int, resamples: int, seed: int) -> str:

@@ -8,35 +8,26 @@ import pandas as pd
 
 from ditaeval.agents.judge.control import DEFAULT_THRESHOLD
 from ditaeval.agents.registry import make_agent, resolve_checkpoints
+from ditaeval.evaluate.cells import Cell, CellStore, run_cells, spec_identities
 from ditaeval.evaluate.failures import save_figure
-from ditaeval.evaluate.sweep import (
-    Cell,
-    CellStore,
-    SweepEpisodes,
-    SweepSetup,
+from ditaeval.evaluate.formatting import interval, per_thousand, percent
+from ditaeval.evaluate.paired_tables import (
     add_decision_rates,
-    checkpoint_hashes,
-    interval,
     json_number,
     none_to_nan,
     paired_table,
-    pct,
-    per_thousand,
-    percent_with_errors,
-    pyplot,
-    run_cells,
-    spec_identities,
     table_markdown,
-    value_label,
-    with_reference,
     write_table_csv,
 )
+from ditaeval.evaluate.sweep import SweepEpisodes, SweepSetup, checkpoint_hashes
+from ditaeval.evaluate.sweep_figures import percent_with_errors, pyplot
+from ditaeval.evaluate.sweep_values import value_label, with_reference
 from ditaeval.io import atomic_write_json, atomic_write_text
 
 REFERENCE_THRESHOLD = DEFAULT_THRESHOLD  # the paper's 1.5: the reference of the paired tests
 SPLITS = ("val", "test")
 FUSION_COLUMNS = (("fused / 1000 steps", lambda row: per_thousand(row["fused_per_1000_steps"])),
-                  ("ended by fusion (%)", lambda row: pct(row["fused_per_episode"])))
+                  ("ended by fusion (%)", lambda row: percent(row["fused_per_episode"])))
 
 
 def choose_best(rows: pd.DataFrame, reference: float = REFERENCE_THRESHOLD) -> float:
@@ -120,11 +111,11 @@ def threshold_markdown(tables: dict[str, pd.DataFrame], report: dict) -> str:
              "Percent, 95% intervals (SR: Wilson; SPL: bootstrap over scenes, then episodes). "
              "`fused / 1000 steps`: how often the fusion rule fired (decision `fused`); "
              "`ended by fusion`: the share of episodes it ended (it takes Done).", "",
-             f"**Chosen on val: threshold {best:g}.** On test it gives SR {pct(at_best['sr'])} "
-             f"{interval(none_to_nan(at_best['sr_low']), none_to_nan(at_best['sr_high']))}, "
-             f"SPL {pct(at_best['spl'])} "
-             f"{interval(none_to_nan(at_best['spl_low']), none_to_nan(at_best['spl_high']))}"
-             f" (n={at_best['n']}); at 1.5: SR {pct(at_ref['sr'])}, SPL {pct(at_ref['spl'])}.", ""]
+             f"**Chosen on val: threshold {best:g}.** On test it gives SR {percent(at_best['sr'])} "
+             f"{interval((none_to_nan(at_best['sr_low']), none_to_nan(at_best['sr_high'])))}, "
+             f"SPL {percent(at_best['spl'])} "
+             f"{interval((none_to_nan(at_best['spl_low']), none_to_nan(at_best['spl_high'])))}"
+             f" (n={at_best['n']}); at 1.5: SR {percent(at_ref['sr'])}, SPL {percent(at_ref['spl'])}.", ""]
     for split, table in tables.items():
         lines += [f"## {split}", "", table_markdown(table.assign(setting=table["threshold"].map(
             value_label)), "threshold", value_label(REFERENCE_THRESHOLD), FUSION_COLUMNS), ""]

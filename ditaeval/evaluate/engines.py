@@ -2,7 +2,7 @@
 tasks (``ray``, the optional extra ``pip install -e ".[ray]"``), one task per cell.
 
 Both engines hand each finished cell's records to the same callback, which writes the
-cell through the sweep's resumable store (``sweep.CellStore``) in the driver, so the files
+cell through the sweep's resumable store (``cells.CellStore``) in the driver, so the files
 are the same bytes whichever engine made them, and a rerun reuses every finished cell.
 
 Ray: without an address a local instance is started with this machine's CPUs (and shut

@@ -57,6 +57,7 @@ import pandas as pd
 
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.action_mix import blocked_moves, episode_motion, first_sight, mix_cells
+from ditaeval.evaluate.formatting import percent
 from ditaeval.evaluate.run_folder import validate_record
 from ditaeval.evaluate.terminal import markdown_table
 from ditaeval.io import atomic_write_bytes, atomic_write_text
@@ -222,7 +223,7 @@ def category_cells(counts: pd.DataFrame, agent: str) -> tuple[list[str], list[li
     The markdown page and the terminal print the same cells."""
     part = counts[counts["agent"] == agent]
     rooms = list(dict.fromkeys(part["room"]))
-    cell = {(row["room"], row["category"]): f"{row['count']} ({100 * row['share']:.1f}%)"
+    cell = {(row["room"], row["category"]): f"{row['count']} ({percent(row['share'])}%)"
             for row in part.to_dict("records")}
     rows = [[category, *(cell[(room, category)] for room in rooms)] for category in FAILURE_CATEGORIES]
     return ["category", *(ROOM_LABELS.get(room, room) for room in rooms)], rows

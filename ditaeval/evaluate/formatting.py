@@ -8,6 +8,7 @@ that are folded only at spaces, so no number is ever split over two lines.
 
 from __future__ import annotations
 
+import math
 import shutil
 import textwrap
 
@@ -16,14 +17,19 @@ from ditaeval.world.classes import ROOM_LABELS
 TERMINAL_WIDTH = 80
 
 
+def _missing(value) -> bool:
+    """None (nothing to measure) or NaN (a statistic of no episodes)."""
+    return value is None or (isinstance(value, float) and math.isnan(value))
+
+
 def percent(value: float | None) -> str:
-    """``0.575`` -> ``57.5``; ``None`` (no episodes) -> ``-``."""
-    return "-" if value is None else f"{100 * value:.1f}"
+    """``0.575`` -> ``57.5``; ``None`` or NaN (no episodes) -> ``-``."""
+    return "-" if _missing(value) else f"{100 * value:.1f}"
 
 
 def interval(bounds) -> str:
-    """``[0.544, 0.605]`` -> ``[54.4, 60.5]`` (``-`` when there is none)."""
-    if bounds is None or bounds[0] is None:
+    """``[0.544, 0.605]`` -> ``[54.4, 60.5]`` (``-`` when there is none: None or NaN bounds)."""
+    if bounds is None or _missing(bounds[0]):
         return "-"
     return f"[{100 * bounds[0]:.1f}, {100 * bounds[1]:.1f}]"
 
@@ -38,9 +44,15 @@ def signed_interval(difference: float, low: float, high: float) -> str:
     return f"{100 * difference:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}]"
 
 
-def p_value(p: float) -> str:
-    """Two significant digits, in the e-notation Python gives small values (``3e-06``)."""
-    return f"{p:.2g}"
+def p_value(p: float, digits: int = 2) -> str:
+    """``digits`` significant digits, in the e-notation Python gives small values (``3e-06``);
+    ``-`` for NaN (no test: the reference row)."""
+    return "-" if _missing(p) else f"{p:.{digits}g}"
+
+
+def per_thousand(value: float) -> str:
+    """A rate per 1000 steps with one decimal; ``-`` for NaN."""
+    return "-" if _missing(value) else f"{value:.1f}"
 
 
 def terminal_width() -> int:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.formatting import interval, percent
 from ditaeval.evaluate.metrics import outcome_frame
 from ditaeval.evaluate.run_folder import Run, load_run, world_difference
 from ditaeval.evaluate.stats import (
@@ -31,7 +32,6 @@ from ditaeval.evaluate.stats import (
     probability_of_improvement,
     stratified_bootstrap,
 )
-from ditaeval.evaluate.sweep import interval, pct
 
 SPEC_FIELDS = ("scene", "room", "target", "index", "start", "optimal_length", "max_steps", "seed")
 """What makes two records the same episode (besides the key)."""
@@ -158,7 +158,7 @@ def _with_interval(estimate: dict, scale: float = 100.0) -> str:
     """``{value, low, high}`` of a fraction: percent (scale 100) or a probability (scale 1)."""
     if scale == 1.0:
         return f"{estimate['value']:.2f} [{estimate['low']:.2f}, {estimate['high']:.2f}]"
-    return f"{pct(estimate['value'])} {interval(estimate['low'], estimate['high'])}"
+    return f"{percent(estimate['value'])} {interval((estimate['low'], estimate['high']))}"
 
 
 def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
@@ -171,7 +171,7 @@ def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
     for summary in summaries:
         cells = [summary["method"], str(len(summary["runs"]))]
         for metric in METRICS:
-            cells += [" ".join(pct(run[metric]) for run in summary["runs"]),
+            cells += [" ".join(percent(run[metric]) for run in summary["runs"]),
                       *(_with_interval(summary[metric][name]) for name in ESTIMATORS)]
         rows.append(cells)
     return headers, rows

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from ditaeval.evaluate.formatting import interval, percent
 from ditaeval.evaluate.stats import (
     CONFIDENCE,
     DEFAULT_BOOTSTRAP_SEED,
@@ -109,16 +110,6 @@ def summarize(records: list[dict], resamples: int = DEFAULT_RESAMPLES,
 
 
 # -- tables ------------------------------------------------------------------------------------
-def _pct(value: float | None) -> str:
-    return "-" if value is None else f"{100 * value:.1f}"
-
-
-def _ci(interval: list) -> str:
-    if interval[0] is None:
-        return "-"
-    return f"[{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
-
-
 def _md_row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
@@ -132,8 +123,8 @@ def table1_markdown(summaries: list[dict]) -> str:
         cells = [str(summary["agent"])]
         for group in ("all", long_key):
             m = summary[group]
-            cells += [f"{_pct(m['sr'])} {_ci(m['sr_ci'])} (n={m['n']})",
-                      f"{_pct(m['spl'])} {_ci(m['spl_ci'])} (n={m['n']})"]
+            cells += [f"{percent(m['sr'])} {interval(m['sr_ci'])} (n={m['n']})",
+                      f"{percent(m['spl'])} {interval(m['spl_ci'])} (n={m['n']})"]
         lines.append(_md_row(cells))
     return "\n".join(lines) + "\n"
 
@@ -153,11 +144,11 @@ def table2_markdown(summaries: list[dict]) -> str:
             if m is None:
                 cells += ["-", "-"]
                 continue
-            cells += [f"{_pct(m['sr'])} {_ci(m['sr_ci'])} (n={m['n']})",
-                      f"{_pct(m['spl'])} {_ci(m['spl_ci'])} (n={m['n']})"]
+            cells += [f"{percent(m['sr'])} {interval(m['sr_ci'])} (n={m['n']})",
+                      f"{percent(m['spl'])} {interval(m['spl_ci'])} (n={m['n']})"]
         average = summary["room_average"]
         rooms_note = f"({average['rooms']} room{'s' if average['rooms'] != 1 else ''})"
-        cells += [f"{_pct(average['sr'])} {rooms_note}", f"{_pct(average['spl'])} {rooms_note}"]
+        cells += [f"{percent(average['sr'])} {rooms_note}", f"{percent(average['spl'])} {rooms_note}"]
         lines.append(_md_row(cells))
     return "\n".join(lines) + "\n"
 
@@ -170,7 +161,8 @@ def _termination_groups(summary: dict) -> list[tuple[str, dict]]:
 
 
 def _percent(value: float | None) -> str:
-    return "-" if value is None else f"{_pct(value)}%"
+    """A share with its percent sign: ``0.25`` -> ``25.0%``."""
+    return "-" if value is None else f"{percent(value)}%"
 
 
 def _count_share(section: dict) -> str:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.formatting import fold, signed_interval
+from ditaeval.evaluate.formatting import fold, interval, p_value, percent, signed_interval
 from ditaeval.evaluate.method_runs import (
     SPEC_FIELDS,
     Method,
@@ -120,9 +120,9 @@ def _difference(diff: dict) -> str:
 
 def compare_cells(comparison: dict) -> list[list[str]]:
     """The cells of ``compare_runs``' rows under ``COMPARE_HEADERS``."""
-    return [[row["group"], str(row["n"]), f"{100 * row['sr_a']:.1f}", f"{100 * row['sr_b']:.1f}",
+    return [[row["group"], str(row["n"]), percent(row["sr_a"]), percent(row["sr_b"]),
              _difference(row["sr_diff"]), f"{row['mcnemar']['a_only']} / {row['mcnemar']['b_only']}",
-             f"{row['mcnemar']['p_value']:.4g}", f"{100 * row['spl_a']:.1f}", f"{100 * row['spl_b']:.1f}",
+             p_value(row["mcnemar"]["p_value"], 4), percent(row["spl_a"]), percent(row["spl_b"]),
              _difference(row["spl_diff"])] for row in comparison["rows"]]
 
 
@@ -176,9 +176,9 @@ def compare_methods(a: Method, b: Method) -> dict:
 
 
 def _pair_cells(comparison: dict) -> list[list[str]]:
-    return [[pair["label"], str(pair["n"]), f"{100 * pair['sr_a']:.1f}", f"{100 * pair['sr_b']:.1f}",
+    return [[pair["label"], str(pair["n"]), percent(pair["sr_a"]), percent(pair["sr_b"]),
              _difference(pair["sr_diff"]), f"{pair['mcnemar']['a_only']} / {pair['mcnemar']['b_only']}",
-             f"{pair['mcnemar']['p_value']:.4g}", f"{pair['holm_p']:.4g}", _difference(pair["spl_diff"])]
+             p_value(pair["mcnemar"]["p_value"], 4), p_value(pair["holm_p"], 4), _difference(pair["spl_diff"])]
             for pair in comparison["pairs"]]
 
 
@@ -294,7 +294,7 @@ def write_report(run_dir: Path, out: Path) -> Path:
         lines.append(f"- {kind} checkpoint: `{checkpoint.path}` (sha256 {checkpoint.sha256[:12]})")
     overall = summary["all"]
     lines += [f"- mean episode length {overall['mean_length']:.2f} steps; "
-              f"{100 * overall['done_share']:.1f}% of episodes ended by Done", "",
+              f"{percent(overall['done_share'])}% of episodes ended by Done", "",
               "Percent. SR intervals: Wilson 95%; SPL intervals: 95% bootstrap over scenes, then "
               "episodes within scenes; n = episodes.", "",
               "## Table 1", "", table1_markdown([summary]),
@@ -304,10 +304,8 @@ def write_report(run_dir: Path, out: Path) -> Path:
               "## By target", "", "| target | n | SR [95% CI] | SPL [95% CI] | mean length |",
               "|---|---:|---:|---:|---:|"]
     for target, m in summary["per_target"].items():
-        lines.append(f"| {target} | {m['n']} | {100 * m['sr']:.1f} [{100 * m['sr_ci'][0]:.1f}, "
-                     f"{100 * m['sr_ci'][1]:.1f}] | {100 * m['spl']:.1f} "
-                     f"[{100 * m['spl_ci'][0]:.1f}, {100 * m['spl_ci'][1]:.1f}] "
-                     f"| {m['mean_length']:.1f} |")
+        lines.append(f"| {target} | {m['n']} | {percent(m['sr'])} {interval(m['sr_ci'])} | "
+                     f"{percent(m['spl'])} {interval(m['spl_ci'])} | {m['mean_length']:.1f} |")
     lines += ["", "## Termination", "", TERMINATION_NOTE, "", termination_markdown([summary]),
               "Each episode in one category (the first that applies, in this order):", "",
               termination_categories_markdown(summary)]

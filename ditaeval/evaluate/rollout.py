@@ -23,7 +23,7 @@ from ditaeval.agents.base import DECISIONS, UNIFORMS_PER_STEP, Agent, StepResult
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import CLASS_INDEX
 from ditaeval.world.episodes import EpisodeSpec
-from ditaeval.world.scene import DONE, NUM_ACTIONS, Scene
+from ditaeval.world.scene import DONE, Scene
 from ditaeval.world.source import World
 from ditaeval.world.vector_env import Transition, VectorEnv
 
@@ -38,16 +38,15 @@ def _probability(value: float) -> float | None:
 def episode_record(spec: EpisodeSpec, agent_name: str, scene: Scene, states: np.ndarray,
                    actions: np.ndarray, p_lambda: np.ndarray, p_d: np.ndarray,
                    decisions: np.ndarray, policy_actions: np.ndarray, detected: np.ndarray,
-                   visible: np.ndarray, final_state: int) -> dict:
+                   visible: np.ndarray, final_state: int, success: bool) -> dict:
     """The episode record of docs/ARCHITECTURE.md from per-step arrays of length ``length``.
 
-    states: state ids before each action; the episode succeeded iff its last action is
-    Done and the target was visible at that state.
+    states: state ids before each action; success: the last step's ``Transition.success``
+    (Done with the target visible).
     """
     keys = scene.state_keys
     length = len(actions)
     ended_by_done = length > 0 and int(actions[-1]) == DONE
-    success = bool(ended_by_done and visible[-1])
     steps = [
         {"t": t, "state": keys[s], "action": a, "p_lambda": _probability(pl),
          "p_d": _probability(pd), "decision": DECISIONS[d], "policy_action": pa,
@@ -173,20 +172,18 @@ def evaluate_episodes(world: World, specs: list[EpisodeSpec], agent: Agent, batc
 
         running = np.flatnonzero(episode >= 0)
         result = agent.act(running, env.state[running], traces.uniforms[running, env.steps[running]])
-        action = np.asarray(result.action, dtype=np.int64)
-        if action.min() < 0 or action.max() >= NUM_ACTIONS:
-            raise ValueError(f"agent {agent.name} returned an action outside 0..{NUM_ACTIONS - 1}")
-        transition = env.step(running, action)
+        transition = env.step(running, np.asarray(result.action, dtype=np.int64))  # checks the actions
         traces.add(running, result, transition)
 
-        for slot in running[transition.done].tolist():
+        for slot, success in zip(running[transition.done].tolist(), transition.success[transition.done].tolist(),
+                                 strict=True):
             position = int(episode[slot])
             columns = traces.episode(slot, int(env.steps[slot]))
             records[position] = episode_record(
                 specs[position], agent.name, env.scenes_of([slot])[0], columns["state"],
                 columns["action"], columns["p_lambda"], columns["p_d"], columns["decision"],
                 columns["policy_action"], columns["detected"], columns["visible"],
-                final_state=int(env.state[slot]))
+                final_state=int(env.state[slot]), success=success)
             if on_finished is not None:
                 on_finished(records[position])
             episode[slot] = -1
@@ -212,6 +209,7 @@ def evaluate_episodes_reference(world: World, specs: list[EpisodeSpec], agent: A
         current = scene.state_id(spec.start)
         columns = {name: [] for name in ("state", "action", "p_lambda", "p_d", "decision",
                                          "policy_action", "detected", "visible")}
+        success = False
         for t in range(spec.max_steps):
             result = agent.act(slot, np.array([current]), uniforms[t: t + 1])
             action = int(result.action[0])
@@ -223,6 +221,7 @@ def evaluate_episodes_reference(world: World, specs: list[EpisodeSpec], agent: A
                                 ("detected", bool(scene.detected[current, target])),
                                 ("visible", bool(scene.visible_class[current, target]))):
                 columns[name].append(value)
+            success = action == DONE and bool(scene.visible_class[current, target])  # as the env rules
             current = int(scene.next_state[current, action])
             if action == DONE:
                 break
@@ -230,7 +229,7 @@ def evaluate_episodes_reference(world: World, specs: list[EpisodeSpec], agent: A
         record = episode_record(spec, agent.name, scene, arrays["state"], arrays["action"],
                                 arrays["p_lambda"], arrays["p_d"], arrays["decision"],
                                 arrays["policy_action"], arrays["detected"], arrays["visible"],
-                                final_state=current)
+                                final_state=current, success=success)
         if on_record is not None:
             on_record(record)
         records.append(record)

@@ -49,7 +49,7 @@ from ditaeval.train.rewards import RewardConfig, parent_vector, step_rewards
 from ditaeval.world.build import build_missing
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES
 from ditaeval.world.episodes import DEFAULT_PER_SCENE, EpisodeSpec, sample_episodes
-from ditaeval.world.scene import DONE, NUM_ACTIONS
+from ditaeval.world.scene import NUM_ACTIONS
 from ditaeval.world.source import World
 from ditaeval.world.vector_env import VectorEnv
 
@@ -191,8 +191,7 @@ class Navigation:
         self.previous_action[slots] = actions
         self.failed[slots] = transition.failed
         self.success[slots] = transition.success
-        terminated = actions == DONE
-        return reward, terminated, transition.done & ~terminated
+        return reward, transition.done & ~transition.truncated, transition.truncated
 
     def _target_area(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         area = np.empty(len(slots), dtype=np.float32)

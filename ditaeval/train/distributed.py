@@ -112,26 +112,27 @@ class Workers:
             return learner
         end = self.first + self.width
         forward = learner.forward.block(self.first, end)  # SAVN: every column's own adaptation
-        return dataclasses.replace(learner, envs=BlockEpisodes(learner.envs, self), forward=forward,
+        return dataclasses.replace(learner, episodes=BlockEpisodes(learner.episodes, self), forward=forward,
                                    hidden=tuple(t[self.first:end].clone() for t in learner.hidden),
                                    prev_probs=learner.prev_probs[self.first:end].clone())
 
-    def whole(self, learner: Learner) -> Learner:
+    def gathered_learner(self, learner: Learner) -> Learner:
         """``learner`` with every process's columns, as one process holds them (for the
         resume state); every rank must call it."""
         if self.size == 1:
             return learner
-        envs, forward = learner.envs, learner.forward
+        episodes, forward = learner.episodes, learner.forward
         # SAVN's forward keeps every column's own adaptation: gathered too.
-        parts = self._gather_objects((envs.state_dict(), learner.hidden[0].cpu(), learner.hidden[1].cpu(),
+        parts = self._gather_objects((episodes.state_dict(), learner.hidden[0].cpu(), learner.hidden[1].cpu(),
                                       learner.prev_probs.cpu(), forward.cpu_state()))
-        whole_envs = TrainingEpisodes(envs.env.scenes, envs.parents, self.num_envs, envs.rules)
-        whole_envs.load_state_dict({name: torch.cat([part[0][name] for part in parts])
+        whole_episodes = TrainingEpisodes(episodes.env.scenes, episodes.parents, self.num_envs, episodes.rules)
+        whole_episodes.load_state_dict({name: torch.cat([part[0][name] for part in parts])
                                     for name in parts[0][0]})
         device = learner.prev_probs.device
         h, c, prev_probs = (torch.cat([part[i] for part in parts]).to(device) for i in (1, 2, 3))
         forward = forward.joined([part[4] for part in parts])
-        return dataclasses.replace(learner, envs=whole_envs, forward=forward, hidden=(h, c), prev_probs=prev_probs)
+        return dataclasses.replace(learner, episodes=whole_episodes, forward=forward, hidden=(h, c),
+                                   prev_probs=prev_probs)
 
     # -- the rollout --------------------------------------------------------------------------
     def every_rank_rows(self, rows: np.ndarray) -> np.ndarray:
@@ -142,7 +143,7 @@ class Workers:
         dist.all_gather(parts, mine.to(self.device))
         return np.flatnonzero(torch.cat(parts).cpu().numpy())
 
-    def combined(self, rollout, counters: Counters):
+    def gathered_rollout(self, rollout, counters: Counters):
         """The rollout with every rank's finished episodes and judge samples, in the single
         process's order, and ``counters`` made global; the steps stay this rank's."""
         if self.size == 1:
@@ -175,7 +176,7 @@ class Workers:
                                    judge_samples=judge_samples)
 
     # -- the update ---------------------------------------------------------------------------
-    def own(self, columns: np.ndarray) -> np.ndarray:
+    def local_columns(self, columns: np.ndarray) -> np.ndarray:
         """The local indices of the global ``columns`` this process steps, in their order."""
         if self.size == 1:
             return columns

@@ -1,7 +1,7 @@
 """``ditaeval sweep train``: the same training once per seed, each seed a cell of a sweep.
 
 The cells run on the sweep engines of ``evaluate/engines.py`` (here in turn, or one Ray
-task per seed) and are stored by ``evaluate/sweep.CellStore``: ``cells/seed=K.jsonl`` holds
+task per seed) and are stored by ``evaluate/cells.CellStore``: ``cells/seed=K.jsonl`` holds
 the seed's summary once its training finished, ``seed-K/`` its checkpoints and logs. A rerun
 skips finished seeds, resumes a seed stopped mid-way from its ``resume.pt`` and restarts
 one stopped before its first validation. ``train_sweep.md`` / ``.csv``: best and last
@@ -20,8 +20,8 @@ import pandas as pd
 from scipy import stats
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.cells import Cell, CellStore, run_cells
 from ditaeval.evaluate.engines import LOCAL, Engine
-from ditaeval.evaluate.sweep import Cell, CellStore, run_cells
 from ditaeval.io import SWEEP, atomic_write_text, check_output_folder, read_jsonl
 from ditaeval.schema import COUNT, FRACTION, INT, OBJECT, TEXT, field_problem, is_fraction, read_json
 from ditaeval.train.resume import RESUME_FILE

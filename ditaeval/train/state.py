@@ -91,7 +91,7 @@ class Learner:
     policy: MjolnirO | TargetDrivenVN
     forward: PolicyForward | BaselineForward | SavnForward
     optimizer: torch.optim.Optimizer
-    envs: TrainingEpisodes
+    episodes: TrainingEpisodes  # the training episodes of the columns; .env their VectorEnv
     hidden: tuple[torch.Tensor, torch.Tensor]
     prev_probs: torch.Tensor
     rng: np.random.Generator
@@ -169,7 +169,7 @@ def build_learner(options: TrainOptions, setup: Setup) -> Learner:
                                  lr=config.learning_rate, amsgrad=config.amsgrad)
     learner = Learner(
         policy=policy, forward=forward, optimizer=optimizer,
-        envs=TrainingEpisodes(setup.train_scenes, parent_table(setup.prior, setup.train_scenes),
+        episodes=TrainingEpisodes(setup.train_scenes, parent_table(setup.prior, setup.train_scenes),
                               config.num_envs, EpisodeRules.of(config)),
         hidden=tuple(t.to(device) for t in policy.initial_state(config.num_envs)),
         prev_probs=torch.zeros(config.num_envs, NUM_ACTIONS + int(config.action_feedback), device=device),
@@ -273,7 +273,7 @@ def resume_payload(options: TrainOptions, setup: Setup, learner: Learner, counte
     init_from = setup.init_from
     payload = {"world": json.dumps(world_record(options, setup)),
                "policy": learner.policy.state_dict(), "optimizer": learner.optimizer.state_dict(),
-               "envs": learner.envs.state_dict(), "h": learner.hidden[0].cpu(),
+               "envs": learner.episodes.state_dict(), "h": learner.hidden[0].cpu(),
                "c": learner.hidden[1].cpu(), "prev_probs": learner.prev_probs.cpu(),
                "rng": json.dumps(learner.rng.bit_generator.state),
                "counters": json.dumps(asdict(counters)), "validations": json.dumps(validations),
@@ -328,7 +328,7 @@ def restore(options: TrainOptions, setup: Setup, learner: Learner, device: torch
         learner.buffer.load_state(state["judge_buffer"])
     if isinstance(learner.forward, SavnForward):
         learner.forward.load_state(state["savn"])
-    learner.envs.load_state_dict(state["envs"])
+    learner.episodes.load_state_dict(state["envs"])
     learner.hidden = (state["h"].to(device), state["c"].to(device))
     learner.prev_probs = state["prev_probs"].to(device)
     learner.rng.bit_generator.state = json.loads(state["rng"])

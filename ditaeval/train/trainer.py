@@ -87,7 +87,6 @@ from ditaeval.train.state import (
     warm_start,
 )
 from ditaeval.train.validation import checkpoint_metadata, save_checkpoint, validate
-from ditaeval.world.scene import DONE
 from ditaeval.world.vector_env import Transition
 
 TRAIN_THREADS = 1  # a fixed thread count: results must not depend on the machine's cores
@@ -148,18 +147,18 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
     """
     learner.forward.new_weights()
     rollout = Rollout(h0=learner.hidden[0], c0=learner.hidden[1])
-    envs, env, device = learner.envs, learner.envs.env, setup.device
-    rows = envs.rows
+    episodes, env, device = learner.episodes, learner.episodes.env, setup.device
+    rows = episodes.rows
     for _ in range(config.rollout_steps):
         groups = env.groups(rows)
         states, targets = env.state.copy(), env.target.copy()
-        detection, context, target_detected = observe(setup, envs.mirrored, groups, states, targets)
+        detection, context, target_detected = observe(setup, episodes.mirrored, groups, states, targets)
         detection_t, context_t = torch.from_numpy(detection).to(device), torch.from_numpy(context).to(device)
         logits, value, learner.hidden = learner.forward.step(groups, states, targets, detection_t, context_t,
                                                              learner.prev_probs, learner.hidden)
         log_prob_all = F.log_softmax(logits, dim=1)
         probs = log_prob_all.exp()
-        actions = sample_categorical(probs.cpu().numpy(), envs.action_uniforms(learner.rng))
+        actions = sample_categorical(probs.cpu().numpy(), episodes.action_uniforms(learner.rng))
         rollout.scene_index.append(env.scene_index.copy())
         rollout.states.append(states)
         rollout.targets.append(targets)
@@ -171,20 +170,20 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
                                  .squeeze(1))
         rollout.values.append(value.squeeze(1))
 
-        transition = env.step(rows, scene_actions(actions, envs.mirrored))  # a mirror's turns swapped
+        transition = env.step(rows, scene_actions(actions, episodes.mirrored))  # a mirror's turns swapped
         learner.forward.end_step(transition.done)  # SAVN: inner steps, restarts
         area = next_area = None
         if config.dita_shaping:  # the target's box area share (context column 3), before and after
             _, next_context, _ = encode(setup.encoder, groups, transition.next_state, targets)
             area, next_area = context[rows, targets, 3], next_context[rows, targets, 3]
         reward = step_rewards(transition.action, states, transition.next_state, transition.success,
-                              transition.visible_next, envs.parent_probs, envs.seen_parents,
+                              transition.visible_next, episodes.parent_probs, episodes.seen_parents,
                               setup.rewards, area, next_area)
         if judge_active:
             _collect_judge_samples(setup, rollout, groups, states, targets, actions, target_detected,
                                    reward, learner.judge.config, counters, config)
 
-        envs.returns += reward
+        episodes.returns += reward
         next_input = previous_action_input(probs, transition.failed if config.action_feedback else None)
         rollout.rewards.append(reward + _truncation_bootstrap(setup, learner, transition, targets, next_input,
                                                                config))
@@ -193,11 +192,11 @@ def collect_rollout(setup: Setup, learner: Learner, counters: Counters, config: 
         learner.prev_probs = next_input
         finished = np.flatnonzero(transition.done)
         if len(finished):
-            rollout.finished_returns.extend(envs.returns[finished].tolist())
+            rollout.finished_returns.extend(episodes.returns[finished].tolist())
             rollout.finished_success.extend(transition.success[finished].tolist())
             rollout.finished_lengths.extend(env.steps[finished].tolist())
             counters.episodes += len(finished)
-        envs.start(finished, learner.rng)  # at every step: with several processes, so do the others
+        episodes.start(finished, learner.rng)  # at every step: with several processes, so do the others
         if len(finished):
             keep = torch.from_numpy(~transition.done).to(device=device, dtype=torch.float32)[:, None]
             learner.hidden = (learner.hidden[0] * keep, learner.hidden[1] * keep)
@@ -223,13 +222,13 @@ def _truncation_bootstrap(setup: Setup, learner: Learner, transition: Transition
     the previous-action input [B, ...] the next step would read.
     """
     extra = np.zeros(len(transition.done), dtype=np.float32)
-    cut = np.flatnonzero(transition.done & (transition.action != DONE))
+    cut = np.flatnonzero(transition.truncated)
     if not config.bootstrap_truncated or not len(cut):
         return extra
-    env, device = learner.envs.env, setup.device
+    env, device = learner.episodes.env, setup.device
     groups = env.groups(cut)
     states = transition.next_state[cut]
-    detection, context, _ = observe(setup, learner.envs.mirrored[cut], groups, states, targets[cut])
+    detection, context, _ = observe(setup, learner.episodes.mirrored[cut], groups, states, targets[cut])
     index = torch.from_numpy(cut).to(device)
     _, value, _ = learner.forward.step(groups, states, targets[cut], torch.from_numpy(detection).to(device),
                                        torch.from_numpy(context).to(device), next_input[index],
@@ -261,9 +260,9 @@ def _collect_judge_samples(setup: Setup, rollout: Rollout, groups: Groups, state
 @torch.no_grad()
 def bootstrap_value(setup: Setup, learner: Learner) -> torch.Tensor:
     """The critic's value [B] of the states after the rollout."""
-    env, rows = learner.envs.env, learner.envs.rows
+    env, rows = learner.episodes.env, learner.episodes.rows
     groups = env.groups(rows)
-    detection, context, _ = observe(setup, learner.envs.mirrored, groups, env.state, env.target)
+    detection, context, _ = observe(setup, learner.episodes.mirrored, groups, env.state, env.target)
     _, value, _ = learner.forward.step(groups, env.state, env.target, torch.from_numpy(detection).to(setup.device),
                                        torch.from_numpy(context).to(setup.device),
                                        learner.prev_probs, learner.hidden)
@@ -275,7 +274,7 @@ def replay(learner: Learner, rollout: Rollout, columns: np.ndarray) -> tuple[tor
     """The rollout's steps for the episodes ``columns`` (int [b]) under the current weights,
     with gradients: log-probabilities [T, b, 6] and values [T, b] (the network's forward's
     ``replay``: all rows' inputs at once, the LSTM's recurrence step by step)."""
-    logits, values = learner.forward.replay(rollout, columns, learner.envs.env.scenes)
+    logits, values = learner.forward.replay(rollout, columns, learner.episodes.env.scenes)
     return F.log_softmax(logits, dim=2), values
 
 
@@ -321,7 +320,7 @@ def update_policy(learner: Learner, rollout: Rollout, next_value: torch.Tensor,
     parameters = [p for p in learner.policy.parameters() if p.requires_grad]
     for epoch in schedule:
         for columns in epoch:
-            mine = workers.own(columns)  # the minibatch's columns this process steps (all, in one)
+            mine = workers.local_columns(columns)  # the minibatch's columns this process steps (all, in one)
             index = torch.from_numpy(mine).to(device)
             if config.algorithm == "ppo":
                 minibatch_advantages = workers.normalised(advantages[:, index])
@@ -495,7 +494,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
     else:
         if options.init_from is not None:
             setup.init_from = warm_start(options, learner, setup)
-        learner.envs.start(learner.envs.rows, learner.rng)
+        learner.episodes.start(learner.episodes.rows, learner.rng)
         if writes:
             logs.start(out)
     learner = workers.take_block(learner)  # this process's env columns (all of them in one process)
@@ -506,7 +505,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
     while counters.episodes < config.total_episodes:
         # 1. Rollout with the current weights; the judge learns from its effective Done states.
         judge_active = learner.judge is not None and counters.episodes < judge_phase_end
-        rollout = workers.combined(collect_rollout(setup, learner, counters, config, judge_active), counters)
+        rollout = workers.gathered_rollout(collect_rollout(setup, learner, counters, config, judge_active), counters)
         if judge_active:
             update_judge(learner, rollout, counters, config, out if writes else None, device)
 
@@ -529,7 +528,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
         if counters.episodes >= counters.next_val or last:
             while counters.next_val <= counters.episodes:
                 counters.next_val += config.val_interval_episodes
-            whole = workers.whole(learner)  # every process's episodes, for the resume state
+            whole = workers.gathered_learner(learner)  # every process's episodes, for the resume state
             if writes:
                 _validate_and_save(options, setup, whole, counters, validations, (started, cpu_started),
                                    progress)

@@ -49,6 +49,9 @@ class Transition:
     visible_next:    bool [K, N] the classes visible at ``next_state`` (reward shaping)
     success:         bool [K] Done with the target visible
     done:            bool [K] the episode ended: Done, or its step limit was reached
+    truncated:       bool [K] the step limit ended it without Done (gymnasium's truncation)
+
+    Every reader takes ``success`` and ``truncated`` from here; none derives them again.
     """
 
     state: np.ndarray
@@ -60,6 +63,7 @@ class Transition:
     visible_next: np.ndarray
     success: np.ndarray
     done: np.ndarray
+    truncated: np.ndarray
 
     @property
     def failed(self) -> np.ndarray:
@@ -134,7 +138,8 @@ class VectorEnv:
         target_visible = self._visible[now, target]
         step = self.steps[slots]
         success = (actions == DONE) & target_visible
-        done = (actions == DONE) | (step + 1 >= self.max_steps[slots])
+        truncated = (actions != DONE) & (step + 1 >= self.max_steps[slots])
+        done = (actions == DONE) | truncated
         self.state[slots] = next_state
         self.steps[slots] = step + 1
         self.running[slots[done]] = False
@@ -142,4 +147,4 @@ class VectorEnv:
                           target_detected=self._detected[now, target],
                           target_visible=target_visible,
                           visible_next=self._visible[next_state + offset],
-                          success=success, done=done)
+                          success=success, done=done, truncated=truncated)

@@ -25,6 +25,7 @@ def invoke(*args):
     return result
 
 
+@pytest.mark.slow
 def test_threshold_sweep_paired_and_equal_to_run_at_1_5(tmp_path, tiny_data, checkpoints, cache_dir):
     out = tmp_path / "sweep"
     common = ["--data-dir", tiny_data, "--cache-dir", cache_dir, "--per-scene", 2, "--seed", 1]
@@ -62,6 +63,7 @@ def test_threshold_sweep_paired_and_equal_to_run_at_1_5(tmp_path, tiny_data, che
     assert {name: (out / name).read_bytes() for name in first} == first  # byte-identical
 
 
+@pytest.mark.slow
 def test_threshold_sweep_refuses_other_checkpoints_in_the_same_folder(tmp_path, tiny_data, checkpoints,
                                                                       cache_dir):
     out = tmp_path / "sweep"
@@ -76,6 +78,7 @@ def test_threshold_sweep_refuses_other_checkpoints_in_the_same_folder(tmp_path, 
     assert bad.exit_code == 2 and "--values" in bad.output
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["mjolnir-o", "dita"])
 def test_box_ablation_four_cells_on_the_same_episodes(tmp_path, tiny_data, checkpoints, cache_dir, agent):
     out = tmp_path / "box"
@@ -93,6 +96,7 @@ def test_box_ablation_four_cells_on_the_same_episodes(tmp_path, tiny_data, check
     assert "swapped" in (out / "box.md").read_text() and (out / "box.png").is_file()
 
 
+@pytest.mark.slow
 def test_box_ablation_refuses_a_policy_given_for_the_wrong_rule(tmp_path, tiny_data, checkpoints, cache_dir):
     result = CliRunner().invoke(app, [str(a) for a in (
         "ablate", "box", "--policy-largest", checkpoints["policy-mean"], "--policy-mean",
@@ -101,6 +105,7 @@ def test_box_ablation_refuses_a_policy_given_for_the_wrong_rule(tmp_path, tiny_d
     assert result.exit_code == 2 and "--policy-mean" in result.output
 
 
+@pytest.mark.slow
 def test_gamma_ablation_retrains_the_judge_per_gamma(tmp_path, tiny_data, checkpoints, cache_dir):
     out = tmp_path / "gamma"
     args = ["ablate", "gamma", "--values", "0,2", "--policy", checkpoints["policy-largest"],
@@ -150,6 +155,7 @@ def refused(args, fragment):
     assert "Traceback" not in result.output
 
 
+@pytest.mark.slow
 def test_an_ablation_refused_on_a_broken_checkpoint_leaves_nothing(tmp_path, tiny_data, checkpoints, cache_dir):
     """The corrected command then starts clean (no sweep.json or calibration of the refused one)."""
     broken = tmp_path / "broken.safetensors"
@@ -166,6 +172,7 @@ def test_an_ablation_refused_on_a_broken_checkpoint_leaves_nothing(tmp_path, tin
     assert (out / "threshold.csv").is_file()
 
 
+@pytest.mark.slow
 def test_gamma_ablation_refuses_too_few_effective_states(tmp_path, tiny_data, checkpoints, cache_dir):
     result = CliRunner().invoke(app, [str(a) for a in (
         "ablate", "gamma", "--values", "0", "--policy", checkpoints["policy-largest"],
@@ -192,6 +199,7 @@ def test_threshold_sweep_bad_values_are_one_line(tmp_path, reference_data, value
     assert not out.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("area_scale", ["linear", "log"])
 def test_gamma_judges_are_trained_with_the_area_scale_asked_for(area_scale):
 
@@ -207,6 +215,7 @@ def test_gamma_judges_are_trained_with_the_area_scale_asked_for(area_scale):
                                                  else "linear").judge_key()
 
 
+@pytest.mark.slow
 def test_gamma_judges_read_box_geometry_when_asked():
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, train_judge
 

@@ -48,6 +48,7 @@ def cell(out, arm):
     return [json.loads(line) for line in (out / "cells" / f"test-arm={arm}.jsonl").open()]
 
 
+@pytest.mark.slow
 def test_every_arm_on_the_same_episodes_paired_against_the_judge(ablation):
     _, out = ablation
     table = pd.read_csv(out / "judge.csv")
@@ -66,6 +67,7 @@ def test_every_arm_on_the_same_episodes_paired_against_the_judge(ablation):
     assert "navigation gap" in markdown and "Living room SR" in markdown
 
 
+@pytest.mark.slow
 def test_each_arm_decides_done_as_described(ablation):
     _, out = ablation
     steps = {arm: [s for r in cell(out, arm) for s in r["steps"]] for arm in ARMS}
@@ -90,6 +92,7 @@ def test_each_arm_decides_done_as_described(ablation):
                       "oracle-judge": "dita+oracle-judge", "oracle-stop": "mjolnir-o+oracle-stop"}
 
 
+@pytest.mark.slow
 def test_the_decomposition_sums_to_100_and_uses_the_paired_differences(ablation):
     _, out = ablation
     parts = pd.read_csv(out / "judge_decomposition.csv")
@@ -104,6 +107,7 @@ def test_the_decomposition_sums_to_100_and_uses_the_paired_differences(ablation)
     assert (parts["sr_interval"].iloc[1:5] == "paired bootstrap").all()
 
 
+@pytest.mark.slow
 def test_judge_arm_equals_ditaeval_run_and_reruns_are_byte_identical(ablation, tmp_path, tiny_data,
                                                                      tiny_checkpoints, cache_dir):
     common, out = ablation
@@ -123,6 +127,7 @@ def test_judge_arm_equals_ditaeval_run_and_reruns_are_byte_identical(ablation, t
     assert folder_bytes(second) == folder_bytes(out)
 
 
+@pytest.mark.slow
 def test_an_interrupted_ablation_resumes_to_identical_files(ablation, tmp_path, monkeypatch):
     from ditaeval.evaluate.cells import CellStore
 
@@ -146,6 +151,7 @@ def test_an_interrupted_ablation_resumes_to_identical_files(ablation, tmp_path, 
     assert folder_bytes(half) == folder_bytes(out)
 
 
+@pytest.mark.slow
 def test_summary_of_one_ablation_is_its_decomposition(ablation, tmp_path):
     """`ablate summary` of the one real folder: one seed on one test scene, so each term's
     per-seed value and mean are judge_decomposition.csv's, and the seed interval is a point."""
@@ -235,6 +241,7 @@ def test_decision_rates_count_fusion_fires():
     assert empty["steps"] == 0 and np.isnan(empty["fused_per_1000_steps"])
 
 
+@pytest.mark.slow
 def test_threshold_sweep_reports_fusion_fires_per_cell(tmp_path, tiny_data, tiny_checkpoints, cache_dir):
     out = tmp_path / "sweep"
     invoke("ablate", "threshold", "--values", "0.5,2.0", "--policy", tiny_checkpoints["policy-largest"],

@@ -71,6 +71,7 @@ def run(agent, scene, episodes, steps, slots=None, seed=0):
     return history
 
 
+@pytest.mark.slow
 def test_oracle_reaches_every_goal_in_optimal_length(scene, episodes):
     agent = build_agent("oracle", 8)
     slots = np.array([7, 2, 0, 5, 1, 3])
@@ -92,6 +93,7 @@ def test_oracle_reaches_every_goal_in_optimal_length(scene, episodes):
     assert lengths.tolist() == [spec.optimal_length for spec in episodes]
 
 
+@pytest.mark.slow
 def test_random_agent_fills_step_results(scene, episodes):
     history = run(build_agent("random", 6), scene, episodes, steps=5)
     for _, result in history:
@@ -100,6 +102,7 @@ def test_random_agent_fills_step_results(scene, episodes):
         assert np.isnan(result.p_d).all() and (result.decision == DECISION_INDEX["random"]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["mjolnir-o", "dita", "mjolnir-o+oracle-stop"])
 def test_batched_equals_one_slot_at_a_time(scene, episodes, networks, name):
     policy, judge = networks
@@ -116,6 +119,7 @@ def test_batched_equals_one_slot_at_a_time(scene, episodes, networks, name):
             np.testing.assert_allclose(batch_result.p_d[row], single.p_d[0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_reset_clears_the_slot_memory(scene, episodes, networks):
     policy, _ = networks
     agent = build_agent("mjolnir-o", 2, policy=policy)
@@ -127,6 +131,7 @@ def test_reset_clears_the_slot_memory(scene, episodes, networks):
         assert a.action.tolist() == b.action.tolist()
 
 
+@pytest.mark.slow
 def test_dita_consults_the_judge_only_when_the_target_is_detected(scene, episodes, networks):
     policy, judge = networks
     agent = build_agent("dita", 6, policy=policy, judge=judge, threshold=1.2)
@@ -182,6 +187,7 @@ def test_stop_rules_give_p_d_on_constructed_states(scene, rule_name):
     np.testing.assert_array_equal(p_d[order], expected)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule_name", ["gate", "oracle-judge", "box-judge", "judge-argmax"])
 def test_dita_with_another_stop_rule_keeps_eq2_and_reports_its_p_d(scene, episodes, networks, rule_name):
     from ditaeval.agents.judge.agent import DitaAgent
@@ -230,6 +236,7 @@ def test_oracle_stop_takes_done_exactly_when_visible(scene, episodes, networks):
         assert (result.policy_action >= 0).all() and np.isnan(result.p_d).all()
 
 
+@pytest.mark.slow
 def test_build_agent_from_checkpoint_files(scene, episodes, networks, tmp_path):
     policy, judge = networks
     prior = RelationPrior(np.eye(101, dtype=np.float32), {})

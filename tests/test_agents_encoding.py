@@ -86,6 +86,7 @@ def test_box_rules_differ_on_multi_instance_classes(scene):
     assert np.abs(a[..., 3] - b[..., 3]).max() > 0
 
 
+@pytest.mark.slow
 def test_batched_equals_single_rows(scene_with_frames):
     scene = scene_with_frames
     encoder = ObservationEncoder(builtin_embeddings(), "largest")
@@ -104,6 +105,7 @@ def test_batched_equals_single_rows(scene_with_frames):
             np.testing.assert_array_equal(whole[row:row + 1], one)
 
 
+@pytest.mark.slow
 def test_judge_input_layout(scene_with_frames):
     scene = scene_with_frames
     encoder = ObservationEncoder(builtin_embeddings(), "largest")
@@ -119,6 +121,7 @@ def test_judge_input_layout(scene_with_frames):
     assert encoder.target_detected(scene, [state], [target])[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("box_rule", ["largest", "mean"])
 def test_judge_input_box_geometry_columns(scene_with_frames, box_rule):
     """With box_geometry the row gains the chosen box's width, height, bottom edge and the

@@ -97,6 +97,7 @@ def test_fast_gradients_equal_reference_gradients():
     assert fast["A"].abs().sum() > 0  # the adjacency is trained
 
 
+@pytest.mark.slow
 def test_invariant_detection_part_equals_detection_part_and_ignores_the_batch():
     policy = make_policy().eval()
     patterns = make_inputs(40)[0]

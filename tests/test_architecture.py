@@ -14,6 +14,7 @@ import re
 from pathlib import Path
 
 import networkx as nx
+import pytest
 
 import ditaeval
 
@@ -191,6 +192,7 @@ def test_the_families_of_agents_follow_their_rule():
     assert not problems, "agents/ family rule broken (docs/ARCHITECTURE.md, agents/):\n" + "\n".join(problems)
 
 
+@pytest.mark.slow
 def test_no_imports_go_round_in_a_circle():
     found = circles(PACKAGE_ROOT)
     assert not found, "import circles (break each by moving what both need below them):\n" + "\n".join(
@@ -254,6 +256,7 @@ def imported_from_layers(root: Path, layer: str) -> set[str]:
     return found
 
 
+@pytest.mark.slow
 def test_the_layering_table_says_what_the_code_imports():
     table = layering_table(ARCHITECTURE.read_text(encoding="utf-8"))
     assert set(table) == set(LAYERS), sorted(table)

@@ -29,6 +29,7 @@ def _train_args(agent: str, cache_dir: Path, out: Path) -> list[str]:
             "--val-scenes", VAL, "--out", str(out)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["tdvn", "scene-prior", "savn", "mjolnir-r"])
 def test_a_trained_baseline_checkpoint_runs_and_its_records_do_not_depend_on_the_batch(agent, cache_dir, tmp_path):
     from ditaeval.agents.baselines.checkpoint import load_baseline
@@ -56,6 +57,7 @@ def test_a_trained_baseline_checkpoint_runs_and_its_records_do_not_depend_on_the
     assert len(read_jsonl(tmp_path / "run-7" / "episodes.jsonl")) == 7
 
 
+@pytest.mark.slow
 def test_baseline_agents_refuse_what_they_cannot_read(cache_dir, tmp_path):
     missing = runner.invoke(app, ["run", "--agent", "tdvn", "--policy", str(tmp_path / "none.safetensors"),
                                   "--cache-dir", str(cache_dir)])
@@ -86,6 +88,7 @@ def _collected(agent: str, cache_dir: Path, inner_lr: float | None = None):
     return trainer, learner, rollouts[-1]  # the second: its episodes began in the first
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["tdvn", "mjolnir-r", "savn"])
 def test_the_replay_of_a_rollout_equals_its_collection(agent, cache_dir):
     trainer, learner, rollout = _collected(agent, cache_dir, inner_lr=0.5 if agent == "savn" else None)
@@ -196,6 +199,7 @@ def test_savn_rows_equal_full_weight_copies():
     assert not torch.allclose(out[-1], model(frames[:, -1], targets, probs, hidden)[0])  # it did adapt
 
 
+@pytest.mark.slow
 def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_path):
     """20 episodes: the batched agent (per-row low-rank adaptation, 8 slots) takes exactly the
     actions of the literal reference (full weight copies, ``forward_reference``, one episode at
@@ -231,6 +235,7 @@ def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_p
     assert batched != actions(0.0, literal=False)  # and the inner steps changed what they did
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["mjolnir-r", "scene-prior"])
 def test_evaluation_computes_each_detection_pattern_once_and_equals_the_reference(agent, cache_dir, monkeypatch):
     """The batched MJOLNIR-r / Scene Prior agent reads what its GCN takes from a detection
@@ -266,6 +271,7 @@ def test_evaluation_computes_each_detection_pattern_once_and_equals_the_referenc
                                    atol=1e-5)
 
 
+@pytest.mark.slow
 def test_train_episodes_overrides_the_presets_budget(cache_dir, tmp_path):
     out = tmp_path / "short"
     result = runner.invoke(app, [*_train_args("tdvn", cache_dir, out), "--episodes", "16"])
@@ -276,6 +282,7 @@ def test_train_episodes_overrides_the_presets_budget(cache_dir, tmp_path):
     assert 16 <= training["steps"]["episodes"] < SMOKE.total_episodes
 
 
+@pytest.mark.slow
 def test_an_interrupted_savn_training_resumes_exactly(cache_dir, tmp_path):
     """The episodes' adaptations (changes, low-rank terms, the open windows) are part of the
     resume state: an interrupted SAVN training goes on to the same files."""

@@ -32,7 +32,7 @@ from ditaeval.agents.baselines.networks import (
     frame_map_spec,
 )
 from ditaeval.agents.baselines.savn import Savn, SavnConfig
-from ditaeval.agents.checkpoints import _save, inspect_checkpoint, read_checkpoint
+from ditaeval.agents.checkpoints import inspect_checkpoint, read_checkpoint, write_checkpoint
 from ditaeval.agents.importing import import_original
 from ditaeval.agents.mjolnir.checkpoint import load_policy
 from ditaeval.agents.mjolnir.relations import RelationPrior
@@ -229,6 +229,7 @@ def run_savn_episodes(model: Savn, frames, targets, lengths, batched: bool):
     return actions, final
 
 
+@pytest.mark.slow
 def test_savn_batched_adaptation_equals_episodes_alone():
     model = small_networks(seed=4)["savn"].eval()
     with torch.no_grad():  # sharper logits: the greedy actions vary from step to step
@@ -332,7 +333,7 @@ def test_baseline_refusals(tmp_path):
     save_baseline(path, networks["savn"], embeddings)
     tensors, metadata = read_checkpoint(path)
     tensors["pointwise.bias"] = torch.zeros(3)
-    _save(path, tensors, {key: value for key, value in metadata.items()
+    write_checkpoint(path, tensors, {key: value for key, value in metadata.items()
                           if key not in ("format", "format_version", "tensors_sha256", "metadata_sha256")})
     with pytest.raises(DitaevalError, match="tensor pointwise.bias has the wrong shape"):
         load_baseline(path)
@@ -377,6 +378,7 @@ def original_state(kind: str, seed: int = 0, hidden: int = 512) -> dict[str, tor
     return {name: torch.randn(shape, generator=g) * 0.02 for name, shape in shapes.items()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["tdvn", "scene-prior", "savn", "mjolnir-r"])
 def test_import_original_baselines(tmp_path, kind):
     state = original_state(kind)

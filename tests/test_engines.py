@@ -43,6 +43,7 @@ def _threshold_sweep(out, tiny_data, tiny_checkpoints, cache_dir, *engine):
                   "--per-scene", 2, "--seed", 1, "--out", out, *engine)
 
 
+@pytest.mark.slow
 def test_ray_sweep_files_equal_the_local_ones_and_resume(ray_instance, tmp_path, tiny_data,
                                                          tiny_checkpoints, cache_dir):
     local, on_ray = tmp_path / "local", tmp_path / "ray"
@@ -71,6 +72,7 @@ def _fails_on_b(cell: Cell, on_record):
     return [{"cell": cell.name, "value": cell.settings["value"]}]
 
 
+@pytest.mark.slow
 def test_a_failing_cell_is_reported_and_the_others_are_saved(ray_instance, tmp_path):
     store = CellStore(tmp_path, {"sweep": "synthetic"}, reader=read_jsonl, identity=lambda record: (record["cell"],))
     cells = [Cell(name, "test", {"value": k}) for k, name in enumerate("abc")]
@@ -109,6 +111,7 @@ def _sweep_train(out, reference_data, cache_dir, *extra):
                   "--val-scenes", "FloorPlan227", "--out", out, *extra)
 
 
+@pytest.mark.slow
 def test_sweep_train_on_ray_equals_local_and_skips_finished_seeds(ray_instance, tmp_path, reference_data,
                                                                   cache_dir):
     local, on_ray = tmp_path / "local", tmp_path / "ray"
@@ -136,6 +139,7 @@ def test_sweep_train_on_ray_equals_local_and_skips_finished_seeds(ray_instance, 
     assert (on_ray / "seed-0" / "policy.safetensors").stat().st_mtime_ns == kept
 
 
+@pytest.mark.slow
 def test_sweep_train_refuses_a_damaged_or_foreign_training_in_a_seed_folder(tmp_path, reference_data, cache_dir):
     """A seed folder holding a damaged training.json, or another agent's or seed's training,
     is a one-line refusal, never a row of the table (and nothing is trained)."""
@@ -155,6 +159,7 @@ def test_sweep_train_refuses_a_damaged_or_foreign_training_in_a_seed_folder(tmp_
     assert not (out / "seed-1").exists() and not (out / "train_sweep.csv").exists()
 
 
+@pytest.mark.slow
 def test_sweep_train_refuses_bad_seed_lists(tmp_path):
     for seeds, message in (("0,x", "comma-separated whole numbers"), ("1,1", "distinct seeds"),
                            ("-1", "distinct seeds")):

@@ -138,6 +138,7 @@ def test_same_seed_gives_identical_files_for_any_batch_size(runs, reference_data
         runs / "random" / "episodes.jsonl").read_bytes()
 
 
+@pytest.mark.slow
 def test_a_run_on_two_processes_writes_the_files_of_one(cache_dir, tmp_path, monkeypatch):
     """The shipped DITA on a built-in scene: episodes dealt to two processes (one spawned)
     give the bytes of one process."""
@@ -155,6 +156,7 @@ def test_a_run_on_two_processes_writes_the_files_of_one(cache_dir, tmp_path, mon
     one_line_error(bad, "--jobs")
 
 
+@pytest.mark.slow
 def test_a_failing_evaluation_process_is_one_line(cache_dir, tmp_path):
     from ditaeval.world.source import World
 
@@ -166,6 +168,7 @@ def test_a_failing_evaluation_process_is_one_line(cache_dir, tmp_path):
         processes.evaluate_in_processes(world, registry.make_agent("random", 8, {}, 1.5), recipe, specs, 8, 2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_progress_hears_of_episodes_as_they_end_and_the_file_gets_them_in_order(cache_dir, jobs):
     """A long early episode holds back the in-order records; the progress display does not wait."""
@@ -197,6 +200,7 @@ class Interrupt:
             raise KeyboardInterrupt
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_identical_files(runs, reference_data, tmp_path):
     out = tmp_path / "cut"
     config = RunConfig(split="test", agent="random", per_scene=PER_SCENE, data_dir=str(reference_data))
@@ -216,6 +220,7 @@ def test_interrupted_run_resumes_to_identical_files(runs, reference_data, tmp_pa
     assert (out / "summary.json").read_bytes() == (runs / "random" / "summary.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_command_is_one_line(reference_data, tmp_path, monkeypatch):
     original = runner_module.append_line
 
@@ -257,6 +262,7 @@ def test_table_rows_pair_every_run_against_the_reference(runs, tmp_path):
     assert missing.exit_code != 0 and "no such run folder" in missing.output
 
 
+@pytest.mark.slow
 def test_report_writes_markdown_and_figures(runs, tmp_path):
     out = tmp_path / "report"
     result = invoke("report", runs / "random", "--out", out)
@@ -271,6 +277,7 @@ def test_report_writes_markdown_and_figures(runs, tmp_path):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == first
 
 
+@pytest.mark.slow
 def test_error_cases_are_one_line(runs, reference_data, tmp_path, monkeypatch):
     data = reference_data
     one_line_error(invoke(*run_args(data, tmp_path / "a", "walker")), "unknown agent")
@@ -352,6 +359,7 @@ def test_default_out_folder_name(reference_data, tmp_path, monkeypatch):
     assert (Path("runs") / "oracle-test-s0" / "summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_killed_process_resumes_to_identical_files(reference_data, tmp_path):
     """SIGKILL a real `ditaeval run` once it has logged episodes, then --resume it."""
     import os

@@ -63,6 +63,7 @@ def assert_same_up_to_rounding(a, b, tolerance=1e-5, exact=True):
             assert abs(s["p_lambda"] - t["p_lambda"]) <= tolerance
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", POLICY_AGENTS)
 def test_policy_agents_do_not_depend_on_the_batch(world, checkpoints, name):
     specs = sample_episodes(world, ["FloorPlan227"], per_scene=6, seed=5)
@@ -85,6 +86,7 @@ def invoke(*args):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
+@pytest.mark.slow
 def test_run_with_a_policy_checkpoint_records_its_hash(reference_data, checkpoints, tmp_path):
     out = tmp_path / "run"
     result = invoke("run", "--agent", "mjolnir-o", "--policy", checkpoints / "policy.safetensors",
@@ -120,6 +122,7 @@ def builtin_world(cache_dir):
     return world
 
 
+@pytest.mark.slow
 def test_dita_does_not_depend_on_the_batch(builtin_world, checkpoints):
     assert builtin_world.load(BUILTIN_SCENE).frame_features.dim == BUILTIN_FRAME_DIM
     specs = sample_episodes(builtin_world, [BUILTIN_SCENE], per_scene=8, seed=0)
@@ -145,6 +148,7 @@ def test_dita_does_not_depend_on_the_batch(builtin_world, checkpoints):
             assert (s["p_d"] is None and t["p_d"] is None) or abs(s["p_d"] - t["p_d"]) <= 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("judge,fragments", [
     ("judge.safetensors", ["48", str(BUILTIN_FRAME_DIM)]),
     ("judge-other-embeddings.safetensors", ["other class embeddings"]),

@@ -88,6 +88,7 @@ def test_records_follow_the_schema_and_the_world(world, specs):
     assert min(lengths) < 20 and max(lengths) == 200  # slots really mixed short and long episodes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent_class", [BiasedRandomAgent, RandomAgent, OracleAgent])
 def test_batch_size_does_not_change_records(world, specs, agent_class):
     one = evaluate_episodes(world, specs, agent_class(1), batch_size=1)

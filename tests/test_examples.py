@@ -32,6 +32,7 @@ def runs(tmp_path_factory, reference_data):
     return root
 
 
+@pytest.mark.slow
 def test_the_hand_written_agent_runs_and_every_reader_takes_its_run_folder(runs, tmp_path):
     records = [json.loads(line) for line in (runs / "hand" / "episodes.jsonl").read_text().splitlines()]
     assert len(records) == 20 and {r["agent"] for r in records} == {"scan-and-approach"}
@@ -50,6 +51,7 @@ def test_the_hand_written_agent_runs_and_every_reader_takes_its_run_folder(runs,
         tmp_path / "report" / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_the_stop_area_option_reaches_the_agent(runs, reference_data, tmp_path):
     invoke("run", "--agent", AGENT, "--agent-option", "stop_area=0.5", "--data-dir", reference_data,
            "--per-scene", 20, "--out", tmp_path / "never")
@@ -66,6 +68,7 @@ def test_each_example_has_a_readme_with_its_command():
         assert command in text, folder
 
 
+@pytest.mark.slow
 def test_a_ppo_policy_trained_on_the_gym_env_is_evaluated_through_the_plugin_path(tmp_path, tiny_data, cache_dir):
     pytest.importorskip("stable_baselines3")
     import torch

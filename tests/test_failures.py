@@ -193,6 +193,7 @@ def _report(out, records, regions, name="tiny"):
     return write_failure_report(out, failures, category_counts(failures), action_mix_table(records), name, 10)
 
 
+@pytest.mark.slow
 def test_report_files_are_written(tmp_path):
     records, regions = _mixed_records()
     paths = _report(tmp_path, records, regions)
@@ -249,6 +250,7 @@ def test_a_run_without_failures_still_gets_its_report(tmp_path):
     assert (tmp_path / "failures.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_failures_command_on_a_real_run(tmp_path, reference_data, cache_dir):
     """`ditaeval failures RUN` on a random-agent run: one category per failure, sums match."""
     import json

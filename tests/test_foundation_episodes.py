@@ -8,6 +8,7 @@ import sys
 
 import networkx as nx
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
@@ -37,6 +38,7 @@ def test_world_info_reports_the_real_scene(reference_data):
         assert 0.5 <= row["share_L_ge_5"] <= 0.8  # the real living room, as documented
 
 
+@pytest.mark.slow
 def test_optimal_lengths_match_an_independent_recomputation(reference_data):
     """Rebuild the graph from the raw JSON with networkx and recompute L for each episode."""
     folder = reference_data / "FloorPlan227"
@@ -53,6 +55,7 @@ def test_optimal_lengths_match_an_independent_recomputation(reference_data):
         assert spec["max_steps"] == 200 and spec["room"] == "Living_Room"
 
 
+@pytest.mark.slow
 def test_optimal_lengths_equal_networkx_breadth_first_layers_from_every_state(reference_data):
     scene = parse_scene(reference_data / "FloorPlan227")
     reverse = scene.graph().reverse(copy=False)
@@ -73,6 +76,7 @@ def test_same_command_twice_is_byte_identical_and_prefix_stable(reference_data):
     assert other_seed != first
 
 
+@pytest.mark.slow
 def test_unreachable_is_explicit(reference_data):
     scene = parse_scene(reference_data / "FloorPlan227")
     lengths = optimal_lengths(scene, CLASS_INDEX["Television"])
@@ -97,6 +101,7 @@ def _console(*args):
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_bad_input_is_one_line_without_traceback(reference_data, tmp_path):
     broken = tmp_path / "data" / "FloorPlan227"
     broken.mkdir(parents=True)

@@ -22,6 +22,7 @@ def fp227(reference_data):
     return parse_scene(reference_data / "FloorPlan227")
 
 
+@pytest.mark.slow
 def test_counts_match_the_raw_files(fp227, reference_data):
     assert fp227.num_states == 4256
     assert len(fp227.grid_xyz) == 266
@@ -30,6 +31,7 @@ def test_counts_match_the_raw_files(fp227, reference_data):
     assert fp227.num_instances == len(raw)
 
 
+@pytest.mark.slow
 def test_transition_table_agrees_with_graph_json_edge_for_edge(fp227, reference_data):
     doc = json.loads((reference_data / "FloorPlan227" / "graph.json").read_text())
     raw = nx.node_link_graph(doc, edges="links")
@@ -78,6 +80,7 @@ def test_visible_instances_and_boxes(fp227, reference_data):
     assert more == 3115
 
 
+@pytest.mark.slow
 def test_cache_roundtrip_and_rebuild_on_change(reference_data, tmp_path):
     folder = tmp_path / "FloorPlan227"
     shutil.copytree(reference_data / "FloorPlan227", folder)
@@ -142,6 +145,7 @@ def test_bad_data_is_refused_with_one_line(reference_data, tmp_path, name, mutat
     assert message in text and name in text and "\n" not in text
 
 
+@pytest.mark.slow
 def test_illegal_edge_is_refused(reference_data, tmp_path):
     def add_jump(path):
         doc = json.loads(path.read_text())
@@ -153,6 +157,7 @@ def test_illegal_edge_is_refused(reference_data, tmp_path):
         parse_scene(folder)
 
 
+@pytest.mark.slow
 def test_frame_features_are_kept_as_one_mapped_array_beside_the_cache(tiny_data, tmp_path):
     """The first load reads every hdf5 row once into ``<scene>-...-frames-....npy``; later
     loads map that array (no hdf5 read); an edited hdf5 or a broken array is read again."""

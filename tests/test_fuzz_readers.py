@@ -12,6 +12,7 @@ so the suite stays fast; hypothesis still shrinks any failure to a small mutatio
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import tempfile
@@ -78,6 +79,27 @@ class Files(dict):
         return f"<{', '.join(self)}>"
 
 
+@contextlib.contextmanager
+def mutated_copy(folder: Path, name: str, one_document: bool, data):
+    """A temporary copy of ``folder`` whose file ``name`` is mutated: its bytes, else (a JSON
+    document when ``one_document``, else one line of a JSON-lines file) a value of it."""
+    content = (folder / name).read_bytes()
+    if not data.draw(st.booleans()):
+        content = data.draw(byte_mutation(content))
+    elif one_document:
+        content = json.dumps(data.draw(document_mutation(json.loads(content)))).encode()
+    else:
+        lines = content.splitlines(keepends=True)
+        line = data.draw(st.integers(0, len(lines) - 1))
+        lines[line] = json.dumps(data.draw(document_mutation(json.loads(lines[line])))).encode() + b"\n"
+        content = b"".join(lines)
+    with tempfile.TemporaryDirectory() as root:
+        mutated = Path(root) / "mutated"
+        shutil.copytree(folder, mutated)
+        (mutated / name).write_bytes(content)
+        yield mutated
+
+
 def check_refusal(result) -> None:
     """A command's outcome: done, or refused with one line and exit code 2, never a traceback."""
     assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
@@ -121,6 +143,7 @@ def world_info(data: Path):
                                     "--cache-dir", str(data / "cache"), "--json"])
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_any_mutation_of_a_scene_is_read_or_refused_with_one_line(small_scene, data):
@@ -151,24 +174,12 @@ def small_run(reference_data, cache_dir, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_any_mutation_of_a_run_folder_is_read_or_refused_with_one_line(small_run, data):
     name = data.draw(st.sampled_from(RUN_FILES))
-    content = (small_run / name).read_bytes()
-    if not data.draw(st.booleans()):
-        content = data.draw(byte_mutation(content))
-    elif name == "manifest.json":
-        content = json.dumps(data.draw(document_mutation(json.loads(content)))).encode()
-    else:
-        lines = content.splitlines(keepends=True)
-        line = data.draw(st.integers(0, len(lines) - 1))
-        lines[line] = json.dumps(data.draw(document_mutation(json.loads(lines[line])))).encode() + b"\n"
-        content = b"".join(lines)
-    with tempfile.TemporaryDirectory() as root:
-        mutated = Path(root) / "mutated"
-        shutil.copytree(small_run, mutated)
-        (mutated / name).write_bytes(content)
+    with mutated_copy(small_run, name, name == "manifest.json", data) as mutated:
         check_refusal(CliRunner().invoke(app, ["compare", str(small_run), str(mutated)]))
 
 
@@ -185,23 +196,11 @@ def small_ablation(tiny_data, tiny_checkpoints, cache_dir, tmp_path_factory) -> 
     return out
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_any_mutation_of_an_ablation_is_read_or_refused_with_one_line(small_ablation, data):
     cells = sorted(p.relative_to(small_ablation).as_posix() for p in (small_ablation / "cells").iterdir())
     name = data.draw(st.sampled_from(["sweep.json", *cells]))
-    content = (small_ablation / name).read_bytes()
-    if not data.draw(st.booleans()):
-        content = data.draw(byte_mutation(content))
-    elif name == "sweep.json":
-        content = json.dumps(data.draw(document_mutation(json.loads(content)))).encode()
-    else:
-        lines = content.splitlines(keepends=True)
-        line = data.draw(st.integers(0, len(lines) - 1))
-        lines[line] = json.dumps(data.draw(document_mutation(json.loads(lines[line])))).encode() + b"\n"
-        content = b"".join(lines)
-    with tempfile.TemporaryDirectory() as root:
-        mutated = Path(root) / "mutated"
-        shutil.copytree(small_ablation, mutated)
-        (mutated / name).write_bytes(content)
+    with mutated_copy(small_ablation, name, name == "sweep.json", data) as mutated:
         check_refusal(CliRunner().invoke(app, ["ablate", "summary", str(mutated)]))

@@ -52,6 +52,7 @@ def play(env: NavigationEnv, spec, obs, choose) -> dict:
                     "terminated": terminated, "last_reward": reward, "info": info}
 
 
+@pytest.mark.slow
 def test_gymnasiums_checker_passes(tiny_data, reference_data, cache_dir):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no warning of the checker either

@@ -179,6 +179,7 @@ def test_method_summary_of_one_run_is_a_point_for_the_seeds(runs):
 
 
 # -- the terminal: every line fits, no number is cut ------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("width", [80, 120])
 def test_table_and_compare_fit_the_terminal(runs, width):
     dita, base = method("DITA", runs["DITA"]), method("BASE", runs["BASE"])
@@ -207,6 +208,7 @@ def test_table_and_compare_fit_the_terminal(runs, width):
 
 
 # -- bad input: one line each ------------------------------------------------------------------------
+@pytest.mark.slow
 def test_bad_methods_are_one_line(runs, tmp_path):
     dita, base = method("DITA", runs["DITA"]), method("BASE", runs["BASE"])
     for spec in ("DITA", "=x", "DITA="):

@@ -117,6 +117,7 @@ BEFORE_THE_LEVERS = [
 ]
 
 
+@pytest.mark.slow
 def test_the_default_training_is_the_training_of_before_the_levers(reference_data, cache_dir, tmp_path):
     train(_options(reference_data, cache_dir, tmp_path / "default"))
     lines = read_jsonl(tmp_path / "default" / "logs" / "train.jsonl")
@@ -143,6 +144,7 @@ def short_default(reference_data, cache_dir, tmp_path_factory):
     return _trained_weights(_options(reference_data, cache_dir, out, SHORT), "mirror_share")[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lever", LEVERS)
 def test_each_lever_changes_the_training(reference_data, cache_dir, tmp_path, short_default, lever):
     options = _options(reference_data, cache_dir, tmp_path / lever, SHORT.with_overrides(**{lever: LEVERS[lever]}))
@@ -150,6 +152,7 @@ def test_each_lever_changes_the_training(reference_data, cache_dir, tmp_path, sh
     assert recorded == LEVERS[lever] and weights != short_default
 
 
+@pytest.mark.slow
 def test_a_training_with_every_lever_on_resumes_exactly(reference_data, cache_dir, tmp_path):
     config = SMOKE.with_overrides(**LEVERS)
     straight = tmp_path / "straight"
@@ -255,6 +258,7 @@ def test_the_levers_draw_long_and_mirrored_episodes(scene, reference_data, cache
     assert 0 < learner.episodes.mirrored.sum() < 64
 
 
+@pytest.mark.slow
 def test_a_mirrored_rollout_sees_the_mirror_and_acts_in_it(reference_data, cache_dir, tmp_path):
     from ditaeval.train.forward import encode
 
@@ -297,6 +301,7 @@ def test_the_previous_action_input_carries_the_failure_bit():
     assert torch.equal(joined[:, :6], probs)
 
 
+@pytest.mark.slow
 def test_a_feedback_rollout_reads_the_bit_after_a_failed_action(reference_data, cache_dir, tmp_path):
     config = SMOKE.with_overrides(action_feedback=True, rollout_steps=10, max_episode_steps=100)
     options = _options(reference_data, cache_dir, tmp_path, config)
@@ -358,6 +363,7 @@ def test_the_evaluated_agent_feeds_the_bit_after_a_blocked_move(world, scene, fe
     assert seen == [[0.0, 0.0], [1.0, 0.0], [0.0]]
 
 
+@pytest.mark.slow
 def test_a_feedback_policy_evaluates_the_same_in_any_batch_and_literally(world, feedback_policy):
     specs = sample_episodes(world, [SCENE], per_scene=6, seed=5)
     policy = {"policy": feedback_policy}
@@ -378,6 +384,7 @@ def test_a_feedback_policy_evaluates_the_same_in_any_batch_and_literally(world, 
     assert [record_line(r) for r in others] != [record_line(r) for r in many]
 
 
+@pytest.mark.slow
 def test_a_checkpoint_trained_with_feedback_evaluates_through_run(reference_data, cache_dir, tmp_path):
     from typer.testing import CliRunner
 
@@ -397,6 +404,7 @@ def test_a_checkpoint_trained_with_feedback_evaluates_through_run(reference_data
     shutil.rmtree(run_out)
 
 
+@pytest.mark.slow
 def test_two_processes_train_the_levers_as_one(tiny_data, cache_dir, tmp_path):
     """The levers' per-episode draws, mirror flags and failure bits are dealt to the processes
     as one process has them: DITA on 2 processes trains the single process's weights."""

@@ -35,6 +35,7 @@ def finished(result, folder):
     return (folder / "episodes.jsonl").read_bytes()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shipped, factory, kinds", [
     ("random", "random", ()),
     ("mjolnir-o", "mjolnir_o", ("policy",)),
@@ -57,6 +58,7 @@ def test_shipped_agents_through_the_plugin_path_give_byte_identical_records(
     assert sorted(manifest["checkpoints"]) == sorted(kinds)
 
 
+@pytest.mark.slow
 def test_a_plugin_runs_on_several_processes_as_on_one(tmp_path, reference_data, monkeypatch):
     """The worker rebuilds the plug-in from its spec and options (AgentRecipe)."""
     monkeypatch.setattr(processes, "MIN_EPISODES_PER_PROCESS", 5)
@@ -87,6 +89,7 @@ def test_the_factory_gets_the_runs_settings(tmp_path, reference_data, tiny_check
     one_line_error(again, "other settings", "agent_options")  # the options decide the run
 
 
+@pytest.mark.slow
 def test_an_installed_entry_point_is_found_by_name(tmp_path, reference_data, monkeypatch):
     site = tmp_path / "site"
     info = site / "myagents-0.1.dist-info"

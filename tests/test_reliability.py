@@ -127,6 +127,7 @@ def test_a_judge_update_stops_at_a_nan_loss_keeping_its_weights():
         judge_update(judge, endless, np.ones_like(inputs), np.zeros(8, dtype=np.int64), gamma=0.7)
 
 
+@pytest.mark.slow
 def test_training_stops_at_the_first_nan_keeping_the_last_good_state(reference_data, cache_dir, tmp_path,
                                                                        monkeypatch):
     from ditaeval.agents.mjolnir.checkpoint import load_policy
@@ -159,6 +160,7 @@ def test_training_stops_at_the_first_nan_keeping_the_last_good_state(reference_d
 
 
 # -- 2. one writer per run folder ----------------------------------------------------------------
+@pytest.mark.slow
 def test_a_second_writer_of_a_run_folder_is_refused(finished, tmp_path, reference_data, cache_dir):
     out = tmp_path / "busy"
     args = run_args(reference_data, out, cache_dir)
@@ -211,6 +213,7 @@ def _edited(finished: Path, target: Path, episodes: bytes) -> Path:
     return target
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("change", [
     {"success": "yes"}, {"spl": 5.0}, {"spl": float("nan")}, {"max_steps": 1},
 ], ids=["success yes", "spl 5", "spl NaN", "length beyond max_steps"])
@@ -247,6 +250,7 @@ def _rewrite(path: Path, change) -> None:
     path.write_text(json.dumps(document))
 
 
+@pytest.mark.slow
 def test_a_non_finite_box_is_one_line(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     boxes = data / "FloorPlan227" / "objects_bb.json"
@@ -271,6 +275,7 @@ def test_a_deeply_nested_graph_is_one_line(reference_data, tmp_path, cache_dir):
                           cache_dir), str(graph), "nested too deeply")
 
 
+@pytest.mark.slow
 def test_a_cache_file_of_wrong_shapes_is_parsed_again(reference_data, tmp_path):
     folder = reference_data / "FloorPlan227"
     path = cache_path(tmp_path, folder, source_hash(folder))
@@ -298,6 +303,7 @@ def _features(data: Path, rows) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_frame_features_of_different_widths_are_one_line(reference_data, tmp_path):
     data = copy_scene_data(reference_data, tmp_path / "data")
     path = _features(data, lambda index: np.ones(8 if index else 6, dtype=np.float32))
@@ -332,6 +338,7 @@ def test_a_threshold_out_of_range_is_a_usage_error(tmp_path, value):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_a_grid_point_at_infinity_is_one_line(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     grid = data / "FloorPlan227" / "grid.json"
@@ -340,6 +347,7 @@ def test_a_grid_point_at_infinity_is_one_line(reference_data, tmp_path, cache_di
                           cache_dir), str(grid), "is not finite")
 
 
+@pytest.mark.slow
 def test_frame_features_of_nans_are_refused_on_load(reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     path = _features(data, lambda index: np.full(8, np.nan, dtype=np.float32))
@@ -347,6 +355,7 @@ def test_frame_features_of_nans_are_refused_on_load(reference_data, tmp_path, ca
                           cache_dir), str(path), "hold NaN or infinite values")
 
 
+@pytest.mark.slow
 def test_failures_on_other_data_is_refused(finished, reference_data, tmp_path, cache_dir):
     data = copy_scene_data(reference_data, tmp_path / "data")
     visible = data / "FloorPlan227" / "visible_object_map.json"
@@ -366,6 +375,7 @@ def test_seeds_beyond_32_bits_are_refused(tmp_path, args):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_seeds_never_alias(reference_data, cache_dir):
     world = World.open(reference_data, cache_dir)
     assert sample_episodes(world, ["FloorPlan227"], 3, 2**32 - 1) != sample_episodes(world, ["FloorPlan227"], 3, 0)
@@ -418,6 +428,7 @@ def test_usage_errors_are_one_line(args):
     one_line_error(invoke(*args))
 
 
+@pytest.mark.slow
 def test_usage_errors_of_the_console_script_are_one_line_before_heavy_imports():
     result = subprocess.run([sys.executable, "-m", "ditaeval.cli", "run", "--split", "nope"],
                             capture_output=True, text=True)
@@ -542,12 +553,14 @@ def _kill_once_its_workers_run(args: list[str], tmp_path: Path, workers: int) ->
     assert not processes_with(mark), "a worker process outlived its killed command"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 def test_a_killed_world_build_takes_its_build_workers_with_it(tmp_path):
     _kill_once_its_workers_run(["world", "build", "--scenes", "FloorPlan1,FloorPlan2,FloorPlan3,FloorPlan4",
                                 "--jobs", "2", "--cache-dir", str(tmp_path / "cache")], tmp_path, workers=2)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
 def test_a_killed_training_on_two_processes_takes_its_ranks_with_it(tmp_path, reference_data, cache_dir):
     _kill_once_its_workers_run(["train", "--agent", "mjolnir-o", "--preset", "smoke", "--episodes", "100000",

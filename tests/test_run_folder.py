@@ -290,6 +290,7 @@ def test_the_viewer_shows_an_unfinished_run(finished, tmp_path, cache_dir):
 
 
 # -- the data a run was made on ---------------------------------------------------------------------
+@pytest.mark.slow
 def test_the_scene_content_hash_covers_frame_features_and_cached_arrays(tiny_data, tmp_path):
     """Frame features edited in the hdf5, or a cached array edited in place, change a scene's
     content hash; the hash of its JSON source files does not see either."""

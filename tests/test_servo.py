@@ -66,6 +66,7 @@ def test_geometry_helpers():
     assert _box_heading(0, 0.0) == 315 and _box_heading(90, 0.6) == 90
 
 
+@pytest.mark.slow
 def test_calibrate_command_writes_a_servo_checkpoint(servo_file, world):
     checkpoint = load_servo(servo_file)
     assert checkpoint.metadata["training"]["train_scenes"] == ["FloorPlan201"]
@@ -77,6 +78,7 @@ def test_calibrate_command_writes_a_servo_checkpoint(servo_file, world):
     assert stops.any() and (~stops).any()  # classes never seen in the train scene never stop
 
 
+@pytest.mark.slow
 def test_servo_checkpoint_round_trip_and_refusals(servo_file, tmp_path):
     checkpoint = load_servo(servo_file)
     again = tmp_path / "again.safetensors"
@@ -93,7 +95,7 @@ def test_servo_checkpoint_round_trip_and_refusals(servo_file, tmp_path):
     tensors, metadata = read_checkpoint(servo_file)
     tensors["area_threshold"] = tensors["area_threshold"] + 0.01
     forged = tmp_path / "forged.safetensors"
-    module._save(forged, tensors, metadata)
+    module.write_checkpoint(forged, tensors, metadata)
     with pytest.raises(DitaevalError, match="thresholds and its calibration differ"):
         load_servo(forged)
 
@@ -103,6 +105,7 @@ def _records(world, agent, batch):
     return specs, evaluate_episodes(world, specs, agent, batch)
 
 
+@pytest.mark.slow
 def test_done_only_at_the_calibrated_box_size(servo_file, world):
     checkpoint = load_servo(servo_file)
     specs, records = _records(world, ServoAgent(16, checkpoint.calibration, checkpoint.config), 16)
@@ -123,6 +126,7 @@ def test_done_only_at_the_calibrated_box_size(servo_file, world):
     assert dones > 0 and any(r["success"] for r in records)
 
 
+@pytest.mark.slow
 def test_batched_equals_batch_one_and_ignores_what_it_must_not_see(servo_file, world):
     checkpoint = load_servo(servo_file)
 
@@ -145,6 +149,7 @@ def test_batched_equals_batch_one_and_ignores_what_it_must_not_see(servo_file, w
         [[s["action"] for s in r["steps"]] for r in batched]
 
 
+@pytest.mark.slow
 def test_run_agent_servo_through_the_cli(servo_data, servo_file, tmp_path):
     out = tmp_path / "run"
     result = invoke("run", "--split", "test", "--agent", "servo", "--judge", servo_file,

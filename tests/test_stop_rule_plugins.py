@@ -48,6 +48,7 @@ def seven(tmp_path_factory, common):
     return out
 
 
+@pytest.mark.slow
 def test_a_plugin_arm_joins_a_finished_ablation_on_the_same_episodes(seven, common, tmp_path):
     out = tmp_path / "eight"
     out.mkdir()
@@ -92,6 +93,7 @@ def test_a_plugin_arm_joins_a_finished_ablation_on_the_same_episodes(seven, comm
     np.testing.assert_allclose(rows.loc[ARMS, ["sr", "spl", "d_sr"]], old.loc[ARMS, ["sr", "spl", "d_sr"]])
 
 
+@pytest.mark.slow
 def test_the_plugin_arm_reads_the_box_and_its_p_d_is_the_rules(seven, common, tmp_path, tiny_data, cache_dir):
     from ditaeval.world.source import World
 
@@ -128,6 +130,7 @@ def test_a_broken_stop_rule_is_one_line_before_anything_is_written(common, tmp_p
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_an_arm_name_keeps_its_spec(seven, common, tmp_path):
     out = tmp_path / "kept"
     assert invoke(*common, "--out", out, "--arm", "stop=plugin_agents:always_stop").exit_code == 0

@@ -51,6 +51,7 @@ def _files(out: Path) -> dict[str, bytes]:
     return {name: (out / name).read_bytes() for name in names}
 
 
+@pytest.mark.slow
 def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
         reference_data, cache_dir, tmp_path):
     out = tmp_path / "mjolnir"
@@ -92,6 +93,7 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
     assert len(read_jsonl(run_out / "episodes.jsonl")) == 2
 
 
+@pytest.mark.slow
 def test_ppo_logs_approx_kl_clip_fraction_and_explained_variance(reference_data, cache_dir, tmp_path):
     out = tmp_path / "ppo"
     result = runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--set", "algorithm=ppo",
@@ -124,6 +126,7 @@ def test_explained_variance_is_one_minus_the_unexplained_share():
     assert explained_variance(halves) == pytest.approx(ev(predicted, targets), rel=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", CONFIGS)
 def test_same_seed_gives_identical_checkpoint_bytes(reference_data, cache_dir, tmp_path, algorithm):
     out = tmp_path / "run"
@@ -134,6 +137,7 @@ def test_same_seed_gives_identical_checkpoint_bytes(reference_data, cache_dir, t
     assert _files(out) == first
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", CONFIGS)
 def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_dir, tmp_path, algorithm):
     config = CONFIGS[algorithm]
@@ -193,6 +197,7 @@ def test_train_refuses_a_scene_list_naming_no_scene(reference_data, cache_dir, t
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_resume_in_another_world_is_refused_in_one_line(tiny_data, cache_dir, tmp_path):
     out = tmp_path / "train"
     args = ["train", "--agent", "mjolnir-o", "--preset", "smoke", "--data-dir", str(tiny_data),
@@ -219,6 +224,7 @@ def test_resume_in_another_world_is_refused_in_one_line(tiny_data, cache_dir, tm
     assert resumed.exit_code == 0, resumed.output
 
 
+@pytest.mark.slow
 def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, cache_dir, tmp_path):
     from ditaeval.agents.checkpoints import tensors_sha256
     from ditaeval.agents.mjolnir.checkpoint import load_policy
@@ -258,6 +264,7 @@ def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, 
     assert load_policy(interrupted / "policy.safetensors").metadata["training"]["init_from"] == record
 
 
+@pytest.mark.slow
 def test_init_from_refuses_what_it_cannot_start_from(reference_data, cache_dir, tmp_path):
     first = tmp_path / "first"
     assert runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--out", str(first)]).exit_code == 0

@@ -32,6 +32,7 @@ def _options(tiny_data: Path, cache_dir: Path, out: Path, config=CONFIG) -> Trai
                         cache_dir=cache_dir, train_scenes=["FloorPlan227"], val_scenes=["FloorPlan231"])
 
 
+@pytest.mark.slow
 def test_two_processes_train_the_single_process_weights(tiny_data, cache_dir, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     train(_options(tiny_data, cache_dir, one))
@@ -81,6 +82,7 @@ def _savn_options(cache_dir: Path, out: Path) -> TrainOptions:
                         train_scenes=["FloorPlan1"], val_scenes=["FloorPlan21"])
 
 
+@pytest.mark.slow
 def test_savn_trains_on_two_processes_as_on_one(cache_dir, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     train(_savn_options(cache_dir, one))
@@ -95,6 +97,7 @@ def test_savn_trains_on_two_processes_as_on_one(cache_dir, tmp_path):
         assert (tensor - weights_two[key]).abs().max() <= 1e-5, key
 
 
+@pytest.mark.slow
 def test_savn_columns_split_into_blocks_and_join_back(cache_dir):
     import torch
 
@@ -122,6 +125,7 @@ def test_savn_columns_split_into_blocks_and_join_back(cache_dir):
     assert all(torch.equal(a, b) for a, b in zip(want["window_memory"], got["window_memory"], strict=True))
 
 
+@pytest.mark.slow
 def test_savn_stopped_on_two_processes_resumes_on_one_as_if_never_stopped(cache_dir, tmp_path):
     """The resume state of a 2-process SAVN run joins both processes' adaptations: resumed on
     one process, the training ends where an uninterrupted one does."""

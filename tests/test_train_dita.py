@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
@@ -13,6 +14,7 @@ runner = CliRunner()
 SCENES = ["--train-scenes", "FloorPlan1", "--val-scenes", "FloorPlan31"]
 
 
+@pytest.mark.slow
 def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_path):
     out = tmp_path / "dita"
     result = runner.invoke(app, ["train", "--preset", "smoke", *SCENES, "--seed", "1",
@@ -47,6 +49,7 @@ def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_pa
     assert len(read_jsonl(run_out / "episodes.jsonl")) == 2
 
 
+@pytest.mark.slow
 def test_dita_judge_with_box_geometry_trains_saves_and_evaluates(cache_dir, tmp_path):
     """judge_box_geometry: the trainer feeds the judge the 4 geometry columns, the checkpoint
     records it, and evaluation reads the judge the same way."""

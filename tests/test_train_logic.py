@@ -166,6 +166,7 @@ def test_limit_per_room_keeps_the_first_scenes_of_each_room():
     assert limit_per_room(names, None) == names
 
 
+@pytest.mark.slow
 def test_frozen_gcn_forward_equals_the_network_forward(reference_data, cache_dir):
     from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
     from ditaeval.agents.mjolnir.encoding import ObservationEncoder
@@ -211,6 +212,7 @@ def test_generalized_advantages_hand_values():
     torch.testing.assert_close(advantages[:, 0], torch.tensor(expected))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("train_gcn", [False, True])
 def test_replay_reproduces_the_collected_rollout(reference_data, cache_dir, tmp_path, train_gcn):
     """Replaying a rollout with the collecting weights gives its log-probabilities and
@@ -239,6 +241,7 @@ def test_replay_reproduces_the_collected_rollout(reference_data, cache_dir, tmp_
     assert values.requires_grad
 
 
+@pytest.mark.slow
 def test_truncation_bootstrap_adds_the_discounted_value_where_the_step_limit_cut(
         reference_data, cache_dir, tmp_path):
     from ditaeval.train.config import SMOKE

@@ -140,6 +140,7 @@ def test_annotated_frame_draws_boxes():
 
 
 # -- the viewer itself (a real viser server, no browser) -----------------------------------------
+@pytest.mark.slow
 def test_viewer_state_follows_slider_picker_and_filters(loaded):
     from ditaeval.viewer.app import serve
 
@@ -204,6 +205,7 @@ def test_viewer_state_follows_slider_picker_and_filters(loaded):
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line(tiny_run, tmp_path, monkeypatch):
     result = runner.invoke(app, ["view", "episode", "999", "--run", str(tiny_run)])
     assert result.exit_code == 2 and "no episode 999" in result.output and "Traceback" not in result.output
@@ -219,6 +221,7 @@ def test_cli_errors_are_one_line(tiny_run, tmp_path, monkeypatch):
     assert result.exit_code == 2 and "host" in result.output and len(result.output.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_without_run_view_says_what_it_opens_and_prefers_the_main_job(tiny_run, tmp_path, monkeypatch):
     import shutil
 
@@ -237,6 +240,7 @@ def test_without_run_view_says_what_it_opens_and_prefers_the_main_job(tiny_run, 
     assert "no --run given: opening runs/newer (the run written last under runs/)" in result.stderr
 
 
+@pytest.mark.slow
 def test_export_html_is_a_standalone_page(tiny_run, tmp_path):
     out = tmp_path / "episode.html"
     result = runner.invoke(app, ["view", "episode", str(R_EPISODE), "--run", str(tiny_run), "--export-html", str(out)])
@@ -279,6 +283,7 @@ def test_manifest_names_the_data_source(tiny_run, reference_data):
     assert Path(manifest["world"]["path"]) == reference_data.resolve()
 
 
+@pytest.mark.slow
 def test_viewer_on_the_builtin_world_shows_room_and_frames(tmp_path, cache_dir):
     from ditaeval.evaluate.runner import RunConfig, run
     from ditaeval.viewer.app import serve

@@ -95,6 +95,7 @@ def wait_until(condition, timeout_s: float, page) -> bool:
     return condition()
 
 
+@pytest.mark.slow
 def test_viewer_in_headless_chromium(tiny_run, cache_dir, tmp_path):
     with socket.socket() as holder:  # the requested port is busy: the viewer must take the next one
         holder.bind(("127.0.0.1", 0))

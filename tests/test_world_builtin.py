@@ -71,6 +71,7 @@ def test_builtin_scene_names_and_contract():
     assert "FloorPlan435" in BUILTIN_SCENES and isinstance(GENERATOR_VERSION, int)
 
 
+@pytest.mark.slow
 def test_navigation_follows_the_offline_rules(living, bath):
     for scene in (living, bath):
         # every state of every grid point: 8 rotations x 2 horizons
@@ -82,6 +83,7 @@ def test_navigation_follows_the_offline_rules(living, bath):
     assert len(bath.grid_xyz) < len(living.grid_xyz)
 
 
+@pytest.mark.slow
 def test_visible_instances_are_detected_and_boxes_lie_in_the_frame(living, bath):
     for scene in (living, bath):
         known = scene.instance_class >= 0
@@ -95,6 +97,7 @@ def test_visible_instances_are_detected_and_boxes_lie_in_the_frame(living, bath)
         assert 0.3 < more.mean() < 0.95
 
 
+@pytest.mark.slow
 def test_scenes_hold_targets_with_valid_starts(living, bath):
     for scene in (living, bath):
         targets = scene_targets(scene)
@@ -103,6 +106,7 @@ def test_scenes_hold_targets_with_valid_starts(living, bath):
             assert len(valid_starts(scene, CLASS_INDEX[target])) > 100
 
 
+@pytest.mark.slow
 def test_visible_boxes_are_much_larger_than_detected_not_visible(living, bath):
     # Large classes fill the frame when near (real FloorPlan227: Sofa 10710 vs 4602 px^2,
     # 2.3x); a bathroom is small, so its farthest detections lie just beyond the 1.5 m.
@@ -115,6 +119,7 @@ def test_visible_boxes_are_much_larger_than_detected_not_visible(living, bath):
     assert np.median(tv) > 10 * np.median(remote)
 
 
+@pytest.mark.slow
 def test_frame_features_are_a_fixed_function_of_the_frame(living):
     assert living.frame_features is not None and living.frame_features.dim == 256
     rows = living.frame_features.get([0, 1, 0])
@@ -131,6 +136,7 @@ def test_frame_features_are_a_fixed_function_of_the_frame(living):
     assert {i["object_id"] for i in geometry["instances"]} == set(living.object_ids)
 
 
+@pytest.mark.slow
 def test_same_seed_gives_byte_identical_files(tmp_path, bath):
     first, second = tmp_path / "a", tmp_path / "b"
     built = build_scene(BATH, 0)
@@ -146,6 +152,7 @@ def test_same_seed_gives_byte_identical_files(tmp_path, bath):
     assert other["boxes"] != built["boxes"]
 
 
+@pytest.mark.slow
 def test_ensure_scene_is_a_no_op_on_a_complete_folder(world, bath):
     folder = world.scene_folder(BATH)
     before = {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
@@ -154,6 +161,7 @@ def test_ensure_scene_is_a_no_op_on_a_complete_folder(world, bath):
     assert not [p for p in folder.parent.iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_cli_build_export_and_read_back(tmp_path, cache_dir, living):
     result = runner.invoke(app, ["world", "build", "--scenes", LIVING, "--cache-dir", str(cache_dir)])
     assert result.exit_code == 0, result.output
@@ -175,6 +183,7 @@ def test_cli_build_export_and_read_back(tmp_path, cache_dir, living):
     assert again.exit_code == 2 and "exists" in again.output
 
 
+@pytest.mark.slow
 def test_parallel_build_writes_the_same_files_as_one_process(tmp_path, world, living, bath):
     parallel = World.open(None, tmp_path / "cache", 0)
     seconds = build_builtin(parallel, [LIVING, BATH], jobs=2, progress=False)
@@ -189,6 +198,7 @@ def test_parallel_build_writes_the_same_files_as_one_process(tmp_path, world, li
     assert all(f.read_bytes() == (world.cache_dir / "scenes" / f.name).read_bytes() for f in cached)
 
 
+@pytest.mark.slow
 def test_a_scene_built_here_is_cached_as_its_files_read_back(tmp_path, monkeypatch):
     fresh = World.open(None, tmp_path / "fresh", 0)
 
@@ -208,6 +218,7 @@ def test_a_scene_built_here_is_cached_as_its_files_read_back(tmp_path, monkeypat
     assert np.array_equal(fresh.load(BATH).frame_features.get([0, 5]), read_back.frame_features.get([0, 5]))
 
 
+@pytest.mark.slow
 def test_kept_feature_rows_are_checked_like_read_ones(tmp_path, bath):
     rows = bath.frame_features.get(np.arange(bath.num_states))
     keys = list(bath.state_keys)
@@ -243,6 +254,7 @@ def test_cli_rejects_bad_input(cache_dir):
     assert result.exit_code == 2 and "--jobs" in result.output
 
 
+@pytest.mark.slow
 def test_episodes_on_the_builtin_world(cache_dir, living, bath):
     result = runner.invoke(app, ["episodes", "--scenes", LIVING, "--scenes", BATH, "--per-scene", "5",
                                  "--json", "--cache-dir", str(cache_dir)])
@@ -251,6 +263,7 @@ def test_episodes_on_the_builtin_world(cache_dir, living, bath):
     assert len(specs) == 10 and all(s["optimal_length"] >= 2 for s in specs)
 
 
+@pytest.mark.slow
 def test_compare_against_floorplan227(reference_data, cache_dir, living):
     result = runner.invoke(app, ["world", "compare", "--reference", str(reference_data), "--builtin-scenes",
                                  LIVING, "--json", "--cache-dir", str(cache_dir)])
@@ -274,6 +287,7 @@ def test_compare_against_floorplan227(reference_data, cache_dir, living):
     assert plain.exit_code == 0 and "share_more_types_than_visible" in plain.output
 
 
+@pytest.mark.slow
 def test_realism_statistics_on_the_real_scene(reference_data):
     stats = realism([parse_scene(reference_data / "FloorPlan227")])
     assert stats["out_degree"] == {"3": round(1188 / 4256, 4), "4": round(3068 / 4256, 4)}

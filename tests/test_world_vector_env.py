@@ -28,6 +28,7 @@ def two_scenes(reference_data, cache_dir):
     return real, builtin, [real.load("FloorPlan227"), builtin.load("FloorPlan421")]
 
 
+@pytest.mark.slow
 def test_steps_follow_each_scene_s_own_tables(two_scenes):
     """Random actions in slots over two scenes equal one scene-at-a-time lookups."""
     *_, scenes = two_scenes
@@ -54,6 +55,7 @@ def test_steps_follow_each_scene_s_own_tables(two_scenes):
     assert (env.state == state).all() and (env.steps == 40).all()
 
 
+@pytest.mark.slow
 def test_done_ends_an_episode_and_success_needs_the_target_visible(two_scenes):
     real, _, scenes = two_scenes
     spec = sample_episodes(real, ["FloorPlan227"], 1, seed=0)[0]
@@ -75,6 +77,7 @@ def test_done_ends_an_episode_and_success_needs_the_target_visible(two_scenes):
         env.step(np.array([0]), np.array([NUM_ACTIONS]))
 
 
+@pytest.mark.slow
 def test_groups_name_the_scene_of_each_position(two_scenes):
     *_, scenes = two_scenes
     env = VectorEnv(scenes, 4)

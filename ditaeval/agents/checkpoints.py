@@ -17,9 +17,11 @@ header's ``__metadata__["ditaeval"]`` holds canonical JSON:
  "metadata_sha256": ...}               # the JSON above without this field
 ```
 
-Here: writing (``_save``, refusing non-finite tensors) and reading (``read_checkpoint``:
-the format and both checksums) that container, the checks a family's loader shares (kind,
-class count, state dict shapes), ``inspect_checkpoint``, and reading an original
+The small interface a family writes its format with: ``write_checkpoint(path, tensors,
+header)`` (refusing non-finite tensors; ``caller_sections(metadata)`` starts the header) and
+``read_checkpoint(path)`` (the format and both checksums), then the checks its loader
+shares: ``expect_kind``, ``expect_classes``, ``load_state`` (the state dict's names and
+shapes), ``require_tensors``. Also ``inspect_checkpoint`` and reading an original
 torch-saved ``.dat`` state dict safely (``read_original_state_dict``). Each loader raises a
 one-line ``DitaevalError`` on any mismatch.
 """
@@ -85,7 +87,7 @@ def _metadata_sha256(metadata: dict) -> str:
     return hashlib.sha256(dumps_json(body).encode()).hexdigest()
 
 
-def _save(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict) -> dict:
+def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict) -> dict:
     from safetensors.torch import save
 
     tensors = {name: t.detach().cpu().contiguous().clone() for name, t in tensors.items()}
@@ -99,7 +101,7 @@ def _save(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict) ->
     return metadata
 
 
-def _caller_sections(metadata: dict | None) -> dict:
+def caller_sections(metadata: dict | None) -> dict:
     metadata = dict(metadata or {})
     reserved = {"format", "format_version", "kind", "network", "config", "classes",
                 "embedding_sha256", "box_rule", "relation_prior", "ditaeval_version",
@@ -145,19 +147,19 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
     return tensors, metadata
 
 
-def _expect_kind(path, metadata: dict, kind: str) -> None:
+def expect_kind(path, metadata: dict, kind: str) -> None:
     if metadata.get("kind") != kind:
         raise DitaevalError(f"{path}: is a {metadata.get('kind')} checkpoint, expected a {kind} "
                             f"checkpoint")
 
 
-def _expect_classes(path, metadata: dict, num_classes: int) -> None:
+def expect_classes(path, metadata: dict, num_classes: int) -> None:
     count = metadata.get("classes", {}).get("count")
     if count != num_classes:
         raise DitaevalError(f"{path}: made for {count} object classes, this world has {num_classes}")
 
 
-def _load_state(path, module: torch.nn.Module, tensors: dict[str, torch.Tensor]) -> None:
+def load_state(path, module: torch.nn.Module, tensors: dict[str, torch.Tensor]) -> None:
     expected = module.state_dict()
     state = {name: tensors[name] for name in expected if name in tensors}
     missing = sorted(set(expected) - set(state))
@@ -216,7 +218,7 @@ def _check_zip_crcs(path: Path) -> None:
                             f"damaged); download it again")
 
 
-def _require(path, state: dict, names) -> None:
+def require_tensors(path, state: dict, names) -> None:
     missing = [name for name in names if name not in state]
     if missing:
         raise DitaevalError(f"{path}: no tensor {missing[0]!r}: not an original "

@@ -39,13 +39,13 @@ from ditaeval.agents.baselines.networks import (
 )
 from ditaeval.agents.baselines.savn import Savn, SavnConfig
 from ditaeval.agents.checkpoints import (
-    _caller_sections,
-    _expect_classes,
-    _expect_kind,
-    _load_state,
-    _save,
+    caller_sections,
+    expect_classes,
+    expect_kind,
+    load_state,
     read_checkpoint,
     read_original_state_dict,
+    write_checkpoint,
 )
 from ditaeval.agents.mjolnir.checkpoint import ADJACENCY_TENSOR
 from ditaeval.agents.mjolnir.embeddings import class_list_hash, embedding_hash
@@ -106,7 +106,7 @@ def save_baseline(path: str | Path, model: TargetDrivenVN, embeddings: np.ndarra
         raise DitaevalError("a box rule belongs to MJOLNIR-r checkpoints (its context matrices) only")
     if box_rule is not None and box_rule not in BOX_RULES:
         raise DitaevalError(f"unknown box rule {box_rule!r}: use one of {', '.join(BOX_RULES)}")
-    header = _caller_sections(metadata)
+    header = caller_sections(metadata)
     header.update(kind="baseline", network=network, config=model.config.to_dict(),
                   classes={"count": int(embeddings.shape[0]), "sha256": class_list_hash()},
                   embedding_sha256=embedding_hash(embeddings))
@@ -119,7 +119,7 @@ def save_baseline(path: str | Path, model: TargetDrivenVN, embeddings: np.ndarra
             raise DitaevalError(f"this {network} network has no graph over the classes: no relation prior")
         header["relation_prior"] = prior.to_metadata()
         tensors[ADJACENCY_TENSOR] = torch.as_tensor(np.asarray(prior.adjacency, dtype=np.float32))
-    return _save(path, tensors, header)
+    return write_checkpoint(path, tensors, header)
 
 
 def _build(path, network: str, config, tensors: dict[str, torch.Tensor]) -> TargetDrivenVN:
@@ -138,8 +138,8 @@ def _build(path, network: str, config, tensors: dict[str, torch.Tensor]) -> Targ
 def load_baseline(path: str | Path, num_classes: int = NUM_CLASSES, frame_dim: int | None = None) -> BaselineCheckpoint:
     """Read and check a baseline checkpoint; ``frame_dim``: the data's frame feature width."""
     tensors, metadata = read_checkpoint(path)
-    _expect_kind(path, metadata, "baseline")
-    _expect_classes(path, metadata, num_classes)
+    expect_kind(path, metadata, "baseline")
+    expect_classes(path, metadata, num_classes)
     network = metadata.get("network")
     if network not in _CONFIGS:
         raise DitaevalError(f"{path}: unknown baseline network {network!r}: ditaeval knows "
@@ -156,7 +156,7 @@ def load_baseline(path: str | Path, num_classes: int = NUM_CLASSES, frame_dim: i
     if frame_dim is not None and frame.dim != frame_dim:
         raise DitaevalError(f"{path}: {network} made for {frame.dim}-wide frame features ({frame.channels} x "
                             f"{frame.height} x {frame.width}), the data has {frame_dim}")
-    _load_state(path, model, tensors)
+    load_state(path, model, tensors)
     adjacency = tensors.get(ADJACENCY_TENSOR)
     prior = (RelationPrior.from_metadata(metadata["relation_prior"], adjacency.numpy())
              if adjacency is not None and "relation_prior" in metadata else None)
@@ -244,7 +244,7 @@ def baseline_from_original(kind: str, state: dict[str, torch.Tensor], path="stat
             model = MjolnirR(config, state["all_glove"].float().numpy(), np.eye(config.num_classes))
     except ValueError as err:
         raise DitaevalError(f"{path}: {err}") from None
-    _load_state(path, model, {ours: state[original].float() for original, ours in names.items()})
+    load_state(path, model, {ours: state[original].float() for original, ours in names.items()})
     return model
 
 

@@ -14,13 +14,13 @@ import numpy as np
 import torch
 
 from ditaeval.agents.checkpoints import (
-    _caller_sections,
-    _expect_classes,
-    _expect_kind,
-    _load_state,
-    _require,
-    _save,
+    caller_sections,
+    expect_classes,
+    expect_kind,
+    load_state,
     read_checkpoint,
+    require_tensors,
+    write_checkpoint,
 )
 from ditaeval.agents.mjolnir.embeddings import class_list_hash, embedding_hash
 from ditaeval.agents.mjolnir.encoding import BOX_RULES
@@ -44,19 +44,19 @@ def save_judge(path: str | Path, model: Judge, embeddings: np.ndarray, box_rule:
     if embeddings.shape[1] != model.config.embed_dim:
         raise DitaevalError(f"embeddings are {embeddings.shape[1]} wide, the judge expects "
                             f"{model.config.embed_dim}")
-    header = _caller_sections(metadata)
+    header = caller_sections(metadata)
     header.update(kind="judge", network="judge", config=model.config.to_dict(),
                   classes={"count": int(embeddings.shape[0]), "sha256": class_list_hash()},
                   embedding_sha256=embedding_hash(embeddings), box_rule=box_rule)
-    return _save(path, model.state_dict(), header)
+    return write_checkpoint(path, model.state_dict(), header)
 
 
 def load_judge(path: str | Path, frame_dim: int | None = None, num_classes: int = NUM_CLASSES,
                embedding_sha256: str | None = None) -> JudgeCheckpoint:
     """Read and check a judge checkpoint; ``frame_dim``: the data's frame feature width."""
     tensors, metadata = read_checkpoint(path)
-    _expect_kind(path, metadata, "judge")
-    _expect_classes(path, metadata, num_classes)
+    expect_kind(path, metadata, "judge")
+    expect_classes(path, metadata, num_classes)
     config = JudgeConfig.from_dict(metadata["config"])
     if frame_dim is not None and config.frame_dim != frame_dim:
         raise DitaevalError(f"{path}: judge made for {config.frame_dim}-wide frame features, the data "
@@ -64,7 +64,7 @@ def load_judge(path: str | Path, frame_dim: int | None = None, num_classes: int 
     if embedding_sha256 is not None and metadata.get("embedding_sha256") != embedding_sha256:
         raise DitaevalError(f"{path}: judge was trained with other class embeddings than the policy")
     model = Judge(config)
-    _load_state(path, model, tensors)
+    load_state(path, model, tensors)
     return JudgeCheckpoint(model=model.eval(), metadata=metadata)
 
 
@@ -81,7 +81,7 @@ JUDGE_NAMES = {
 def judge_from_original(state: dict[str, torch.Tensor], path="state dict") -> Judge:
     """A judge holding the original JudgeModelCM weights (widths read from the shapes)."""
     names = [f"{old}.{part}" for old in JUDGE_NAMES for part in ("weight", "bias")]
-    _require(path, state, names)
+    require_tensors(path, state, names)
     unknown = sorted(set(state) - set(names))
     if unknown:
         raise DitaevalError(f"{path}: unexpected tensor {unknown[0]!r} for the judge")
@@ -91,5 +91,5 @@ def judge_from_original(state: dict[str, torch.Tensor], path="state dict") -> Ju
     model = Judge(config)
     renamed = {f"{JUDGE_NAMES[old]}.{part}": state[f"{old}.{part}"].float()
                for old in JUDGE_NAMES for part in ("weight", "bias")}
-    _load_state(path, model, renamed)
+    load_state(path, model, renamed)
     return model

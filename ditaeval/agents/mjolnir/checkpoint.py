@@ -15,13 +15,13 @@ import numpy as np
 import torch
 
 from ditaeval.agents.checkpoints import (
-    _caller_sections,
-    _expect_classes,
-    _expect_kind,
-    _load_state,
-    _require,
-    _save,
+    caller_sections,
+    expect_classes,
+    expect_kind,
+    load_state,
     read_checkpoint,
+    require_tensors,
+    write_checkpoint,
 )
 from ditaeval.agents.mjolnir.embeddings import class_list_hash, embedding_hash
 from ditaeval.agents.mjolnir.encoding import BOX_RULES
@@ -57,21 +57,21 @@ def save_policy(path: str | Path, model: MjolnirO, box_rule: str, prior: Relatio
     if box_rule not in BOX_RULES:
         raise DitaevalError(f"unknown box rule {box_rule!r}: use one of {', '.join(BOX_RULES)}")
     embeddings = model.all_glove.detach().cpu().numpy()
-    header = _caller_sections(metadata)
+    header = caller_sections(metadata)
     header.update(kind="policy", network="mjolnir-o", config=model.config.to_dict(),
                   classes={"count": model.config.num_classes, "sha256": class_list_hash()},
                   embedding_sha256=embedding_hash(embeddings), box_rule=box_rule,
                   relation_prior=prior.to_metadata())
     tensors = dict(model.state_dict())
     tensors[ADJACENCY_TENSOR] = torch.as_tensor(np.asarray(prior.adjacency, dtype=np.float32))
-    return _save(path, tensors, header)
+    return write_checkpoint(path, tensors, header)
 
 
 def load_policy(path: str | Path, num_classes: int = NUM_CLASSES) -> PolicyCheckpoint:
     """Read and check a policy checkpoint."""
     tensors, metadata = read_checkpoint(path)
-    _expect_kind(path, metadata, "policy")
-    _expect_classes(path, metadata, num_classes)
+    expect_kind(path, metadata, "policy")
+    expect_classes(path, metadata, num_classes)
     config = MjolnirConfig.from_dict(metadata["config"])
     embeddings = tensors.get("all_glove")
     adjacency = tensors.get(ADJACENCY_TENSOR)
@@ -83,7 +83,7 @@ def load_policy(path: str | Path, num_classes: int = NUM_CLASSES) -> PolicyCheck
         model = MjolnirO(config, embeddings.numpy(), adjacency.numpy())
     except ValueError as err:
         raise DitaevalError(f"{path}: {err}") from None
-    _load_state(path, model, tensors)
+    load_state(path, model, tensors)
     prior = RelationPrior.from_metadata(metadata["relation_prior"], adjacency.numpy())
     return PolicyCheckpoint(model=model.eval(), metadata=metadata, prior=prior)
 
@@ -101,7 +101,7 @@ POLICY_DROPPED_PREFIXES = ("action_predict_linear.",)
 
 def policy_from_original(state: dict[str, torch.Tensor], path="state dict") -> MjolnirO:
     """An MJOLNIR-o network holding the original weights (sizes read from the shapes)."""
-    _require(path, state, POLICY_NAMES)
+    require_tensors(path, state, POLICY_NAMES)
     unknown = sorted(name for name in state if name not in POLICY_NAMES
                      and not name.startswith(POLICY_DROPPED_PREFIXES))
     if unknown:
@@ -120,5 +120,5 @@ def policy_from_original(state: dict[str, torch.Tensor], path="state dict") -> M
         model = MjolnirO(config, state["all_glove"].float().numpy(), np.eye(n, dtype=np.float32))
     except ValueError as err:
         raise DitaevalError(f"{path}: {err}") from None
-    _load_state(path, model, {name: state[name].float() for name in POLICY_NAMES})
+    load_state(path, model, {name: state[name].float() for name in POLICY_NAMES})
     return model

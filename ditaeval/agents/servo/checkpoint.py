@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ditaeval.agents.checkpoints import _caller_sections, _expect_classes, _expect_kind, _save, read_checkpoint
+from ditaeval.agents.checkpoints import caller_sections, expect_classes, expect_kind, read_checkpoint, write_checkpoint
 from ditaeval.agents.judge.stop_rules import BoxCalibration, calibrate_box_thresholds, detected_target_pairs
 from ditaeval.agents.mjolnir.embeddings import class_list_hash
 from ditaeval.agents.servo.agent import SERVO_BOX_RULE, ServoAgent, ServoConfig
@@ -38,17 +38,17 @@ def save_servo(path: str | Path, calibration: BoxCalibration, config: ServoConfi
     never = np.isinf(calibration.thresholds)
     tensors = {"area_threshold": torch.from_numpy(np.where(never, 0.0, calibration.thresholds)),
                "stops": torch.from_numpy((~never).astype(np.uint8))}
-    header = _caller_sections(metadata)
+    header = caller_sections(metadata)
     header.update(kind="servo", network="servo", config=asdict(config), box_rule=calibration.box_rule,
                   classes={"count": int(calibration.thresholds.shape[0]), "sha256": class_list_hash()},
                   calibration=calibration.to_json())
-    return _save(path, tensors, header)
+    return write_checkpoint(path, tensors, header)
 
 
 def load_servo(path: str | Path, num_classes: int = NUM_CLASSES) -> ServoCheckpoint:
     tensors, metadata = read_checkpoint(path)
-    _expect_kind(path, metadata, "servo")
-    _expect_classes(path, metadata, num_classes)
+    expect_kind(path, metadata, "servo")
+    expect_classes(path, metadata, num_classes)
     try:
         calibration = BoxCalibration.from_json(metadata["calibration"])
         config = ServoConfig(**metadata["config"])

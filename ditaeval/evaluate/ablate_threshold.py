@@ -47,6 +47,7 @@ def threshold_ablation(values: list[float], setup: SweepSetup, out: Path, policy
     Returns the content of threshold.json.
     """
     checkpoints = resolve_checkpoints("dita", policy, judge)
+    make_agent("dita", 1, checkpoints, REFERENCE_THRESHOLD)  # broken checkpoints fail before any file
     values = with_reference(values, REFERENCE_THRESHOLD)
     episodes = SweepEpisodes(setup, SPLITS, cache_dir, frame_features=True)
     store = CellStore(out, {"ablation": "threshold", "agent": "dita",

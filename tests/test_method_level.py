@@ -362,3 +362,11 @@ def test_plot_seeds_reads_seed_folders_and_draws(plot_seeds, tmp_path, monkeypat
                                      f"single={folders[0]}"])
     plot_seeds.main()
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_overall_row_alone_is_the_first_row_of_the_whole_comparison(runs):
+    from ditaeval.evaluate.report import compare_runs
+
+    whole = compare_runs(runs["BASE"][0], runs["DITA"][0])
+    alone = compare_runs(runs["BASE"][0], runs["DITA"][0], all_only=True)
+    assert len(whole["rows"]) > 1 and alone["rows"] == whole["rows"][:1]

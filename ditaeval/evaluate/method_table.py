@@ -51,7 +51,7 @@ def paired_rows(pairs: list[tuple[Path | Run, Path | Run | None]]) -> list[dict]
                **{f"{part}_{group}": summary[key][part] for group, key in (("all", "all"), ("long", LONG))
                   for part in ("sr", "sr_ci", "spl", "spl_ci")}}
         if reference is not None and _folder(reference).resolve() != folder.resolve():
-            everything = compare_runs(reference, run)["rows"][0]
+            everything = compare_runs(reference, run, all_only=True)["rows"][0]
             reference_n = len(reference.records) if isinstance(reference, Run) else None
             if everything["n"] != row["n"] or everything["n"] != (reference_n or everything["n"]):
                 row["paired_note"] = (f"paired on the {everything['n']} episodes it shares with the reference "

@@ -55,8 +55,10 @@ def _loaded(run: Path | Run) -> Run:
 
 
 # -- compare -------------------------------------------------------------------------------------
-def compare_runs(run_a: Path | Run, run_b: Path | Run) -> dict:
-    """Paired comparison of two run folders (or loaded runs), B minus A; see the module docstring."""
+def compare_runs(run_a: Path | Run, run_b: Path | Run, all_only: bool = False) -> dict:
+    """Paired comparison of two run folders (or loaded runs), B minus A; see the module
+    docstring. ``all_only``: the row over all paired episodes alone (a table's paired
+    column), without the L >= 5 and room rows' bootstraps."""
     loaded_a, loaded_b = _loaded(run_a), _loaded(run_b)
     by_key_b = {record["key"]: record for record in loaded_b.records}
     pairs, mismatched = [], 0
@@ -94,13 +96,13 @@ def compare_runs(run_a: Path | Run, run_b: Path | Run) -> dict:
                 "spl_diff": {"difference": spl_diff.difference, "low": spl_diff.low,
                              "high": spl_diff.high}}
 
-    everything = np.ones(len(pairs), dtype=bool)
-    rows = [row("all", everything)]
+    rows = [row("all", np.ones(len(pairs), dtype=bool))]
     long = frame_a["optimal_length"].to_numpy() >= LONG_EPISODE
-    if long.any():
+    if long.any() and not all_only:
         rows.append(row(f"L>={LONG_EPISODE}", long))
     rooms = frame_a["room"].to_numpy()
-    rows += [row(ROOM_LABELS[room], rooms == room) for room in TABLE2_ROOMS if (rooms == room).any()]
+    rows += [row(ROOM_LABELS[room], rooms == room) for room in TABLE2_ROOMS
+             if (rooms == room).any() and not all_only]
     notes = [f"{len(pairs)} paired episodes; {len(loaded_a.records) - len(pairs) - mismatched} only in A, "
              f"{len(loaded_b.records) - len(pairs)} in B but not paired, {mismatched} with the same key "
              f"but another spec (left out)."]
@@ -162,7 +164,7 @@ def compare_methods(a: Method, b: Method) -> dict:
     resamples, seed = bootstrap_settings(a.runs[0])
     pairs = []
     for run_a, run_b in run_pairs(a, b):
-        everything = compare_runs(run_a, run_b)["rows"][0]
+        everything = compare_runs(run_a, run_b, all_only=True)["rows"][0]
         pairs.append({"a": str(run_a.folder), "b": str(run_b.folder),
                       "label": f"{run_a.name} / {run_b.name}", **everything})
     for pair, adjusted in zip(pairs, holm_adjust([p["mcnemar"]["p_value"] for p in pairs]), strict=True):

@@ -12,6 +12,7 @@ import typer
 from cli_checks import one_line_error
 from typer.testing import CliRunner
 
+from ditaeval.agents.checkpoints import read_checkpoint
 from ditaeval.cli import app
 from ditaeval.train import commands as train_commands
 from ditaeval.train import distributed
@@ -69,6 +70,9 @@ def test_every_shipped_checkpoint_records_a_ditaeval_train_command_that_gives_it
     words = shlex.split(training["command"])
     assert words[:2] == ["ditaeval", "train"], training["command"]
     assert not any(word.startswith("/") for word in words), training["command"]
+    for weights in (ROOT / "checkpoints" / agent).glob("*.safetensors"):  # the files record no machine's path
+        recorded_command = read_checkpoint(weights)[1]["training"]["command"]
+        assert not any(word.startswith("/") for word in shlex.split(recorded_command)), (weights, recorded_command)
     options = _parsed_training(monkeypatch, words[1:])
     assert options.agent == agent and options.seed == training["seed"]
     recorded = dict(training["config"])

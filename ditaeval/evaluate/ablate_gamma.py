@@ -210,7 +210,7 @@ def _judges(out: Path, values: list[float], samples: dict[str, dict], policy: Po
                                               "final_loss": losses[-1] if losses else None,
                                               "training": training.judge_settings()}})
         loaded = load_judge(path)
-        made = loaded.metadata.get("ablation") if isinstance(loaded.metadata, dict) else None
+        made = loaded.metadata.get("ablation")
         wanted = {"focal_gamma": gamma, "training": training.judge_settings()}
         if not isinstance(made, dict) or {key: made.get(key) for key in wanted} != json.loads(dumps_json(wanted)):
             raise DitaevalError(f"{path}: a judge trained with other settings than focal gamma {gamma} and "

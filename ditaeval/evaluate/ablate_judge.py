@@ -424,14 +424,16 @@ def finished_ablation(folder: Path) -> tuple[dict, dict[str, list[dict]]]:
     sweep = read_json(marker, "a judge ablation's sweep record", "make the ablation again",
                       JUDGE_SWEEP_FIELDS)
     records: dict[str, list[dict]] = {}
+    planned = None  # every arm must hold the episodes of the first
     for arm in ARMS:
         path = cell_path(folder, arm_cell(sweep["split"], arm))
         if not path.is_file():
             raise DitaevalError(f"{folder}: arm {arm} is not finished; finish it with `ditaeval ablate judge "
                                 f"--resume --out {folder}` (and its other options)")
         records[arm] = read_cell(path)
-        first = [episode_identity(record) for record in records[next(iter(ARMS))]]
-        check_planned(path, records[arm], first)  # every arm on the episodes of the first
+        if planned is None:
+            planned = [episode_identity(record) for record in records[arm]]
+        check_planned(path, records[arm], planned)
     return sweep, records
 
 

@@ -46,16 +46,16 @@ def paired_rows(pairs: list[tuple[Path | Run, Path | Run | None]]) -> list[dict]
     rows = []
     for run, reference in pairs:
         run = run if isinstance(run, Run) else load_run(run)
+        reference = reference if reference is None or isinstance(reference, Run) else load_run(reference)
         folder, summary = run.folder, read_summary(run)
         row = {"run": str(folder), "agent": summary["agent"], "n": summary["all"]["n"],
                **{f"{part}_{group}": summary[key][part] for group, key in (("all", "all"), ("long", LONG))
                   for part in ("sr", "sr_ci", "spl", "spl_ci")}}
         if reference is not None and _folder(reference).resolve() != folder.resolve():
             everything = compare_runs(reference, run, all_only=True)["rows"][0]
-            reference_n = len(reference.records) if isinstance(reference, Run) else None
-            if everything["n"] != row["n"] or everything["n"] != (reference_n or everything["n"]):
+            if everything["n"] < max(row["n"], len(reference.records)):
                 row["paired_note"] = (f"paired on the {everything['n']} episodes it shares with the reference "
-                                      f"(it ran {row['n']}, the reference {reference_n})")
+                                      f"(it ran {row['n']}, the reference {len(reference.records)})")
             row.update(paired_n=everything["n"], d_sr=everything["sr_diff"],
                        only_reference=everything["mcnemar"]["a_only"], only_this=everything["mcnemar"]["b_only"],
                        mcnemar_p=everything["mcnemar"]["p_value"])

@@ -32,6 +32,7 @@ from ditaeval.schema import (
     TEXT,
     Check,
     field_problem,
+    is_fraction,
     one_of,
     read_json,
 )
@@ -335,8 +336,10 @@ def load_run(folder: str | os.PathLike, allow_unfinished: bool = False) -> Run:
 
 SUMMARY_FILE = "summary.json"
 LONG_GROUP = "L>=5"
+BOUNDS: Check = (lambda v: isinstance(v, list) and len(v) == 2 and all(b is None or is_fraction(b) for b in v),
+                 "two bounds in [0, 1] (or null)")
 SUMMARY_GROUP: dict[str, Check] = {"n": COUNT, "successes": COUNT, "sr": PROBABILITY, "spl": PROBABILITY,
-                                   "sr_ci": LIST, "spl_ci": LIST}
+                                   "sr_ci": BOUNDS, "spl_ci": BOUNDS}
 """The fields of each group ("all", "L>=5") of ``summary.json`` that readers show."""
 
 
@@ -349,13 +352,8 @@ def read_summary(run: Run) -> dict:
     if not path.is_file():
         raise DitaevalError(f"{run.folder}: no {SUMMARY_FILE}; {remedy}")
     summary = read_json(path, "a run summary", remedy, {"agent": TEXT, "all": OBJECT, LONG_GROUP: OBJECT})
-    problem = None
-    for group in ("all", LONG_GROUP):
-        problem = problem or field_problem(summary[group], SUMMARY_GROUP, f"{group}.")
-        for name in ("sr_ci", "spl_ci"):
-            bounds = [] if problem else summary[group][name]
-            if problem is None and not (len(bounds) == 2 and all(PROBABILITY[0](v) for v in bounds)):
-                problem = f"'{group}.{name}' is not two bounds in [0, 1]"
+    problem = (field_problem(summary["all"], SUMMARY_GROUP, "all.")
+               or field_problem(summary[LONG_GROUP], SUMMARY_GROUP, f"{LONG_GROUP}."))
     if problem is not None:
         raise DitaevalError(f"{path}: not a run summary (it {problem}); {remedy}")
     counted = (len(run.records), sum(record["success"] for record in run.records))

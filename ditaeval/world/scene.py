@@ -89,11 +89,15 @@ class FrameFeatures:
 
     def get(self, state_ids) -> np.ndarray:
         ids = np.asarray(state_ids, dtype=np.int64).reshape(-1)
-        if self._rows is None:
-            self._rows = self._read_all()
-        out = np.array(self._rows[ids], dtype=np.float32)
+        out = np.array(self._all_rows()[ids], dtype=np.float32)
         self._require_finite(out, ids)  # an edited array file; the hdf5 rows were checked
         return out
+
+    def _all_rows(self) -> np.ndarray:
+        """float32 [S, dim]: every state's row, read (or mapped) on first use."""
+        if self._rows is None:
+            self._rows = self._read_all()
+        return self._rows
 
     def _require_finite(self, rows: np.ndarray, ids: np.ndarray) -> None:
         """Refuse ``rows`` [n, dim] (of the states ``ids`` [n]) if one holds NaN or inf."""
@@ -160,10 +164,8 @@ class FrameFeatures:
     def content_hash(self) -> str:
         """sha256 of the rows by content (their width and every float32 value): features
         changed in the hdf5 file or in the kept array give another hash."""
-        if self._rows is None:
-            self._rows = self._read_all()
         digest = hashlib.sha256(f"frames:{self.dim}\n".encode())
-        digest.update(np.ascontiguousarray(self._rows, dtype=np.float32).data)
+        digest.update(np.ascontiguousarray(self._all_rows(), dtype=np.float32).data)
         return digest.hexdigest()
 
     def close(self) -> None:

@@ -39,10 +39,10 @@ def user_errors(function):
             print(f"error: {where}{err.strerror or err}; check the path and its permissions, "
                   f"then rerun", file=sys.stderr)
             raise typer.Exit(2) from None
-        except KeyboardInterrupt:
-            print("interrupted: finished work is saved; rerun with --resume where the command "
-                  "has it", file=sys.stderr)
-            raise typer.Exit(130) from None
+        except KeyboardInterrupt as err:  # Ctrl-C; a training's own stop says where it stopped
+            print(f"interrupted: {str(err) or 'finished work is saved; rerun with --resume where the command has it'}",
+                  file=sys.stderr)
+            raise typer.Exit(getattr(err, "exit_code", 130)) from None
 
     return wrapper
 

@@ -52,8 +52,11 @@ ValScenes = Annotated[list[str] | None, scenes_option(
 InitFrom = Annotated[Path | None, typer.Option(
     "--init-from", help="Start from this checkpoint folder's weights (e.g. checkpoints/dita), with a "
                         "fresh optimiser: a continuation of a finished training.")]
-
-
+SAVE_EVERY_MAX = 86_400.0  # a day
+SaveEvery = Annotated[float, number(
+    "--save-every", help="Save the training state (resume.pt) this often between validations, in "
+                         "seconds (0: after every update; the result does not depend on it).",
+    low=0.0, high=SAVE_EVERY_MAX)]
 Settings = Annotated[list[str] | None, typer.Option(
     "--set", help="Change one training setting of the preset, FIELD=VALUE (repeatable), e.g. "
                   "--set ppo_epochs=1 --set lr_schedule=linear; the fields are TrainConfig's "
@@ -139,7 +142,7 @@ UNSHAPED_AGENTS = ("tdvn", "scene-prior", "savn")
 
 def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
                    train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1, total_episodes=None,
-                   init_from=None, settings=None):
+                   init_from=None, settings=None, save_every=600.0):
     """The ``TrainOptions`` of ``ditaeval train``'s arguments (checked; the command line the
     checkpoints record)."""
     from ditaeval.train.state import AGENTS, TrainOptions
@@ -184,7 +187,8 @@ def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, devi
     return TrainOptions(agent=agent, config=config, out=out, box_rule=box, seed=seed,
                         resume=resume, device=device, command=command,
                         data_dir=data_dir, cache_dir=cache_dir, world_seed=world_seed,
-                        train_scenes=train_names, val_scenes=val_names, init_from=init_from)
+                        train_scenes=train_names, val_scenes=val_names, init_from=init_from,
+                        save_every_seconds=save_every)
 
 
 @user_errors
@@ -206,17 +210,19 @@ def train_command(
     total_episodes: TotalEpisodes = None,
     init_from: InitFrom = None,
     settings: Settings = None,
+    save_every: SaveEvery = 600.0,
 ) -> None:
     """Train a policy (and DITA's judge); keep the best.
 
-    Batched PPO or A2C; the kept checkpoint is the best by validation SR.
+    Batched PPO or A2C; the kept checkpoint is the best by validation SR. SIGTERM or
+    Ctrl-C stops it after the update under way with its state saved (--resume goes on).
 
     On several processes: --nproc N here, or torchrun --nproc_per_node N -m ditaeval train."""
     from ditaeval.train.distributed import launched_size, run_processes
 
     options = _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
                              train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes, total_episodes,
-                             init_from, settings)
+                             init_from, settings, save_every)
     if processes > 1 and launched_size() > 1:
         raise DitaevalError("--nproc under torchrun: torchrun starts the processes; leave --nproc out")
     if processes > 1:
@@ -226,13 +232,23 @@ def train_command(
 
 
 def _train_with_progress(options) -> None:
-    """``train(options)``; the main process (rank 0) shows its progress and result."""
+    """``train(options)``; the main process (rank 0) shows its progress and result. SIGTERM
+    and Ctrl-C ask the training to stop at the end of its update (``stopping.py``)."""
     from ditaeval.train.distributed import launched_rank
+    from ditaeval.train.stopping import StopSignals
     from ditaeval.train.trainer import train
 
-    if launched_rank() != 0:
-        train(options)
-        return
+    with StopSignals() as stop_requested:
+        if launched_rank() != 0:
+            train(options, stop_requested=stop_requested)
+            return
+        _train_rank0(options, stop_requested)
+
+
+def _train_rank0(options, stop_requested) -> None:
+    """``train`` with its progress bar, then its result line."""
+    from ditaeval.train.trainer import train
+
     config = options.config
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -254,7 +270,7 @@ def _train_with_progress(options) -> None:
             # The bar grows past the target with the last update (see the summary line).
             bar.update(task, total=max(config.total_episodes, event["episodes"]), completed=event["episodes"])
 
-        result = train(options, progress)
+        result = train(options, progress, stop_requested)
     past = result.episodes - config.total_episodes
     why = (f" ({past} past the {config.total_episodes} asked: training stops after the rollout "
            f"that reaches them, {config.rollout_steps} steps in each of {config.num_envs} environments)"

@@ -45,6 +45,7 @@ import torch.distributed as dist
 from ditaeval.errors import DitaevalError
 from ditaeval.lifetime import exit_with_parent
 from ditaeval.train.state import Counters, Learner
+from ditaeval.train.stopping import Stopped, StopSignals
 from ditaeval.train.training_episodes import TrainingEpisodes
 
 T = TypeVar("T")
@@ -191,6 +192,15 @@ class Workers:
         dist.all_reduce(total)
         return total
 
+    def agreed(self, *flags: bool) -> tuple[bool, ...]:
+        """Each flag true where it is true on any rank: a decision every rank then acts on
+        alike (a save's collective gather, a stop), whatever rank's clock or signal made it."""
+        if self.size == 1:
+            return flags
+        values = torch.tensor([float(flag) for flag in flags], device=self.device)
+        dist.all_reduce(values, op=dist.ReduceOp.MAX)
+        return tuple(bool(value) for value in values.tolist())
+
     def normalised(self, advantages: torch.Tensor) -> torch.Tensor:
         """Advantages minus the minibatch's mean, over its std (every rank's part of it)."""
         if self.size == 1:
@@ -297,6 +307,7 @@ def joined(device: str, num_envs: int) -> Iterator[Workers]:
 
 
 STOP_GRACE_SECONDS = 10
+STOPPED_FILE = "stopped.txt"  # rank 0's Stopped: its message, then its signal's name
 
 
 def run_processes(processes: int, run: Callable, argument, device: str) -> None:
@@ -306,6 +317,11 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
     On the CPU the processes are forked: they start at once with this process's imports
     (spawned ones import torch again, seconds each); for CUDA they are spawned, as a
     CUDA context cannot be forked.
+
+    The ranks run in their own process group, so a Ctrl-C or SIGTERM reaches them once:
+    this process hands its first one on to them, they stop together after their update
+    with the state saved, and rank 0's ``Stopped`` is raised here; a second one ends this
+    process and, with it, the ranks at once.
     """
     import torch.multiprocessing as mp
     from torch.multiprocessing.spawn import ProcessException
@@ -314,20 +330,32 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
         started = mp.start_processes(_started, args=(processes, _free_port(), errors, run, argument),
                                      nprocs=processes, join=False,
                                      start_method="spawn" if device == "cuda" else "fork")
+
+        def hand_on(number: int) -> None:
+            for pid in started.pids():
+                with contextlib.suppress(ProcessLookupError):  # a rank that already ended
+                    os.kill(pid, number)
+
         try:
             # When one stops, the others get time to stop by themselves (an error is met by
             # every rank at the same point) before they are terminated.
-            while not started.join(grace_period=STOP_GRACE_SECONDS):
-                pass
+            with StopSignals(forward=hand_on):
+                while not started.join(grace_period=STOP_GRACE_SECONDS):
+                    pass
         except ProcessException:
             reported = sorted(Path(errors).glob("rank-*.txt"))  # the lowest rank's, when several
             if reported:
                 raise DitaevalError(reported[0].read_text(encoding="utf-8")) from None
+            stopped = Path(errors, STOPPED_FILE)
+            if stopped.is_file():
+                message, signal_name = stopped.read_text(encoding="utf-8").split("\n", 1)
+                raise Stopped(message, signal_name or None) from None
             raise
 
 
 def _started(rank: int, processes: int, port: int, errors: str, run: Callable, argument) -> None:
     exit_with_parent()  # a killed `ditaeval train --nproc N` takes its ranks with it
+    os.setpgrp()  # signals reach the ranks through run_processes only: once each
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(processes),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     try:
@@ -335,6 +363,10 @@ def _started(rank: int, processes: int, port: int, errors: str, run: Callable, a
     except DitaevalError as err:
         Path(errors, f"rank-{rank:05d}.txt").write_text(str(err), encoding="utf-8")
         sys.exit(1)
+    except Stopped as err:  # rank 0's says where the training stopped; the parent reports it
+        if rank == 0:
+            Path(errors, STOPPED_FILE).write_text(f"{err}\n{err.signal_name or ''}", encoding="utf-8")
+        sys.exit(err.exit_code)
     except KeyboardInterrupt:  # the parent reports the interruption
         sys.exit(130)
 

@@ -61,6 +61,10 @@ class TrainOptions:
     # the run starts from instead of its seeded init: a continuation of a finished training
     # with a fresh optimiser, fresh episodes and this config (e.g. an annealed learning rate).
     init_from: Path | None = None
+    # The resume state is saved at every validation and, between them, once this many
+    # seconds have passed since the last save (None: at validations only; 0: every update).
+    # It does not change what the training computes, so the recorded command leaves it out.
+    save_every_seconds: float | None = 600.0
 
     @property
     def box(self) -> str:

@@ -86,6 +86,7 @@ from ditaeval.train.state import (
     resume_payload,
     warm_start,
 )
+from ditaeval.train.stopping import SaveSchedule, Stopped
 from ditaeval.train.validation import checkpoint_metadata, save_checkpoint, validate
 from ditaeval.world.vector_env import Transition
 
@@ -434,6 +435,13 @@ def _check_out_folder(options: TrainOptions) -> None:
 
 
 # -- the trainer --------------------------------------------------------------------------------
+def _clocks(counters: Counters, started: tuple[float, float]) -> None:
+    """The wall and CPU seconds so far into ``counters``; ``started``: the wall and CPU
+    clocks' readings at the training's start (less the time of the runs before a resume)."""
+    counters.wall_seconds = time.perf_counter() - started[0]
+    counters.cpu_seconds = time.process_time() - started[1]
+
+
 def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, counters: Counters,
                        validations: list[dict], started: tuple[float, float],
                        progress: Callable[[dict], None] | None) -> None:
@@ -444,8 +452,7 @@ def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, co
                    options.box, config, setup.embeddings)
     val.update(update=counters.updates, env_steps=counters.env_steps, episodes=counters.episodes)
     logs.val_line(out, val)
-    counters.wall_seconds = time.perf_counter() - started[0]
-    counters.cpu_seconds = time.process_time() - started[1]
+    _clocks(counters, started)
     validations.append(val)
     if val["sr"] > counters.best_val_sr:
         counters.best_val_sr, counters.best_episodes = val["sr"], counters.episodes
@@ -458,12 +465,16 @@ def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, co
         progress({"validation": val})
 
 
-def train(options: TrainOptions, progress: Callable[[dict], None] | None = None) -> TrainResult:
+def train(options: TrainOptions, progress: Callable[[dict], None] | None = None,
+          stop_requested: Callable[[], str | None] | None = None) -> TrainResult:
     """Train ``options.agent`` as configured; write checkpoints and logs under ``out``.
 
     ``progress(event)`` is called after every update (the update's log line) and after
     every validation (``{"validation": ...}``); an exception raised there (e.g. Ctrl-C)
-    stops the training, which ``resume=True`` continues from the last checkpoint.
+    stops the training, which ``resume=True`` continues from the last saved state (at
+    every validation, and every ``options.save_every_seconds`` between them).
+    ``stop_requested()`` (e.g. ``stopping.StopSignals``) is asked after every update: a
+    request's name ("SIGTERM") stops the training there with its state saved (``Stopped``).
 
     Started by torchrun or ``--nproc`` (``distributed``), this process is one rank of the
     training; rank 0 validates and writes, and its result is the training's.
@@ -475,10 +486,11 @@ def train(options: TrainOptions, progress: Callable[[dict], None] | None = None)
 
         workers.main_first(claim, everyone=False)
         with _deterministic_torch(options.seed, options.device):
-            return _train(options, progress, workers)
+            return _train(options, progress, stop_requested or (lambda: None), workers)
 
 
-def _train(options: TrainOptions, progress: Callable[[dict], None] | None, workers: Workers) -> TrainResult:
+def _train(options: TrainOptions, progress: Callable[[dict], None] | None,
+           stop_requested: Callable[[], str | None], workers: Workers) -> TrainResult:
     config, out = options.config, Path(options.out)
     setup = workers.main_first(lambda: build_setup(options))  # rank 0 builds missing scenes alone
     learner = build_learner(options, setup)
@@ -498,8 +510,8 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
         if writes:
             logs.start(out)
     learner = workers.take_block(learner)  # this process's env columns (all of them in one process)
-    started = time.perf_counter() - counters.wall_seconds
-    cpu_started = time.process_time() - counters.cpu_seconds
+    started = (time.perf_counter() - counters.wall_seconds, time.process_time() - counters.cpu_seconds)
+    schedule = SaveSchedule(options.save_every_seconds)
     judge_phase_end = config.judge_joint_fraction * config.total_episodes
 
     while counters.episodes < config.total_episodes:
@@ -525,16 +537,31 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None, worke
 
         # 3. Validation at intervals: the best checkpoint by val SR, the resume state.
         last = counters.episodes >= config.total_episodes
-        if counters.episodes >= counters.next_val or last:
+        validated = counters.episodes >= counters.next_val or last
+        if validated:
             while counters.next_val <= counters.episodes:
                 counters.next_val += config.val_interval_episodes
             whole = workers.gathered_learner(learner)  # every process's episodes, for the resume state
             if writes:
-                _validate_and_save(options, setup, whole, counters, validations, (started, cpu_started),
-                                   progress)
+                _validate_and_save(options, setup, whole, counters, validations, started, progress)
 
-    counters.wall_seconds = time.perf_counter() - started
-    counters.cpu_seconds = time.process_time() - cpu_started
+        # 4. Between validations the resume state when it is due, or when a stop is asked.
+        save_due, stop = workers.agreed(schedule.due(), stop_requested() is not None)
+        stop = stop and not last
+        if (save_due or stop) and not validated:
+            whole = workers.gathered_learner(learner)
+            if writes:
+                _clocks(counters, started)
+                save_resume(out / RESUME_FILE, resume_payload(options, setup, whole, counters, validations))
+        if validated or save_due or stop:
+            schedule.saved()
+        if stop:
+            asked = stop_requested()
+            raise Stopped(f"stopped by {asked or 'another process'} at {counters.episodes} episodes "
+                          f"(update {counters.updates}); the training state is saved: continue with --resume",
+                          asked)
+
+    _clocks(counters, started)
     if writes:
         atomic_write_json(out / "training.json", {
             **checkpoint_metadata(options, setup, counters, validations),

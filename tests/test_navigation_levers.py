@@ -29,6 +29,7 @@ from ditaeval.io import read_jsonl
 from ditaeval.train.config import PRESETS, SMOKE
 from ditaeval.train.losses import entropy_coefficient
 from ditaeval.train.mirror import MIRRORED_ACTION, mirror_context, scene_actions
+from ditaeval.train.resume import load_resume
 from ditaeval.train.rewards import RewardConfig, step_rewards
 from ditaeval.train.state import Counters, TrainOptions, build_learner, build_setup, same_config
 from ditaeval.train.trainer import collect_rollout, train
@@ -126,6 +127,36 @@ def test_the_default_training_is_the_training_of_before_the_levers(reference_dat
     for line, row in zip(lines, BEFORE_THE_LEVERS, strict=True):
         values = (line["policy_loss"], line["value_loss"], line["entropy"], line["mean_return"])
         assert values == pytest.approx(row[3:], rel=1e-5)
+
+
+@pytest.mark.slow
+def test_a_shorter_budget_keeps_the_checkpoint_a_longer_run_kept_at_that_budget(reference_data, cache_dir,
+                                                                                tmp_path):
+    """Why the screening's control can be a ``reduced`` run's checkpoint at its 40k validation
+    (reports/navigation): without a judge or a schedule nothing reads total_episodes but the
+    loop's end, so the run cut at N episodes is the longer run's first N, and the checkpoint
+    it keeps (the best validation so far) is the one the longer run holds at that point."""
+    budget = 2 * SMOKE.val_interval_episodes  # validations at 32 and 64 in both runs
+    at_budget = {}
+
+    def run(name: str, total_episodes: int) -> None:
+        out = tmp_path / name
+
+        def hold_at_budget(event: dict) -> None:  # the kept checkpoint and the current weights
+            if "validation" in event and event["validation"]["episodes"] >= budget and name not in at_budget:
+                at_budget[name] = (load_policy(out / "policy.safetensors").model.state_dict(),
+                                   load_resume(out / "resume.pt")["policy"])
+
+        train(_options(reference_data, cache_dir, out, SMOKE.with_overrides(total_episodes=total_episodes)),
+              hold_at_budget)
+
+    run("short", budget)
+    run("long", 3 * budget)
+    for held, kept in zip(at_budget["long"], at_budget["short"], strict=True):
+        assert held.keys() == kept.keys()
+        assert all(torch.equal(held[name], kept[name]) for name in kept)
+    assert len(read_jsonl(tmp_path / "long" / "logs" / "val.jsonl")) > len(read_jsonl(tmp_path / "short" / "logs"
+                                                                                    / "val.jsonl"))
 
 
 SHORT = SMOKE.with_overrides(total_episodes=24, val_interval_episodes=1000)  # one validation, at the end

@@ -16,7 +16,9 @@ from ditaeval.errors import DitaevalError
 from ditaeval.evaluate import processes
 from ditaeval.evaluate import runner as runner_module
 from ditaeval.evaluate.runner import RunConfig, run
+from ditaeval.io import read_jsonl
 from ditaeval.world.episodes import sample_episodes
+from ditaeval.world.scene import ACTIONS
 
 RESULT_FILES = ("episodes.jsonl", "summary.json", "tables.md", "tables.csv")
 PER_SCENE = 40
@@ -270,6 +272,12 @@ def test_report_writes_markdown_and_figures(runs, tmp_path):
     text = (out / "report.md").read_text()
     assert "## Table 1" in text and "## Table 2" in text and "(sr_spl_by_room.png)" in text
     assert "## Termination" in text and "| ran_out_never_detected |" in text
+    # How the agent moves: its turn balance, counted here from the records' actions.
+    actions = [step["action"] for record in read_jsonl(runs / "random" / "episodes.jsonl")
+               for step in record["steps"]]
+    left, right = actions.count(ACTIONS.index("RotateLeft")), actions.count(ACTIONS.index("RotateRight"))
+    assert "## How the agents move" in text and "### random" in text
+    assert f"| RotateLeft / turns % | {100 * left / (left + right):.1f} |" in text
     for name in ("sr_spl_by_room.png", "length_by_outcome.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     first = {p.name: p.read_bytes() for p in out.iterdir()}

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import pandas as pd
 
 from ditaeval.evaluate.formatting import percent
+from ditaeval.evaluate.terminal import markdown_table
 from ditaeval.evaluate.termination import first_true
 from ditaeval.world.scene import ACTIONS, MOVE_AHEAD, ROTATE_LEFT, ROTATE_RIGHT
 
@@ -176,6 +177,19 @@ def mix_cells(mix: pd.DataFrame, agent: str) -> tuple[list[str], list[list[str]]
              ["episodes", *(str(int(row["episodes"])) for row in picked)],
              ["steps", *(str(int(row["steps"])) for row in picked)]]
     return ["", *(header for *_, header in REPORT_COLUMNS)], rows
+
+
+def mix_markdown(mix: pd.DataFrame, where: str) -> list[str]:
+    """The "How the agents move" section of a markdown page: one table per agent of ``mix``
+    (``action_mix_table``'s rows; ``mix_cells``), ``where`` naming the file that holds them."""
+    lines = ["## How the agents move", "",
+             "Action shares of the steps; after first sight: from the first step with the target "
+             "detected on. RotateLeft / turns: 50% is balanced, near 0 or 100% one-handed; distinct "
+             "states / step: 1 never revisits a pose, low values cycle; blocked MoveAhead: the "
+             f"MoveAhead actions that left the state unchanged ({where}).", ""]
+    for agent in sorted(mix["agent"].unique()):
+        lines += [f"### {agent}", "", markdown_table(*mix_cells(mix, agent))]
+    return lines
 
 
 def json_rows(table: pd.DataFrame) -> list[dict]:

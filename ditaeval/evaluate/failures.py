@@ -56,7 +56,7 @@ import numpy as np
 import pandas as pd
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.action_mix import blocked_moves, episode_motion, first_sight, mix_cells
+from ditaeval.evaluate.action_mix import blocked_moves, episode_motion, first_sight, mix_markdown
 from ditaeval.evaluate.formatting import percent
 from ditaeval.evaluate.run_folder import validate_record
 from ditaeval.evaluate.terminal import markdown_table
@@ -301,21 +301,9 @@ def failure_markdown(failures: pd.DataFrame, counts: pd.DataFrame, mix: pd.DataF
         for category, ids in examples(of_agent, per_category).items():
             lines.append(f"- `{category}`: {', '.join(map(str, ids)) if ids else '-'}")
         lines.append("")
-    lines += _mix_markdown(mix)
+    lines += mix_markdown(mix, "action_mix.csv")
     lines += ["![failure categories](failures.png)", ""]
     return "\n".join(lines)
-
-
-def _mix_markdown(mix: pd.DataFrame) -> list[str]:
-    """The "How the agents move" section: one table per agent (``action_mix.mix_cells``)."""
-    lines = ["## How the agents move", "",
-             "Action shares of the steps; after first sight: from the first step with the target "
-             "detected on. RotateLeft / turns: 50% is balanced, near 0 or 100% one-handed; distinct "
-             "states / step: 1 never revisits a pose, low values cycle; blocked MoveAhead: the "
-             "MoveAhead actions that left the state unchanged (action_mix.csv).", ""]
-    for agent in sorted(mix["agent"].unique()):
-        lines += [f"### {agent}", "", markdown_table(*mix_cells(mix, agent))]
-    return lines
 
 
 def write_failure_report(out_dir: Path, failures: pd.DataFrame, counts: pd.DataFrame, mix: pd.DataFrame,

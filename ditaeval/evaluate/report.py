@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.errors import DitaevalError
+from ditaeval.evaluate.action_mix import action_mix_table, mix_markdown
 from ditaeval.evaluate.formatting import fold, interval, p_value, percent, signed_interval
 from ditaeval.evaluate.method_runs import (
     SPEC_FIELDS,
@@ -275,7 +276,9 @@ def length_figure(records: list[dict]):
 
 
 def write_report(run_dir: Path, out: Path) -> Path:
-    """Write ``out/report.md`` with ``out/sr_spl_by_room.png`` and ``out/length_by_outcome.png``."""
+    """Write ``out/report.md`` with ``out/sr_spl_by_room.png`` and ``out/length_by_outcome.png``:
+    Table 1 and 2, by room, by optimal length, by target, termination, and how the agent moves
+    (``action_mix``: its action mix, turn balance, distinct states per step, blocked moves)."""
     import matplotlib.pyplot as plt
 
     run = load_run(run_dir)
@@ -310,6 +313,7 @@ def write_report(run_dir: Path, out: Path) -> Path:
                      f"{percent(m['spl'])} {interval(m['spl_ci'])} | {m['mean_length']:.1f} |")
     lines += ["", "## Termination", "", TERMINATION_NOTE, "", termination_markdown([summary]),
               "Each episode in one category (the first that applies, in this order):", "",
-              termination_categories_markdown(summary)]
+              termination_categories_markdown(summary),
+              *mix_markdown(action_mix_table(records), "`ditaeval failures` writes them to action_mix.csv")]
     atomic_write_text(out / "report.md", "\n".join(lines))
     return out

@@ -31,7 +31,7 @@ from ditaeval.cliutil import (
 )
 from ditaeval.errors import DitaevalError
 from ditaeval.io import portable_path
-from ditaeval.train.config import PRESETS, preset
+from ditaeval.train.config import PRESETS, SAVE_EVERY_SECONDS, preset
 
 AgentOption = Annotated[str, typer.Option(
     "--agent", help="mjolnir-o, dita (policy + judge), or a baseline: tdvn, scene-prior, savn, mjolnir-r.")]
@@ -142,7 +142,7 @@ UNSHAPED_AGENTS = ("tdvn", "scene-prior", "savn")
 
 def _train_options(agent, preset_name, box, focal_gamma, seed, out, resume, device, dita_shaping,
                    train_scenes, val_scenes, data_dir, cache_dir, world_seed, processes=1, total_episodes=None,
-                   init_from=None, settings=None, save_every=600.0):
+                   init_from=None, settings=None, save_every=SAVE_EVERY_SECONDS):
     """The ``TrainOptions`` of ``ditaeval train``'s arguments (checked; the command line the
     checkpoints record)."""
     from ditaeval.train.state import AGENTS, TrainOptions
@@ -210,7 +210,7 @@ def train_command(
     total_episodes: TotalEpisodes = None,
     init_from: InitFrom = None,
     settings: Settings = None,
-    save_every: SaveEvery = 600.0,
+    save_every: SaveEvery = SAVE_EVERY_SECONDS,
 ) -> None:
     """Train a policy (and DITA's judge); keep the best.
 

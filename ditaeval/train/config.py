@@ -23,6 +23,10 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from ditaeval.errors import DitaevalError
 
+# How often a training saves its resume state between validations (``--save-every``): at most
+# this much work is lost when it is killed outright (train/stopping.py).
+SAVE_EVERY_SECONDS = 600.0
+
 # The paper trains policy and judge jointly for 1.6M episodes, then freezes the judge
 # while the policy continues to 3.0M: the judge learns during the first 1.6/3.0 of training.
 PAPER_JOINT_FRACTION = 1.6 / 3.0

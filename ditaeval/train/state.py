@@ -23,7 +23,7 @@ from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.errors import DitaevalError
 from ditaeval.io import dumps_json, portable_path
 from ditaeval.train.baseline_forward import BaselineForward
-from ditaeval.train.config import TrainConfig
+from ditaeval.train.config import SAVE_EVERY_SECONDS, TrainConfig
 from ditaeval.train.forward import PolicyForward
 from ditaeval.train.resume import RESUME_FILE, load_resume
 from ditaeval.train.rewards import RewardConfig
@@ -64,7 +64,7 @@ class TrainOptions:
     # The resume state is saved at every validation and, between them, once this many
     # seconds have passed since the last save (None: at validations only; 0: every update).
     # It does not change what the training computes, so the recorded command leaves it out.
-    save_every_seconds: float | None = 600.0
+    save_every_seconds: float | None = SAVE_EVERY_SECONDS
 
     @property
     def box(self) -> str:

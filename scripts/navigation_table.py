@@ -1,0 +1,54 @@
+"""The navigation screening's table (reports/navigation): one row per training, as markdown.
+
+    python scripts/navigation_table.py NAME=FOLDER [NAME=FOLDER ...]
+
+Each FOLDER holds ``own/`` (``ditaeval run --agent mjolnir-o --policy ...``) and ``oracle/``
+(the same policy as ``mjolnir-o+oracle-stop``, after ``ditaeval failures``). Columns: the
+agent's own SR and SPL; its oracle-stop SR; of the oracle-stop failures, the share stuck on
+an obstacle; and over every oracle-stop episode's steps, the blocked MoveAhead share, the
+RotateLeft share of the turns and the distinct states per step (``evaluate/action_mix.py``).
+The paired tests and the seed intervals are ``ditaeval table --method``'s
+(scripts/navigation_screening.sh).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from ditaeval.evaluate.formatting import percent
+from ditaeval.evaluate.run_folder import load_run, read_summary
+
+HEADER = ["training", "SR %", "SPL %", "oracle-stop SR %", "stuck of its failures %", "blocked MoveAhead %",
+          "RotateLeft of turns %", "distinct states / step"]
+
+
+def row(name: str, folder: Path) -> list[str]:
+    own = read_summary(load_run(folder / "own"))["all"]
+    oracle = read_summary(load_run(folder / "oracle"))["all"]
+    counts = pd.read_csv(folder / "oracle" / "failure_counts.csv")
+    overall = counts[counts["room"] == "all"].set_index("category")["count"]
+    failures = int(overall.sum())
+    stuck = overall.get("stuck_on_obstacle", 0) / failures if failures else None
+    mix = pd.read_csv(folder / "oracle" / "action_mix.csv")
+    every_step = mix[(mix["group"] == "all") & (mix["scope"] == "all_steps")].iloc[0]
+    return [name, percent(own["sr"]), percent(own["spl"]), percent(oracle["sr"]),
+            f"{percent(stuck)} ({overall.get('stuck_on_obstacle', 0)} of {failures})",
+            percent(every_step["blocked_move_share"]), percent(every_step["rotate_left_of_turns"]),
+            f"{every_step['distinct_states_per_step']:.2f}"]
+
+
+def main() -> None:
+    pairs = [argument.split("=", 1) for argument in sys.argv[1:]]
+    if not pairs or any(len(pair) != 2 for pair in pairs):
+        sys.exit(__doc__)
+    print("| " + " | ".join(HEADER) + " |")
+    print("|---|" + "---:|" * (len(HEADER) - 1))
+    for name, folder in pairs:
+        print("| " + " | ".join(row(name, Path(folder))) + " |")
+
+
+if __name__ == "__main__":
+    main()

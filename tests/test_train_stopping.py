@@ -37,7 +37,18 @@ def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = Fa
 
 def _files(out: Path) -> dict[str, bytes]:
     names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl", "logs/train.csv"]
+    if (out / "judge.safetensors").is_file():
+        names += ["judge.safetensors", "logs/judge.jsonl", "logs/judge.csv"]
     return {name: (out / name).read_bytes() for name in names}
+
+
+def _dita_options(tiny_data: Path, cache_dir: Path, out: Path, resume: bool = False,
+                  save_every_seconds: float | None = None) -> TrainOptions:
+    """DITA: the judge learns from the first update on (a buffer of 4), beside the policy."""
+    return TrainOptions(agent="dita", config=CONFIG.with_overrides(judge_buffer=4), out=out, seed=5,
+                        resume=resume, command="test", data_dir=tiny_data, cache_dir=cache_dir,
+                        train_scenes=["FloorPlan227"], val_scenes=["FloorPlan231"],
+                        save_every_seconds=save_every_seconds)
 
 
 def _saved_update(out: Path) -> int:
@@ -93,6 +104,28 @@ def test_the_state_is_saved_between_validations_when_due_and_a_hard_stop_resumes
     assert _files(out) == _files(straight)
 
 
+@pytest.mark.slow
+def test_dita_saved_between_validations_resumes_its_judge_and_its_log_exactly(tiny_data, cache_dir, tmp_path):
+    """The judge's weights, optimizer and buffer are in the state saved between validations,
+    and the judge lines the cut-off update had written are dropped on resume (a judge line
+    carries the update before its own)."""
+    straight = tmp_path / "straight"
+    train(_dita_options(tiny_data, cache_dir, straight))
+    out = tmp_path / "killed"
+
+    def ctrl_c_at_update_3(event: dict) -> None:
+        if event.get("update") == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(_dita_options(tiny_data, cache_dir, out, save_every_seconds=0.0), ctrl_c_at_update_3)
+    assert _saved_update(out) == 2
+    written = read_jsonl(out / "logs" / "judge.jsonl")
+    assert any(line["update"] == 2 for line in written), "the cut-off update should have trained the judge"
+    train(_dita_options(tiny_data, cache_dir, out, resume=True))
+    assert _files(out) == _files(straight)
+
+
 def test_the_save_schedule_counts_seconds_since_the_last_save():
     assert not SaveSchedule(None).due()  # at validations only
     assert SaveSchedule(0.0).due()
@@ -104,11 +137,16 @@ def test_the_save_schedule_counts_seconds_since_the_last_save():
     assert not schedule.due()
 
 
-def test_a_second_signal_stops_at_once():
+def test_a_second_signal_stops_at_once_and_a_repeat_of_the_first_is_the_same_request():
     with StopSignals() as stop_requested:
+        stop_requested.REPEAT_SECONDS = 0.3  # the default 2 s, shortened for the test
         assert stop_requested() is None
         os.kill(os.getpid(), signal.SIGINT)
         assert stop_requested() == "SIGINT"
+        os.kill(os.getpid(), signal.SIGINT)  # as a terminal's Ctrl-C forwarded by a launcher
+        time.sleep(0.05)
+        assert stop_requested() == "SIGINT"
+        time.sleep(0.3)
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(1)  # the handler runs here at the latest
@@ -129,7 +167,7 @@ def test_sigterm_to_ditaeval_train_exits_143_with_one_line_and_the_state_saved(r
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 143, stderr
     lines = stderr.strip().splitlines()
-    assert lines[0].startswith("SIGTERM: stopping after this update"), stderr
+    assert sum(line.startswith("SIGTERM: stopping after this update") for line in lines) == 1, stderr
     assert lines[-1].startswith("interrupted: stopped by SIGTERM at "), stderr
     assert lines[-1].endswith("the training state is saved: continue with --resume")
     assert "Traceback" not in stderr
@@ -147,6 +185,7 @@ def test_sigterm_to_nproc_reaches_every_rank_once_and_they_stop_together(straigh
             os.kill(os.getppid(), signal.SIGTERM)
 
     def stoppable_train(options: TrainOptions) -> None:
+        assert os.getpgrp() == os.getpid()  # a group of its own: only the parent signals it
         with StopSignals() as stop_requested:
             train(options, sigterm_to_the_parent, stop_requested)
 
@@ -180,3 +219,27 @@ def test_the_command_line_reports_a_stop_in_one_line_with_its_exit_code(capsys):
         143, "interrupted: stopped by SIGTERM at 5 episodes (update 1); ...\n")
     assert raising(KeyboardInterrupt()) == (
         130, "interrupted: finished work is saved; rerun with --resume where the command has it\n")
+
+
+@pytest.mark.slow
+def test_a_second_sigterm_to_nproc_stops_every_rank_at_once(reference_data, cache_dir, tmp_path):
+    out = tmp_path / "twice"
+
+    def sigterm_twice_to_the_parent(event: dict) -> None:
+        if event.get("update") == 1 and os.environ["RANK"] == "0":
+            os.kill(os.getppid(), signal.SIGTERM)
+            time.sleep(StopSignals.REPEAT_SECONDS + 0.5)  # a second request, not the first delivered twice
+            os.kill(os.getppid(), signal.SIGTERM)
+            time.sleep(5)  # the second signal stops this rank here
+
+    def stoppable_train(options: TrainOptions) -> None:
+        with StopSignals() as stop_requested:
+            train(options, sigterm_twice_to_the_parent, stop_requested)
+
+    started = time.monotonic()
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        run_processes(2, stoppable_train, _options(reference_data, cache_dir, out), "cpu")
+    assert not isinstance(stopped.value, Stopped)  # at once: not after the update with a save
+    assert time.monotonic() - started < 60
+    assert not (out / "resume.pt").exists()  # nothing was due: validations only, none reached
+

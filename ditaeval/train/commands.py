@@ -238,7 +238,7 @@ def _train_with_progress(options) -> None:
     from ditaeval.train.stopping import StopSignals
     from ditaeval.train.trainer import train
 
-    with StopSignals() as stop_requested:
+    with StopSignals(quiet=launched_rank() != 0) as stop_requested:  # rank 0 prints the notice
         if launched_rank() != 0:
             train(options, stop_requested=stop_requested)
             return

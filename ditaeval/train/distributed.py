@@ -192,6 +192,11 @@ class Workers:
         dist.all_reduce(total)
         return total
 
+    def barrier(self) -> None:
+        """Wait until every rank is here (e.g. rank 0's save before they all stop)."""
+        if self.size > 1:
+            dist.barrier()
+
     def agreed(self, *flags: bool) -> tuple[bool, ...]:
         """Each flag true where it is true on any rank: a decision every rank then acts on
         alike (a save's collective gather, a stop), whatever rank's clock or signal made it."""
@@ -319,9 +324,9 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
     CUDA context cannot be forked.
 
     The ranks run in their own process group, so a Ctrl-C or SIGTERM reaches them once:
-    this process hands its first one on to them, they stop together after their update
-    with the state saved, and rank 0's ``Stopped`` is raised here; a second one ends this
-    process and, with it, the ranks at once.
+    this process hands each one on to them. On the first they stop together after their
+    update with the state saved, and rank 0's ``Stopped`` is raised here; on a second they
+    stop at once, and so does this process once they have ended.
     """
     import torch.multiprocessing as mp
     from torch.multiprocessing.spawn import ProcessException
@@ -332,16 +337,24 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
                                      start_method="spawn" if device == "cuda" else "fork")
 
         def hand_on(number: int) -> None:
-            for pid in started.pids():
-                with contextlib.suppress(ProcessLookupError):  # a rank that already ended
-                    os.kill(pid, number)
+            for process in started.processes:
+                if process.exitcode is None:  # still running (an ended rank's pid may be reused)
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(process.pid, number)
 
         try:
             # When one stops, the others get time to stop by themselves (an error is met by
             # every rank at the same point) before they are terminated.
-            with StopSignals(forward=hand_on):
+            with StopSignals(forward=hand_on, quiet=True):  # rank 0 prints the notice
                 while not started.join(grace_period=STOP_GRACE_SECONDS):
                     pass
+        except KeyboardInterrupt:  # the second signal: the ranks got it too and stop at once
+            for process in started.processes:
+                process.join(STOP_GRACE_SECONDS)
+                if process.exitcode is None:
+                    process.terminate()
+                    process.join()
+            raise
         except ProcessException:
             reported = sorted(Path(errors).glob("rank-*.txt"))  # the lowest rank's, when several
             if reported:

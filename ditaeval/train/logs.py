@@ -34,13 +34,18 @@ def start(out: Path) -> None:
         atomic_write_text(_path(out, name), "")
 
 
-def truncate(out: Path, updates: int) -> None:
-    """Drop what was logged after the resume point (update ``updates``)."""
+def truncate(out: Path, updates: int, judge_updates: int) -> None:
+    """Drop what was logged after the resume point: the lines of updates after ``updates``,
+    the judge's after its ``judge_updates``-th (a judge line carries the update before its
+    own, so the update count alone would keep those of the update that was cut off)."""
     log_dir(out).mkdir(parents=True, exist_ok=True)
     for name in LOGS:
         path = _path(out, name)
         records = read_jsonl(path) if path.is_file() else []
-        kept = [r for r in records if r["update"] <= updates]
+        if name == "judge":
+            kept = [r for r in records if r["judge_update"] <= judge_updates]
+        else:
+            kept = [r for r in records if r["update"] <= updates]
         atomic_write_text(path, "".join(_line(r) + "\n" for r in kept))
 
 

@@ -1,4 +1,5 @@
-"""The training state file (``resume.pt``): written at every validation, read by ``--resume``.
+"""The training state file (``resume.pt``): written at every validation, between them every
+``--save-every`` seconds and on a stop request (``stopping.py``), read by ``--resume``.
 
 A header, the sha256 of the ``torch.save`` bytes, then those bytes: ``torch.load`` would
 happily load a file with a flipped byte in a tensor, so the checksum is checked first and

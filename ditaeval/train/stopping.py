@@ -2,12 +2,17 @@
 
 A training saves its resume state at every validation (``reduced``: every 4000 episodes,
 about an hour on one CPU core without bfloat16 units). Between validations it also saves
-once ``save_every_seconds`` have passed since the last save (``SaveSchedule``), so a run
-killed outright (SIGKILL, a machine taken away) loses at most that much work. SIGTERM, or
-a first Ctrl-C, asks it to stop (``StopSignals``): it finishes the update under way, saves
-and exits with 128 + the signal's number; a second one stops it at once. Where the state
-was saved does not change the result: a resumed run ends with the weights of a run never
-stopped (tests/test_train_stopping.py).
+once ``save_every_seconds`` have passed since the last save (``SaveSchedule``): killed
+outright (SIGKILL, a machine taken away), a run loses the update under way and at most
+that much work before it. SIGTERM, or a first Ctrl-C, asks it to stop (``StopSignals``): it
+finishes the update under way (and a validation that falls on it), saves and exits with
+128 + the signal's number; a second one stops it at once. Where the state was saved does
+not change the result: a resumed run ends with the weights of a run never stopped
+(tests/test_train_stopping.py).
+
+Under torchrun, SIGTERM to torchrun reaches the ranks, but torchrun kills them after its own
+shutdown timeout (30 s by default), which a long update may outlast: the state is then the
+last one saved.
 """
 
 from __future__ import annotations
@@ -37,15 +42,22 @@ class StopSignals:
     """While entered, SIGTERM and SIGINT record a stop request instead of ending the process.
 
     Call the object for the request: the signal's name ("SIGTERM"), or None. A second signal
-    raises ``KeyboardInterrupt`` at once (the state saved last stays). ``forward(number)``,
-    when given, is called with the first signal (``ditaeval train --nproc`` hands it to its
-    ranks). Outside the main thread, where Python takes no signals (a Ray task's thread), it
-    installs nothing.
+    raises ``KeyboardInterrupt`` at once (the state saved last stays); one that comes within
+    ``REPEAT_SECONDS`` of the first is the same request delivered twice (a terminal's Ctrl-C
+    reaches torchrun's ranks both directly and through torchrun) and is ignored.
+    ``forward(number)``, when given, is called with every signal taken (``ditaeval train
+    --nproc`` hands them on to its ranks); ``quiet``: print no notice (the ranks but rank 0,
+    and the parent of ``--nproc``'s ranks, whose rank 0 prints it). Outside the main thread,
+    where Python takes no signals (a Ray task's thread), it installs nothing.
     """
 
-    def __init__(self, forward: Callable[[int], None] | None = None):
+    REPEAT_SECONDS = 2.0
+
+    def __init__(self, forward: Callable[[int], None] | None = None, quiet: bool = False):
         self.requested: signal.Signals | None = None
         self._forward = forward
+        self._quiet = quiet
+        self._first_at = 0.0
         self._previous: dict[int, object] = {}
 
     def __enter__(self) -> StopSignals:
@@ -56,20 +68,25 @@ class StopSignals:
 
     def __exit__(self, *exc) -> None:
         for number, handler in self._previous.items():
-            signal.signal(number, handler)
+            # None: a handler installed from C, which Python cannot put back; the default then.
+            signal.signal(number, signal.SIG_DFL if handler is None else handler)
         self._previous = {}
 
     def __call__(self) -> str | None:
         return None if self.requested is None else self.requested.name
 
     def _handle(self, number: int, frame) -> None:
-        if self.requested is not None:
-            raise KeyboardInterrupt
-        self.requested = signal.Signals(number)
+        repeated = self.requested is not None
+        if repeated and time.monotonic() - self._first_at < self.REPEAT_SECONDS:
+            return
         if self._forward is not None:
             self._forward(number)
-        print(f"{self.requested.name}: stopping after this update, with the training state saved "
-              f"(send it again to stop at once)", file=sys.stderr, flush=True)
+        if repeated:
+            raise KeyboardInterrupt
+        self.requested, self._first_at = signal.Signals(number), time.monotonic()
+        if not self._quiet:
+            print(f"{self.requested.name}: stopping after this update, with the training state saved "
+                  f"(send it again to stop at once)", file=sys.stderr, flush=True)
 
 
 @dataclass

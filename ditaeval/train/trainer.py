@@ -502,7 +502,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None,
     if options.resume:
         counters, validations, setup.init_from = restore(options, setup, learner, device)
         if writes:
-            logs.truncate(out, counters.updates)
+            logs.truncate(out, counters.updates, counters.judge_updates)
     else:
         if options.init_from is not None:
             setup.init_from = warm_start(options, learner, setup)
@@ -556,6 +556,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None,
         if validated or save_due or stop:
             schedule.saved()
         if stop:
+            workers.barrier()  # no rank ends before rank 0 has saved
             asked = stop_requested()
             raise Stopped(f"stopped by {asked or 'another process'} at {counters.episodes} episodes "
                           f"(update {counters.updates}); the training state is saved: continue with --resume",

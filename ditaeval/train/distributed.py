@@ -351,8 +351,8 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
         except KeyboardInterrupt:  # the second signal: the ranks got it too and stop at once
             for process in started.processes:
                 process.join(STOP_GRACE_SECONDS)
-                if process.exitcode is None:
-                    process.terminate()
+                if process.exitcode is None:  # held in a collective's C code, where no handler runs
+                    process.kill()
                     process.join()
             raise
         except ProcessException:

@@ -28,8 +28,10 @@ def _real_args(reference_data: Path, cache_dir: Path) -> list[str]:
             "--cache-dir", str(cache_dir), "--train-scenes", SCENE, "--val-scenes", SCENE]
 
 
-# The original A2C update, and PPO's epochs with every weight trained in bfloat16 GEMMs.
-CONFIGS = {"a2c": SMOKE, "ppo": SMOKE.with_overrides(algorithm="ppo", train_gcn=True, gcn_precision="auto")}
+# The original A2C update, and PPO's epochs with every weight trained in bfloat16 GEMMs (2
+# epochs, as the reduced preset: every minibatch trains the whole GCN, the suite's largest cost).
+CONFIGS = {"a2c": SMOKE, "ppo": SMOKE.with_overrides(algorithm="ppo", train_gcn=True, gcn_precision="auto",
+                                                    ppo_epochs=2)}
 
 
 def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False, config=SMOKE):

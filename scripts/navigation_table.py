@@ -30,12 +30,11 @@ def row(name: str, folder: Path) -> list[str]:
     oracle = read_summary(load_run(folder / "oracle"))["all"]
     counts = pd.read_csv(folder / "oracle" / "failure_counts.csv")
     overall = counts[counts["room"] == "all"].set_index("category")["count"]
-    failures = int(overall.sum())
-    stuck = overall.get("stuck_on_obstacle", 0) / failures if failures else None
+    failures, stuck = int(overall.sum()), int(overall.get("stuck_on_obstacle", 0))
     mix = pd.read_csv(folder / "oracle" / "action_mix.csv")
     every_step = mix[(mix["group"] == "all") & (mix["scope"] == "all_steps")].iloc[0]
     return [name, percent(own["sr"]), percent(own["spl"]), percent(oracle["sr"]),
-            f"{percent(stuck)} ({overall.get('stuck_on_obstacle', 0)} of {failures})",
+            f"{percent(stuck / failures if failures else None)} ({stuck} of {failures})",
             percent(every_step["blocked_move_share"]), percent(every_step["rotate_left_of_turns"]),
             f"{every_step['distinct_states_per_step']:.2f}"]
 

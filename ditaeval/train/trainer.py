@@ -442,6 +442,13 @@ def _clocks(counters: Counters, started: tuple[float, float]) -> None:
     counters.cpu_seconds = time.process_time() - started[1]
 
 
+def _save_state(options: TrainOptions, setup: Setup, learner: Learner, counters: Counters,
+                validations: list[dict]) -> None:
+    """``resume.pt``: everything ``--resume`` continues from (``learner`` with every
+    process's columns)."""
+    save_resume(Path(options.out) / RESUME_FILE, resume_payload(options, setup, learner, counters, validations))
+
+
 def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, counters: Counters,
                        validations: list[dict], started: tuple[float, float],
                        progress: Callable[[dict], None] | None) -> None:
@@ -459,7 +466,7 @@ def _validate_and_save(options: TrainOptions, setup: Setup, learner: Learner, co
         save_checkpoint(out, learner.policy, learner.judge, options.box, setup.prior,
                         setup.embeddings, checkpoint_metadata(options, setup, counters,
                                                               validations, val))
-    save_resume(out / RESUME_FILE, resume_payload(options, setup, learner, counters, validations))
+    _save_state(options, setup, learner, counters, validations)
     logs.write_tables_and_figures(out)
     if progress is not None:
         progress({"validation": val})
@@ -552,8 +559,8 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None,
             whole = workers.gathered_learner(learner)
             if writes:
                 _clocks(counters, started)
-                save_resume(out / RESUME_FILE, resume_payload(options, setup, whole, counters, validations))
-        if validated or save_due or stop:
+                _save_state(options, setup, whole, counters, validations)
+        if validated or save_due:
             schedule.saved()
         if stop:
             workers.barrier()  # no rank ends before rank 0 has saved

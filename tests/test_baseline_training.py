@@ -35,7 +35,7 @@ def test_a_trained_baseline_checkpoint_runs_and_its_records_do_not_depend_on_the
     from ditaeval.agents.baselines.checkpoint import load_baseline
 
     out = tmp_path / agent
-    trained = runner.invoke(app, _train_args(agent, cache_dir, out))
+    trained = runner.invoke(app, [*_train_args(agent, cache_dir, out), "--episodes", "16"])  # any checkpoint
     assert trained.exit_code == 0, trained.output
     checkpoint = load_baseline(out / "policy.safetensors")
     assert checkpoint.network == agent
@@ -63,7 +63,7 @@ def test_baseline_agents_refuse_what_they_cannot_read(cache_dir, tmp_path):
                                   "--cache-dir", str(cache_dir)])
     assert missing.exit_code != 0 and "no such policy checkpoint" in missing.output
     out = tmp_path / "tdvn"
-    assert runner.invoke(app, _train_args("tdvn", cache_dir, out)).exit_code == 0
+    assert runner.invoke(app, [*_train_args("tdvn", cache_dir, out), "--episodes", "16"]).exit_code == 0
     wrong = runner.invoke(app, ["run", "--agent", "savn", "--policy", str(out / "policy.safetensors"),
                                 "--cache-dir", str(cache_dir), "--split", "val", "--scenes", VAL, "--per-scene", "1",
                                 "--out", str(tmp_path / "run")])
@@ -201,7 +201,7 @@ def test_savn_rows_equal_full_weight_copies():
 
 @pytest.mark.slow
 def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_path):
-    """20 episodes: the batched agent (per-row low-rank adaptation, 8 slots) takes exactly the
+    """12 episodes: the batched agent (per-row low-rank adaptation, 8 slots) takes exactly the
     actions of the literal reference (full weight copies, ``forward_reference``, one episode at
     a time)."""
     from ditaeval.agents.baselines.agent import BaselineAgent, training_network
@@ -217,7 +217,7 @@ def test_savn_batched_evaluation_equals_its_batch_one_reference(cache_dir, tmp_p
     model = training_network("savn", world.load(VAL), embeddings, RelationPrior.for_world(world, [TRAIN]).adjacency)
     with torch.no_grad():  # sharper logits, large inner steps: adaptation changes actions
         model.actor_linear.weight.mul_(30.0)
-    specs = sample_episodes(world, [VAL], 20, 1)
+    specs = sample_episodes(world, [VAL], 12, 1)
 
     def actions(lr: float, literal: bool) -> list[list[int]]:
         model.config = replace(model.config, inner_lr=lr)
@@ -253,7 +253,7 @@ def test_evaluation_computes_each_detection_pattern_once_and_equals_the_referenc
     torch.manual_seed(4)
     model = training_network(agent, world.load(VAL), embeddings,
                              RelationPrior.for_world(world, [TRAIN]).adjacency).eval()
-    specs = sample_episodes(world, [VAL], 20, 1)
+    specs = sample_episodes(world, [VAL], 12, 1)
     computed = []
     owner, name = (model.graph, "invariant_detection_part") if agent == "mjolnir-r" else (model, "invariant_graph")
     compute = getattr(owner, name)

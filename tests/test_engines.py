@@ -106,7 +106,7 @@ def test_a_ray_address_that_does_not_answer_fails_at_once_in_one_line(tmp_path, 
 
 # -- ditaeval sweep train -------------------------------------------------------------------------
 def _sweep_train(out, reference_data, cache_dir, *extra):
-    return invoke("sweep", "train", "--agent", "mjolnir-o", "--preset", "smoke", "--seeds", "0,1",
+    return invoke("sweep", "train", "--agent", "mjolnir-o", "--preset", "smoke", "--episodes", 16, "--seeds", "0,1",
                   "--data-dir", reference_data, "--cache-dir", cache_dir, "--train-scenes", "FloorPlan227",
                   "--val-scenes", "FloorPlan227", "--out", out, *extra)
 

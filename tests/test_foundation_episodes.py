@@ -49,9 +49,8 @@ def test_optimal_lengths_match_an_independent_recomputation(reference_data):
     for spec in specs:
         goals = {key for oid, keys in visible.items() if oid.split("|")[0] == spec["target"] for key in keys}
         assert spec["start"] not in goals and spec["start"].endswith("|0")
-        lengths = [len(nx.shortest_path(graph, spec["start"], goal)) for goal in goals
-                   if nx.has_path(graph, spec["start"], goal)]
-        assert spec["optimal_length"] == min(lengths)
+        distances = nx.single_source_shortest_path_length(graph, spec["start"])  # moves, to every reachable state
+        assert spec["optimal_length"] == min(distances[goal] + 1 for goal in goals if goal in distances)  # states
         assert spec["max_steps"] == 200 and spec["room"] == "Living_Room"
 
 

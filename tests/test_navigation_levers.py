@@ -136,7 +136,8 @@ def test_a_shorter_budget_keeps_the_checkpoint_a_longer_run_kept_at_that_budget(
     (reports/navigation): without a judge or a schedule nothing reads total_episodes but the
     loop's end, so the run cut at N episodes is the longer run's first N, and the checkpoint
     it keeps (the best validation so far) is the one the longer run holds at that point."""
-    budget = 2 * SMOKE.val_interval_episodes  # validations at 32 and 64 in both runs
+    every = SMOKE.with_overrides(val_interval_episodes=16)
+    budget = 2 * every.val_interval_episodes  # validations at 16 and 32 in both runs, and 48 in the longer
     at_budget = {}
 
     def run(name: str, total_episodes: int) -> None:
@@ -147,11 +148,11 @@ def test_a_shorter_budget_keeps_the_checkpoint_a_longer_run_kept_at_that_budget(
                 at_budget[name] = (load_policy(out / "policy.safetensors").model.state_dict(),
                                    load_resume(out / "resume.pt")["policy"])
 
-        train(_options(reference_data, cache_dir, out, SMOKE.with_overrides(total_episodes=total_episodes)),
+        train(_options(reference_data, cache_dir, out, every.with_overrides(total_episodes=total_episodes)),
               hold_at_budget)
 
     run("short", budget)
-    run("long", 3 * budget)
+    run("long", budget + every.val_interval_episodes)
     for held, kept in zip(at_budget["long"], at_budget["short"], strict=True):
         assert held.keys() == kept.keys()
         assert all(torch.equal(held[name], kept[name]) for name in kept)

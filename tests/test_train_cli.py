@@ -29,9 +29,10 @@ def _real_args(reference_data: Path, cache_dir: Path) -> list[str]:
 
 
 # The original A2C update, and PPO's epochs with every weight trained in bfloat16 GEMMs (2
-# epochs, as the reduced preset: every minibatch trains the whole GCN, the suite's largest cost).
+# epochs, as the reduced preset). Every PPO minibatch trains the whole GCN, the suite's largest
+# cost: its runs are half the smoke preset, two validations still.
 CONFIGS = {"a2c": SMOKE, "ppo": SMOKE.with_overrides(algorithm="ppo", train_gcn=True, gcn_precision="auto",
-                                                    ppo_epochs=2)}
+                                                    ppo_epochs=2, total_episodes=32, val_interval_episodes=16)}
 
 
 def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False, config=SMOKE):
@@ -53,13 +54,31 @@ def _files(out: Path) -> dict[str, bytes]:
     return {name: (out / name).read_bytes() for name in names}
 
 
-@pytest.mark.slow
-def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
-        reference_data, cache_dir, tmp_path):
-    out = tmp_path / "mjolnir"
+# One uninterrupted training per algorithm, shared by the tests that compare a rerun or a
+# resumed run against it (read only); the group keeps its tests on one xdist worker.
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.xdist_group(f"straight-{name}"))
+                                        for name in CONFIGS])
+def straight(request, reference_data, cache_dir, tmp_path_factory) -> tuple[str, Path]:
+    out = tmp_path_factory.mktemp(f"straight-{request.param}") / "run"
+    train(_options(reference_data, cache_dir, out, config=CONFIGS[request.param]))
+    return request.param, out
+
+
+@pytest.fixture(scope="module")
+def cli_run(reference_data, cache_dir, tmp_path_factory) -> tuple[Path, str]:
+    """A smoke training by the command line (read only): its folder and its output."""
+    out = tmp_path_factory.mktemp("cli") / "mjolnir"
     result = runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--out", str(out)])
     assert result.exit_code == 0, result.output
-    assert "best val SR" in result.output
+    return out, result.output
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("cli-run")
+def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
+        cli_run, reference_data, cache_dir, tmp_path):
+    out, output = cli_run
+    assert "best val SR" in output
 
     from ditaeval.agents.mjolnir.checkpoint import load_policy
     from ditaeval.agents.registry import build_agent
@@ -79,9 +98,9 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
     assert summary["wall_seconds"] > 0
     # The summary line says how many episodes ran and why when they pass the target.
     episodes = summary["steps"]["episodes"]
-    assert f"trained mjolnir-o (smoke): {episodes} episodes" in result.output
+    assert f"trained mjolnir-o (smoke): {episodes} episodes" in output
     assert (f"({episodes - SMOKE.total_episodes} past the {SMOKE.total_episodes} asked"
-            in result.output) == (episodes > SMOKE.total_episodes)
+            in output) == (episodes > SMOKE.total_episodes)
     train_log = read_jsonl(out / "logs" / "train.jsonl")
     assert [r["update"] for r in train_log] == list(range(1, len(train_log) + 1))
     assert (out / "logs" / "val_sr.png").is_file() and (out / "logs" / "train.csv").is_file()
@@ -99,7 +118,8 @@ def test_smoke_training_writes_a_checkpoint_that_the_agents_and_run_load(
 def test_ppo_logs_approx_kl_clip_fraction_and_explained_variance(reference_data, cache_dir, tmp_path):
     out = tmp_path / "ppo"
     result = runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--set", "algorithm=ppo",
-                                 "--out", str(out)])
+                                 "--set", "ppo_epochs=2", "--episodes", "32",
+                                 "--set", "val_interval_episodes=16", "--out", str(out)])
     assert result.exit_code == 0, result.output
     lines = read_jsonl(out / "logs" / "train.jsonl")
     for line in lines:
@@ -129,23 +149,17 @@ def test_explained_variance_is_one_minus_the_unexplained_share():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm", CONFIGS)
-def test_same_seed_gives_identical_checkpoint_bytes(reference_data, cache_dir, tmp_path, algorithm):
+def test_same_seed_gives_identical_checkpoint_bytes(straight, reference_data, cache_dir, tmp_path):
+    algorithm, first = straight
     out = tmp_path / "run"
     train(_options(reference_data, cache_dir, out, config=CONFIGS[algorithm]))
-    first = _files(out)
-    shutil.rmtree(out)
-    train(_options(reference_data, cache_dir, out, config=CONFIGS[algorithm]))
-    assert _files(out) == first
+    assert _files(out) == _files(first)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm", CONFIGS)
-def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_dir, tmp_path, algorithm):
+def test_resume_continues_an_interrupted_training_exactly(straight, reference_data, cache_dir, tmp_path):
+    algorithm, straight = straight
     config = CONFIGS[algorithm]
-    straight = tmp_path / "straight"
-    train(_options(reference_data, cache_dir, straight, config=config))
-
     interrupted = tmp_path / "interrupted"
     with pytest.raises(KeyboardInterrupt):
         train(_options(reference_data, cache_dir, interrupted, config=config), _stop_after_first_validation)
@@ -164,7 +178,7 @@ def test_resume_continues_an_interrupted_training_exactly(reference_data, cache_
     with open(interrupted / "logs" / "train.jsonl", "a") as handle:
         handle.write('{"update": 999')
     result = train(_options(reference_data, cache_dir, interrupted, resume=True, config=config))
-    assert result.episodes >= SMOKE.total_episodes
+    assert result.episodes >= config.total_episodes
     assert _files(interrupted) == _files(straight)
     assert not (interrupted / "resume.pt").exists()  # a finished training has nothing to resume
 
@@ -215,8 +229,6 @@ def test_resume_in_another_world_is_refused_in_one_line(tiny_data, cache_dir, tm
         flag = changed[0]
         moved = [*args[:args.index(flag)], *changed, *args[args.index(flag) + 2:]] if flag in args else args
         if flag == "--data-dir":  # another data folder with the same scene
-            import shutil
-
             shutil.copytree(tiny_data / SCENE, tmp_path / SCENE)
         result = runner.invoke(app, [*moved, "--resume"])
         assert result.exit_code == 2, (flag, result.output)
@@ -227,16 +239,18 @@ def test_resume_in_another_world_is_refused_in_one_line(tiny_data, cache_dir, tm
 
 
 @pytest.mark.slow
-def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, cache_dir, tmp_path):
+@pytest.mark.xdist_group("cli-run")
+def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(cli_run, reference_data, cache_dir, tmp_path):
     from ditaeval.agents.checkpoints import tensors_sha256
     from ditaeval.agents.mjolnir.checkpoint import load_policy
 
-    first = tmp_path / "first"
-    train(_options(reference_data, cache_dir, first))
+    first, _ = cli_run
     start = load_policy(first / "policy.safetensors")
-    # At learning rate 0 the continuation keeps the weights it started from, bit for bit.
+    # At learning rate 0 the continuation keeps the weights it started from, bit for bit (a
+    # short one: its length changes nothing).
+    still = SMOKE.with_overrides(learning_rate=0.0, total_episodes=8, val_interval_episodes=8)
     frozen = tmp_path / "frozen"
-    options = _options(reference_data, cache_dir, frozen, config=SMOKE.with_overrides(learning_rate=0.0))
+    options = _options(reference_data, cache_dir, frozen, config=still)
     options.init_from = first
     train(options)
     kept = load_policy(frozen / "policy.safetensors")
@@ -246,7 +260,7 @@ def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, 
                       "policy_sha256": tensors_sha256(start.model.state_dict())}
     # Seeded init instead: other weights.
     seeded = tmp_path / "seeded"
-    train(_options(reference_data, cache_dir, seeded, config=SMOKE.with_overrides(learning_rate=0.0)))
+    train(_options(reference_data, cache_dir, seeded, config=still))
     assert tensors_sha256(load_policy(seeded / "policy.safetensors").model.state_dict()) != record["policy_sha256"]
 
     straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
@@ -267,9 +281,9 @@ def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(reference_data, 
 
 
 @pytest.mark.slow
-def test_init_from_refuses_what_it_cannot_start_from(reference_data, cache_dir, tmp_path):
-    first = tmp_path / "first"
-    assert runner.invoke(app, ["train", *_real_args(reference_data, cache_dir), "--out", str(first)]).exit_code == 0
+@pytest.mark.xdist_group("cli-run")
+def test_init_from_refuses_what_it_cannot_start_from(cli_run, reference_data, cache_dir, tmp_path):
+    first, _ = cli_run
     cases = [("no policy.safetensors there", "mjolnir-o", ["--init-from", str(tmp_path / "nowhere")]),
              ("reads mean boxes, this run largest", "mjolnir-o", ["--init-from", str(first), "--box", "largest"]),
              ("no judge.safetensors there", "dita", ["--init-from", str(first), "--box", "mean"])]

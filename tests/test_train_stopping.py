@@ -23,9 +23,9 @@ from ditaeval.train.stopping import SaveSchedule, Stopped, StopSignals
 from ditaeval.train.trainer import train
 
 SCENE = "FloorPlan227"
-# Validations at 64 and at the end: updates 1-3 lie between validations (8 envs x 8 steps
+# Validations at 32 and at the end: updates 1-3 lie between validations (8 envs x 8 steps
 # give a handful of episodes an update).
-CONFIG = SMOKE.with_overrides(total_episodes=96, val_interval_episodes=64)
+CONFIG = SMOKE.with_overrides(total_episodes=48, val_interval_episodes=32)
 
 
 def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False,

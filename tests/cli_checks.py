@@ -27,3 +27,12 @@ def processes_with(environment_entry: str) -> list[int]:
         except OSError:  # gone meanwhile, or not ours
             continue
     return found
+
+
+def training_files(out) -> dict[str, bytes]:
+    """The checkpoints and logs of a finished training (bytes): what a rerun, or a run stopped
+    and resumed, must equal. The judge's when the training has one."""
+    names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl", "logs/train.csv"]
+    if (out / "judge.safetensors").is_file():
+        names += ["judge.safetensors", "logs/judge.jsonl", "logs/judge.csv"]
+    return {name: (out / name).read_bytes() for name in names}

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from cli_checks import training_files
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
@@ -46,12 +47,6 @@ def _stop_after_first_validation(event: dict) -> None:
     validation (and resume state) is saved."""
     if "validation" in event:
         raise KeyboardInterrupt
-
-
-def _files(out: Path) -> dict[str, bytes]:
-    """The checkpoint and the logs of a finished training (bytes)."""
-    names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl", "logs/train.csv"]
-    return {name: (out / name).read_bytes() for name in names}
 
 
 # One uninterrupted training per algorithm, shared by the tests that compare a rerun or a
@@ -153,7 +148,7 @@ def test_same_seed_gives_identical_checkpoint_bytes(straight, reference_data, ca
     algorithm, first = straight
     out = tmp_path / "run"
     train(_options(reference_data, cache_dir, out, config=CONFIGS[algorithm]))
-    assert _files(out) == _files(first)
+    assert training_files(out) == training_files(first)
 
 
 @pytest.mark.slow
@@ -179,7 +174,7 @@ def test_resume_continues_an_interrupted_training_exactly(straight, reference_da
         handle.write('{"update": 999')
     result = train(_options(reference_data, cache_dir, interrupted, resume=True, config=config))
     assert result.episodes >= config.total_episodes
-    assert _files(interrupted) == _files(straight)
+    assert training_files(interrupted) == training_files(straight)
     assert not (interrupted / "resume.pt").exists()  # a finished training has nothing to resume
 
 
@@ -276,7 +271,7 @@ def test_init_from_starts_from_a_checkpoint_and_resumes_exactly(cli_run, referen
         train(resumed)
     resumed.init_from = first
     train(resumed)
-    assert _files(interrupted) == _files(straight)
+    assert training_files(interrupted) == training_files(straight)
     assert load_policy(interrupted / "policy.safetensors").metadata["training"]["init_from"] == record
 
 

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_checks import training_files
 from safetensors.torch import load_file
 
 from ditaeval.io import read_jsonl
@@ -33,13 +34,6 @@ def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = Fa
     return TrainOptions(agent="mjolnir-o", config=CONFIG, out=out, seed=5, resume=resume, command="test",
                         data_dir=reference_data, cache_dir=cache_dir, train_scenes=[SCENE], val_scenes=[SCENE],
                         save_every_seconds=save_every_seconds)
-
-
-def _files(out: Path) -> dict[str, bytes]:
-    names = ["policy.safetensors", "logs/train.jsonl", "logs/val.jsonl", "logs/train.csv"]
-    if (out / "judge.safetensors").is_file():
-        names += ["judge.safetensors", "logs/judge.jsonl", "logs/judge.csv"]
-    return {name: (out / name).read_bytes() for name in names}
 
 
 def _dita_options(tiny_data: Path, cache_dir: Path, out: Path, resume: bool = False,
@@ -85,7 +79,7 @@ def test_sigterm_saves_the_state_after_its_update_and_the_resumed_run_ends_as_on
     assert _saved_update(out) == 2
     assert not read_jsonl(out / "logs" / "val.jsonl")
     train(_options(reference_data, cache_dir, out, resume=True))
-    assert _files(out) == _files(straight)
+    assert training_files(out) == training_files(straight)
 
 
 @pytest.mark.slow
@@ -101,7 +95,7 @@ def test_the_state_is_saved_between_validations_when_due_and_a_hard_stop_resumes
         train(_options(reference_data, cache_dir, out, save_every_seconds=0.0), ctrl_c_at_update_3)
     assert _saved_update(out) == 2  # saved after every update: the last one before the stop
     train(_options(reference_data, cache_dir, out, resume=True))
-    assert _files(out) == _files(straight)
+    assert training_files(out) == training_files(straight)
 
 
 @pytest.mark.slow
@@ -123,7 +117,7 @@ def test_dita_saved_between_validations_resumes_its_judge_and_its_log_exactly(ti
     written = read_jsonl(out / "logs" / "judge.jsonl")
     assert any(line["update"] == 2 for line in written), "the cut-off update should have trained the judge"
     train(_dita_options(tiny_data, cache_dir, out, resume=True))
-    assert _files(out) == _files(straight)
+    assert training_files(out) == training_files(straight)
 
 
 def test_the_save_schedule_counts_seconds_since_the_last_save():

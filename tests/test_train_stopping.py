@@ -209,8 +209,9 @@ def test_the_command_line_reports_a_stop_in_one_line_with_its_exit_code(capsys):
             command()
         return exited.value.exit_code, capsys.readouterr().err
 
-    assert raising(Stopped("stopped by SIGTERM at 5 episodes (update 1); ...", "SIGTERM")) == (
-        143, "interrupted: stopped by SIGTERM at 5 episodes (update 1); ...\n")
+    assert raising(Stopped("stopped by SIGTERM at 5 episodes (update 1)", "SIGTERM")) == (
+        143, "interrupted: stopped by SIGTERM at 5 episodes (update 1); the training state is saved: continue "
+             "with --resume\n")
     assert raising(KeyboardInterrupt()) == (
         130, "interrupted: finished work is saved; rerun with --resume where the command has it\n")
 
@@ -237,3 +238,45 @@ def test_a_second_sigterm_to_nproc_stops_every_rank_at_once(reference_data, cach
     assert time.monotonic() - started < 60
     assert not (out / "resume.pt").exists()  # nothing was due: validations only, none reached
 
+
+
+@pytest.mark.slow
+def test_sigterm_to_a_local_sweep_train_stops_its_seed_saved_and_a_rerun_ends_as_one_never_stopped(
+        reference_data, cache_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from ditaeval.agents.checkpoints import read_checkpoint
+    from ditaeval.cli import app
+
+    def sweep(out: Path) -> list[str]:
+        return ["sweep", "train", "--agent", "mjolnir-o", "--preset", "smoke", "--episodes", "48", "--seeds", "3",
+                "--data-dir", str(reference_data), "--cache-dir", str(cache_dir), "--train-scenes", SCENE,
+                "--val-scenes", SCENE, "--save-every", "3600", "--out", str(out)]
+
+    out = tmp_path / "stopped"
+    process = subprocess.Popen([sys.executable, "-m", "ditaeval", *sweep(out)], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    log = out / "seed-3" / "logs" / "train.jsonl"
+    deadline = time.monotonic() + 120
+    while not (log.is_file() and log.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 143, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("interrupted: seed 3 stopped by SIGTERM at "), stderr
+    assert last.endswith("; its training state is saved: rerun the same command to go on"), stderr
+    assert "Traceback" not in stderr
+    assert _saved_update(out / "seed-3") == len(read_jsonl(log)) >= 1
+    assert not (out / "cells" / "seed=3.jsonl").exists()  # not a finished seed
+
+    runner = CliRunner()
+    assert runner.invoke(app, sweep(out)).exit_code == 0  # the same command goes on
+    straight = tmp_path / "straight"
+    assert runner.invoke(app, sweep(straight)).exit_code == 0
+    for name in ("logs/train.jsonl", "logs/val.jsonl"):
+        assert (out / "seed-3" / name).read_bytes() == (straight / "seed-3" / name).read_bytes(), name
+    weights = [read_checkpoint(where / "seed-3" / "policy.safetensors")[1]["tensors_sha256"]
+               for where in (out, straight)]  # (their metadata differ in the --out they record)
+    assert weights[0] == weights[1]
+    assert (out / "train_sweep.csv").read_bytes() == (straight / "train_sweep.csv").read_bytes()

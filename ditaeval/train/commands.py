@@ -316,12 +316,18 @@ def sweep_train_command(
     address: Address = None,
     total_episodes: TotalEpisodes = None,
     settings: Settings = None,
+    save_every: SaveEvery = SAVE_EVERY_SECONDS,
 ) -> None:
     """Train the same configuration once per seed.
 
     A rerun skips finished seeds and resumes interrupted ones. Writes seed-K/ (each a
-    `ditaeval train` folder) and train_sweep.md/.csv."""
+    `ditaeval train` folder) and train_sweep.md/.csv. On the local engine SIGTERM or a first
+    Ctrl-C stops the seed in training after its update, with its state saved; a second stops
+    at once."""
+    import contextlib
+
     from ditaeval.evaluate.engines import Engine
+    from ditaeval.train.stopping import StopSignals
 
     chosen = Engine(engine, address)
     seed_list = _seed_list(seeds)
@@ -330,7 +336,7 @@ def sweep_train_command(
     def options_for(seed: int, folder: Path):
         return _train_options(agent, preset_name, box, focal_gamma, seed, folder, False, device, dita_shaping,
                               train_scenes, val_scenes, data_dir, cache_dir, world_seed,
-                              total_episodes=total_episodes, settings=settings)
+                              total_episodes=total_episodes, settings=settings, save_every=save_every)
 
     base = options_for(seed_list[0], out)
 
@@ -339,7 +345,9 @@ def sweep_train_command(
 
     from ditaeval.train.seed_sweep import seed_sweep
 
-    seed_sweep(base, seed_list, out, command_for, chosen)
+    # A Ray task is another process: a stop there keeps its last save (--save-every).
+    with StopSignals() if chosen.name == "local" else contextlib.nullcontext() as stop_requested:
+        seed_sweep(base, seed_list, out, command_for, chosen, stop_requested)
     typer.echo((out / "train_sweep.md").read_text(encoding="utf-8"))
     typer.echo(f"-> {out}/train_sweep.md, train_sweep.csv, seed-*/")
 

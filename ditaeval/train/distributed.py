@@ -312,7 +312,7 @@ def joined(device: str, num_envs: int) -> Iterator[Workers]:
 
 
 STOP_GRACE_SECONDS = 10
-STOPPED_FILE = "stopped.txt"  # rank 0's Stopped: its message, then its signal's name
+STOPPED_FILE = "stopped.txt"  # rank 0's Stopped: where it stopped, then its signal's name
 
 
 def run_processes(processes: int, run: Callable, argument, device: str) -> None:
@@ -361,8 +361,8 @@ def run_processes(processes: int, run: Callable, argument, device: str) -> None:
                 raise DitaevalError(reported[0].read_text(encoding="utf-8")) from None
             stopped = Path(errors, STOPPED_FILE)
             if stopped.is_file():
-                message, signal_name = stopped.read_text(encoding="utf-8").split("\n", 1)
-                raise Stopped(message, signal_name or None) from None
+                where, signal_name = stopped.read_text(encoding="utf-8").split("\n", 1)
+                raise Stopped(where, signal_name or None) from None
             raise
 
 
@@ -378,7 +378,7 @@ def _started(rank: int, processes: int, port: int, errors: str, run: Callable, a
         sys.exit(1)
     except Stopped as err:  # rank 0's says where the training stopped; the parent reports it
         if rank == 0:
-            Path(errors, STOPPED_FILE).write_text(f"{err}\n{err.signal_name or ''}", encoding="utf-8")
+            Path(errors, STOPPED_FILE).write_text(f"{err.where}\n{err.signal_name or ''}", encoding="utf-8")
         sys.exit(err.exit_code)
     except KeyboardInterrupt:  # the parent reports the interruption
         sys.exit(130)

@@ -4,8 +4,10 @@ The cells run on the sweep engines of ``evaluate/engines.py`` (here in turn, or 
 task per seed) and are stored by ``evaluate/cells.CellStore``: ``cells/seed=K.jsonl`` holds
 the seed's summary once its training finished, ``seed-K/`` its checkpoints and logs. A rerun
 skips finished seeds, resumes a seed stopped mid-way from its ``resume.pt`` and restarts
-one stopped before its first validation. ``train_sweep.md`` / ``.csv``: best and last
-validation SR per seed, with the mean over seeds and its 95% t-interval.
+one stopped before its first save. On the local engine SIGTERM or Ctrl-C stops the seed in
+training as it stops ``ditaeval train`` (after its update, with its state saved).
+``train_sweep.md`` / ``.csv``: best and last validation SR per seed, with the mean over
+seeds and its 95% t-interval.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from ditaeval.io import SWEEP, atomic_write_text, check_output_folder, read_json
 from ditaeval.schema import COUNT, FRACTION, INT, OBJECT, TEXT, field_problem, is_fraction, read_json
 from ditaeval.train.resume import RESUME_FILE
 from ditaeval.train.state import TrainOptions
+from ditaeval.train.stopping import Stopped
 
 
 def seed_folder(out: Path, seed: int) -> Path:
@@ -55,14 +58,15 @@ def finished_training(folder: Path, agent: str, seed: int) -> dict:
     return record
 
 
-def train_seed(options: TrainOptions) -> dict:
+def train_seed(options: TrainOptions, stop_requested: Callable[[], str | None] | None = None) -> dict:
     """Train (or resume) one seed into ``options.out`` and return its summary (no wall time,
-    so the summary is the same on every engine and machine)."""
+    so the summary is the same on every engine and machine). ``stop_requested``: as
+    ``train``'s (a request stops the training after its update, with its state saved)."""
     from ditaeval.train.trainer import train
 
     folder = Path(options.out)
     if not (folder / "training.json").is_file():
-        train(replace(options, resume=(folder / RESUME_FILE).is_file()))
+        train(replace(options, resume=(folder / RESUME_FILE).is_file()), stop_requested=stop_requested)
     record = finished_training(folder, options.agent, options.seed)
     validations = read_jsonl(folder / "logs" / "val.jsonl")
     if not validations or not is_fraction(validations[-1].get("sr")):
@@ -86,10 +90,16 @@ def read_seed_cell(path: Path) -> list[dict]:
 
 
 def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Callable[[int, Path], str],
-               engine: Engine = LOCAL) -> pd.DataFrame:
+               engine: Engine = LOCAL, stop_requested: Callable[[], str | None] | None = None) -> pd.DataFrame:
     """Train ``base`` once per seed (``base.seed``, ``base.out`` and ``base.command`` are
     replaced; ``command_for(seed, folder)`` is the single-training command each records);
-    write ``train_sweep.md`` / ``.csv`` under ``out`` and return the per-seed table."""
+    write ``train_sweep.md`` / ``.csv`` under ``out`` and return the per-seed table.
+
+    ``stop_requested`` (the local engine only: a Ray task is another process): a request
+    stops the seed in training after its update, with its state saved, and raises
+    ``Stopped``; the same sweep run again goes on from there."""
+    if stop_requested is not None and engine.name != "local":
+        raise ValueError("stop_requested applies to the local engine only")
     check_output_folder(out, SWEEP)  # not into a run's or a training's folder
     store = CellStore(out, {"sweep": "train", "agent": base.agent, "box_rule": base.box,
                             "config": base.config.to_json(), "data_dir": str(base.data_dir or ""),
@@ -101,7 +111,12 @@ def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Cal
     def evaluate(cell: Cell, on_record) -> list[dict]:
         seed = cell.settings["seed"]
         folder = seed_folder(out, seed)
-        summary = train_seed(replace(base, seed=seed, out=folder, command=command_for(seed, folder)))
+        try:
+            summary = train_seed(replace(base, seed=seed, out=folder, command=command_for(seed, folder)),
+                                 stop_requested)
+        except Stopped as stop:
+            raise Stopped(f"seed {seed} {stop.where}", stop.signal_name,
+                          "its training state is saved: rerun the same command to go on") from None
         on_record(summary)
         return [summary]
 

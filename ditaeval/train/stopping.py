@@ -27,13 +27,18 @@ from dataclasses import dataclass, field
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
-class Stopped(KeyboardInterrupt):
-    """A training stopped on request with its state saved. ``signal_name``: the request
-    ("SIGTERM"; None: another process's); ``exit_code`` is the shell's 128 + its number
-    (143 for SIGTERM, 130 for Ctrl-C and for another process's request)."""
+RESUME = "the training state is saved: continue with --resume"
 
-    def __init__(self, message: str, signal_name: str | None):
-        super().__init__(message)
+
+class Stopped(KeyboardInterrupt):
+    """A training stopped on request with its state saved. ``where``: where it stopped
+    ("stopped by SIGTERM at 96 episodes (update 9)"); ``remedy``: how to go on;
+    ``signal_name``: the request ("SIGTERM"; None: another process's); ``exit_code`` is the
+    shell's 128 + its number (143 for SIGTERM, 130 for Ctrl-C and for another process's)."""
+
+    def __init__(self, where: str, signal_name: str | None, remedy: str = RESUME):
+        super().__init__(f"{where}; {remedy}")
+        self.where, self.remedy = where, remedy
         self.signal_name = signal_name
         self.exit_code = 128 + int(signal.Signals[signal_name or "SIGINT"])
 

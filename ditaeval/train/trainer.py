@@ -566,8 +566,7 @@ def _train(options: TrainOptions, progress: Callable[[dict], None] | None,
             workers.barrier()  # no rank ends before rank 0 has saved
             asked = stop_requested()
             raise Stopped(f"stopped by {asked or 'another process'} at {counters.episodes} episodes "
-                          f"(update {counters.updates}); the training state is saved: continue with --resume",
-                          asked)
+                          f"(update {counters.updates})", asked)
 
     _clocks(counters, started)
     if writes:

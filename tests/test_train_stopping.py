@@ -146,20 +146,27 @@ def test_a_second_signal_stops_at_once_and_a_repeat_of_the_first_is_the_same_req
             time.sleep(1)  # the handler runs here at the latest
 
 
-@pytest.mark.slow
-def test_sigterm_to_ditaeval_train_exits_143_with_one_line_and_the_state_saved(reference_data, cache_dir, tmp_path):
-    out = tmp_path / "cli"
-    command = [sys.executable, "-m", "ditaeval", "train", "--agent", "mjolnir-o", "--preset", "smoke",
-               "--episodes", "100000", "--data-dir", str(reference_data), "--cache-dir", str(cache_dir),
-               "--train-scenes", SCENE, "--val-scenes", SCENE, "--save-every", "3600", "--out", str(out)]
+def _sigterm_after_the_first_update(command: list[str], log: Path) -> str:
+    """Start ``command``, send it SIGTERM once ``log`` holds an update's line, and return its
+    stderr after it exited with 143."""
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = out / "logs" / "train.jsonl"
     deadline = time.monotonic() + 120
     while not (log.is_file() and log.read_text()) and time.monotonic() < deadline:
         time.sleep(0.2)
     process.send_signal(signal.SIGTERM)
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 143, stderr
+    return stderr
+
+
+@pytest.mark.slow
+def test_sigterm_to_ditaeval_train_exits_143_with_one_line_and_the_state_saved(reference_data, cache_dir, tmp_path):
+    out = tmp_path / "cli"
+    command = [sys.executable, "-m", "ditaeval", "train", "--agent", "mjolnir-o", "--preset", "smoke",
+               "--episodes", "100000", "--data-dir", str(reference_data), "--cache-dir", str(cache_dir),
+               "--train-scenes", SCENE, "--val-scenes", SCENE, "--save-every", "3600", "--out", str(out)]
+    log = out / "logs" / "train.jsonl"
+    stderr = _sigterm_after_the_first_update(command, log)
     lines = stderr.strip().splitlines()
     assert sum(line.startswith("SIGTERM: stopping after this update") for line in lines) == 1, stderr
     assert lines[-1].startswith("interrupted: stopped by SIGTERM at "), stderr
@@ -254,15 +261,8 @@ def test_sigterm_to_a_local_sweep_train_stops_its_seed_saved_and_a_rerun_ends_as
                 "--val-scenes", SCENE, "--save-every", "3600", "--out", str(out)]
 
     out = tmp_path / "stopped"
-    process = subprocess.Popen([sys.executable, "-m", "ditaeval", *sweep(out)], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
     log = out / "seed-3" / "logs" / "train.jsonl"
-    deadline = time.monotonic() + 120
-    while not (log.is_file() and log.read_text()) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    process.send_signal(signal.SIGTERM)
-    _, stderr = process.communicate(timeout=120)
-    assert process.returncode == 143, stderr
+    stderr = _sigterm_after_the_first_update([sys.executable, "-m", "ditaeval", *sweep(out)], log)
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("interrupted: seed 3 stopped by SIGTERM at "), stderr
     assert last.endswith("; its training state is saved: rerun the same command to go on"), stderr

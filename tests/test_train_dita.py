@@ -17,7 +17,7 @@ SCENES = ["--train-scenes", "FloorPlan1", "--val-scenes", "FloorPlan31"]
 @pytest.mark.slow
 def test_smoke_dita_trains_policy_and_judge_and_run_loads_them(cache_dir, tmp_path):
     out = tmp_path / "dita"
-    result = runner.invoke(app, ["train", "--preset", "smoke", *SCENES, "--seed", "1",
+    result = runner.invoke(app, ["train", "--preset", "smoke", *SCENES, "--seed", "1", "--episodes", "32",
                                  "--focal-gamma", "0.5", "--cache-dir", str(cache_dir),
                                  "--out", str(out)])
     assert result.exit_code == 0, result.output
@@ -58,7 +58,8 @@ def test_dita_judge_with_box_geometry_trains_saves_and_evaluates(cache_dir, tmp_
     from ditaeval.train.trainer import train
 
     out = tmp_path / "dita-geometry"
-    config = SMOKE.with_overrides(judge_box_geometry=True, judge_area_scale="log", judge_joint_fraction=1.0)
+    config = SMOKE.with_overrides(judge_box_geometry=True, judge_area_scale="log", judge_joint_fraction=1.0,
+                                  total_episodes=24)  # a few judge updates: what they read is tested
     train(TrainOptions(agent="dita", config=config, out=out, seed=1, command="test", cache_dir=cache_dir,
                        train_scenes=["FloorPlan1"], val_scenes=["FloorPlan31"]))
     judge = load_judge(out / "judge.safetensors").model

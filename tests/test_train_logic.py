@@ -286,6 +286,7 @@ def test_validation_curves_draw_a_continuation_where_it_started(tmp_path):
     assert (tmp_path / "val.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_a_training_runs_deterministic_kernels_and_restores_the_callers_torch_settings():
     """Inside ``_deterministic_torch`` torch refuses nondeterministic kernels on one thread;
     afterwards the caller's settings are back, and torch.compile's package was never loaded

@@ -1,6 +1,8 @@
-"""Shared fixtures. Every test session uses a fresh private cache folder (built-in scenes
-are generated once per session and shared by all tests), never the user's
-``$DITAEVAL_CACHE``; ``DITAEVAL_TEST_CACHE=DIR`` names a folder to keep between sessions."""
+"""Shared fixtures. Every test process (each pytest-xdist worker) uses a fresh private cache
+folder (built-in scenes are generated once in it and shared by its tests), never the user's
+``$DITAEVAL_CACHE``; ``DITAEVAL_TEST_CACHE=DIR`` names a folder to keep between sessions,
+``DIR/<worker>`` for each worker (the fixtures write per-process copies of a scene, which a
+shared cache would take for changed files)."""
 
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ FIXTURE = Path(__file__).resolve().parent / "data" / "thor_v1_offline_data"
 def pytest_configure(config):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     kept = os.environ.get("DITAEVAL_TEST_CACHE")
+    if kept and os.environ.get("PYTEST_XDIST_WORKER"):
+        kept = os.path.join(kept, os.environ["PYTEST_XDIST_WORKER"])
     os.environ["DITAEVAL_CACHE"] = kept or tempfile.mkdtemp(prefix="ditaeval-test-cache-")
     config.private_cache = None if kept else os.environ["DITAEVAL_CACHE"]
 

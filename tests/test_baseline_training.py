@@ -253,7 +253,7 @@ def test_evaluation_computes_each_detection_pattern_once_and_equals_the_referenc
     torch.manual_seed(4)
     model = training_network(agent, world.load(VAL), embeddings,
                              RelationPrior.for_world(world, [TRAIN]).adjacency).eval()
-    specs = sample_episodes(world, [VAL], 12, 1)
+    specs = sample_episodes(world, [VAL], 20, 1)
     computed = []
     owner, name = (model.graph, "invariant_detection_part") if agent == "mjolnir-r" else (model, "invariant_graph")
     compute = getattr(owner, name)

@@ -44,6 +44,7 @@ def _threshold_sweep(out, tiny_data, tiny_checkpoints, cache_dir, *engine):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # one Ray instance
 def test_ray_sweep_files_equal_the_local_ones_and_resume(ray_instance, tmp_path, tiny_data,
                                                          tiny_checkpoints, cache_dir):
     local, on_ray = tmp_path / "local", tmp_path / "ray"
@@ -73,6 +74,7 @@ def _fails_on_b(cell: Cell, on_record):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # one Ray instance
 def test_a_failing_cell_is_reported_and_the_others_are_saved(ray_instance, tmp_path):
     store = CellStore(tmp_path, {"sweep": "synthetic"}, reader=read_jsonl, identity=lambda record: (record["cell"],))
     cells = [Cell(name, "test", {"value": k}) for k, name in enumerate("abc")]
@@ -112,6 +114,7 @@ def _sweep_train(out, reference_data, cache_dir, *extra):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # one Ray instance
 def test_sweep_train_on_ray_equals_local_and_skips_finished_seeds(ray_instance, tmp_path, reference_data,
                                                                   cache_dir):
     local, on_ray = tmp_path / "local", tmp_path / "ray"

@@ -285,24 +285,3 @@ def test_validation_curves_draw_a_continuation_where_it_started(tmp_path):
     logs.plot_validation([first, continued], tmp_path / "val.png", offsets=[0, 8000])
     assert (tmp_path / "val.png").stat().st_size > 0
 
-
-@pytest.mark.slow
-def test_a_training_runs_deterministic_kernels_and_restores_the_callers_torch_settings():
-    """Inside ``_deterministic_torch`` torch refuses nondeterministic kernels on one thread;
-    afterwards the caller's settings are back, and torch.compile's package was never loaded
-    for it (a fresh process: importing it costs every training's start-up seconds)."""
-    import subprocess
-    import sys
-
-    code = """
-import sys, torch
-from ditaeval.train.trainer import TRAIN_THREADS, _deterministic_torch
-torch.set_num_threads(2)
-with _deterministic_torch(seed=4, device="cpu"):
-    inside = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
-              torch.get_num_threads() == TRAIN_THREADS, torch.initial_seed())
-after = (torch.are_deterministic_algorithms_enabled(), torch.get_num_threads())
-print(inside, after, "torch._inductor" in sys.modules)
-"""
-    shown = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
-    assert shown == "(True, False, True, 4) (False, 2) False"

@@ -60,6 +60,7 @@ def straight(reference_data, cache_dir, tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("stopping-straight")  # its straight run
 def test_sigterm_saves_the_state_after_its_update_and_the_resumed_run_ends_as_one_never_stopped(
         straight, reference_data, cache_dir, tmp_path):
     out = tmp_path / "stopped"
@@ -83,6 +84,7 @@ def test_sigterm_saves_the_state_after_its_update_and_the_resumed_run_ends_as_on
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("stopping-straight")  # its straight run
 def test_the_state_is_saved_between_validations_when_due_and_a_hard_stop_resumes_from_it(
         straight, reference_data, cache_dir, tmp_path):
     out = tmp_path / "killed"
@@ -105,6 +107,8 @@ def test_dita_saved_between_validations_resumes_its_judge_and_its_log_exactly(ti
     carries the update before its own)."""
     straight = tmp_path / "straight"
     train(_dita_options(tiny_data, cache_dir, straight))
+    validated = [line["update"] for line in read_jsonl(straight / "logs" / "val.jsonl")]
+    assert validated[0] > 3, validated  # updates 1-3 lie before the first validation
     out = tmp_path / "killed"
 
     def ctrl_c_at_update_3(event: dict) -> None:
@@ -177,6 +181,7 @@ def test_sigterm_to_ditaeval_train_exits_143_with_one_line_and_the_state_saved(r
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("stopping-straight")  # its straight run
 def test_sigterm_to_nproc_reaches_every_rank_once_and_they_stop_together(straight, reference_data, cache_dir,
                                                                          tmp_path):
     out = tmp_path / "two"
@@ -246,37 +251,51 @@ def test_a_second_sigterm_to_nproc_stops_every_rank_at_once(reference_data, cach
     assert not (out / "resume.pt").exists()  # nothing was due: validations only, none reached
 
 
-
 @pytest.mark.slow
-def test_sigterm_to_a_local_sweep_train_stops_its_seed_saved_and_a_rerun_ends_as_one_never_stopped(
-        reference_data, cache_dir, tmp_path):
-    from typer.testing import CliRunner
-
-    from ditaeval.agents.checkpoints import read_checkpoint
-    from ditaeval.cli import app
-
-    def sweep(out: Path) -> list[str]:
-        return ["sweep", "train", "--agent", "mjolnir-o", "--preset", "smoke", "--episodes", "48", "--seeds", "3",
-                "--data-dir", str(reference_data), "--cache-dir", str(cache_dir), "--train-scenes", SCENE,
-                "--val-scenes", SCENE, "--save-every", "3600", "--out", str(out)]
-
-    out = tmp_path / "stopped"
+def test_sigterm_to_a_local_sweep_train_stops_its_seed_with_the_state_saved(reference_data, cache_dir, tmp_path):
+    out = tmp_path / "sweep"
+    command = [sys.executable, "-m", "ditaeval", "sweep", "train", "--agent", "mjolnir-o", "--preset", "smoke",
+               "--episodes", "100000", "--seeds", "3,4", "--data-dir", str(reference_data), "--cache-dir",
+               str(cache_dir), "--train-scenes", SCENE, "--val-scenes", SCENE, "--save-every", "3600",
+               "--out", str(out)]
     log = out / "seed-3" / "logs" / "train.jsonl"
-    stderr = _sigterm_after_the_first_update([sys.executable, "-m", "ditaeval", *sweep(out)], log)
+    stderr = _sigterm_after_the_first_update(command, log)
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("interrupted: seed 3 stopped by SIGTERM at "), stderr
-    assert last.endswith("; its training state is saved: rerun the same command to go on"), stderr
+    assert last.endswith("; what is trained is saved: rerun the same command to go on"), stderr
     assert "Traceback" not in stderr
     assert _saved_update(out / "seed-3") == len(read_jsonl(log)) >= 1
-    assert not (out / "cells" / "seed=3.jsonl").exists()  # not a finished seed
+    assert not (out / "cells" / "seed=3.jsonl").exists() and not (out / "seed-4").exists()
 
-    runner = CliRunner()
-    assert runner.invoke(app, sweep(out)).exit_code == 0  # the same command goes on
+
+@pytest.mark.slow
+def test_a_sweep_stopped_in_a_seed_or_between_seeds_goes_on_to_the_files_of_one_never_stopped(
+        reference_data, cache_dir, tmp_path):
+    from ditaeval.agents.checkpoints import read_checkpoint
+    from ditaeval.train.seed_sweep import seed_sweep
+
+    base = _options(reference_data, cache_dir, tmp_path / "unused")
+
+    def sweep(out: Path, stop_requested=None):
+        return seed_sweep(base, [3, 4], out, lambda seed, folder: f"test --seed {seed}", stop_requested=stop_requested)
+
+    def updates_logged(out: Path) -> int:
+        log = out / "seed-3" / "logs" / "train.jsonl"
+        return len(read_jsonl(log)) if log.is_file() else 0
+
+    out = tmp_path / "stopped"
+    with pytest.raises(Stopped, match=r"^seed 3 stopped by SIGTERM at \d+ episodes \(update 2\); what is trained "
+                                      r"is saved: rerun the same command to go on$"):
+        sweep(out, lambda: "SIGTERM" if updates_logged(out) >= 2 else None)
+    # Asked once seed 3 has finished: seed 4 does not start.
+    with pytest.raises(Stopped, match=r"^stopped by SIGTERM before seed 4; "):
+        sweep(out, lambda: "SIGTERM" if (out / "seed-3" / "training.json").is_file() else None)
+    assert (out / "cells" / "seed=3.jsonl").is_file() and not (out / "seed-4").exists()
+    sweep(out)
     straight = tmp_path / "straight"
-    assert runner.invoke(app, sweep(straight)).exit_code == 0
-    for name in ("logs/train.jsonl", "logs/val.jsonl"):
-        assert (out / "seed-3" / name).read_bytes() == (straight / "seed-3" / name).read_bytes(), name
-    weights = [read_checkpoint(where / "seed-3" / "policy.safetensors")[1]["tensors_sha256"]
-               for where in (out, straight)]  # (their metadata differ in the --out they record)
-    assert weights[0] == weights[1]
+    sweep(straight)
+    for seed in (3, 4):
+        assert training_files(out / f"seed-{seed}") == training_files(straight / f"seed-{seed}"), seed
     assert (out / "train_sweep.csv").read_bytes() == (straight / "train_sweep.csv").read_bytes()
+    assert read_checkpoint(out / "seed-3" / "policy.safetensors")[1]["tensors_sha256"] != read_checkpoint(
+        out / "seed-4" / "policy.safetensors")[1]["tensors_sha256"]

@@ -30,6 +30,8 @@ from ditaeval.train.resume import RESUME_FILE
 from ditaeval.train.state import TrainOptions
 from ditaeval.train.stopping import Stopped
 
+STOPPED_REMEDY = "what is trained is saved: rerun the same command to go on"
+
 
 def seed_folder(out: Path, seed: int) -> Path:
     return Path(out) / f"seed-{seed}"
@@ -111,12 +113,14 @@ def seed_sweep(base: TrainOptions, seeds: list[int], out: Path, command_for: Cal
     def evaluate(cell: Cell, on_record) -> list[dict]:
         seed = cell.settings["seed"]
         folder = seed_folder(out, seed)
+        asked = stop_requested() if stop_requested is not None else None
+        if asked is not None:  # asked between seeds, or in the last update of the one before
+            raise Stopped(f"stopped by {asked} before seed {seed}", asked, STOPPED_REMEDY)
         try:
             summary = train_seed(replace(base, seed=seed, out=folder, command=command_for(seed, folder)),
                                  stop_requested)
         except Stopped as stop:
-            raise Stopped(f"seed {seed} {stop.where}", stop.signal_name,
-                          "its training state is saved: rerun the same command to go on") from None
+            raise Stopped(f"seed {seed} {stop.where}", stop.signal_name, STOPPED_REMEDY) from None
         on_record(summary)
         return [summary]
 

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -406,23 +405,13 @@ def _deterministic_torch(seed: int, device: str):
     if device == "cuda":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.set_num_threads(TRAIN_THREADS)
-    _use_deterministic_algorithms(True, warn_only=device == "cuda")
+    torch.use_deterministic_algorithms(True, warn_only=device == "cuda")
     torch.manual_seed(seed)
     try:
         yield
     finally:
         torch.set_num_threads(threads)
-        _use_deterministic_algorithms(deterministic, warn_only=warn_only)
-
-
-def _use_deterministic_algorithms(mode: bool, warn_only: bool) -> None:
-    """``torch.use_deterministic_algorithms`` without its import of ``torch._inductor`` (to
-    set torch.compile's flag as well), which costs every training process seconds of start-up
-    (torch._dynamo) for a compiler ditaeval does not use. Where it is loaded, its flag is set."""
-    torch._C._set_deterministic_algorithms(mode, warn_only=warn_only)
-    inductor_config = sys.modules.get("torch._inductor.config")
-    if inductor_config is not None:
-        inductor_config.deterministic = mode
+        torch.use_deterministic_algorithms(deterministic, warn_only=warn_only)
 
 
 # What a training writes before its first resume state: a folder holding only these (and no

@@ -31,9 +31,10 @@ def _real_args(reference_data: Path, cache_dir: Path) -> list[str]:
 
 # The original A2C update, and PPO's epochs with every weight trained in bfloat16 GEMMs (2
 # epochs, as the reduced preset). Every PPO minibatch trains the whole GCN, the suite's largest
-# cost: its runs are half the smoke preset, two validations still.
+# cost: its runs are half the smoke preset, validated often (a resume after the first goes on
+# for more than one update).
 CONFIGS = {"a2c": SMOKE, "ppo": SMOKE.with_overrides(algorithm="ppo", train_gcn=True, gcn_precision="auto",
-                                                    ppo_epochs=2, total_episodes=32, val_interval_episodes=16)}
+                                                    ppo_epochs=2, total_episodes=32, val_interval_episodes=8)}
 
 
 def _options(reference_data: Path, cache_dir: Path, out: Path, resume: bool = False, config=SMOKE):
@@ -160,6 +161,7 @@ def test_resume_continues_an_interrupted_training_exactly(straight, reference_da
         train(_options(reference_data, cache_dir, interrupted, config=config), _stop_after_first_validation)
     partial = read_jsonl(interrupted / "logs" / "val.jsonl")
     assert len(partial) == 1 and (interrupted / "resume.pt").is_file()
+    assert len(read_jsonl(straight / "logs" / "train.jsonl")) >= partial[0]["update"] + 2  # 2+ updates to resume
     # A damaged training state is refused with one line (torch.load alone would load it).
     state = interrupted / "resume.pt"
     damaged = tmp_path / "damaged"

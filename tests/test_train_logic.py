@@ -284,4 +284,3 @@ def test_validation_curves_draw_a_continuation_where_it_started(tmp_path):
         ([4000, 8000], [0.2, 0.3]), ([12000], [0.4])]
     logs.plot_validation([first, continued], tmp_path / "val.png", offsets=[0, 8000])
     assert (tmp_path / "val.png").stat().st_size > 0
-

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import math
 import shlex
@@ -324,8 +325,6 @@ def sweep_train_command(
     `ditaeval train` folder) and train_sweep.md/.csv. On the local engine SIGTERM or a first
     Ctrl-C stops the seed in training after its update, with its state saved; a second stops
     at once."""
-    import contextlib
-
     from ditaeval.evaluate.engines import Engine
     from ditaeval.train.stopping import StopSignals
 

@@ -38,7 +38,7 @@ class Stopped(KeyboardInterrupt):
 
     def __init__(self, where: str, signal_name: str | None, remedy: str = RESUME):
         super().__init__(f"{where}; {remedy}")
-        self.where, self.remedy = where, remedy
+        self.where = where
         self.signal_name = signal_name
         self.exit_code = 128 + int(signal.Signals[signal_name or "SIGINT"])
 

@@ -24,6 +24,8 @@ from ditaeval.evaluate.stats import (
     precision_recall,
     probability_of_improvement,
     reliability_bins,
+    seed_sd_interval,
+    seeds_for_half_width,
     stratified_bootstrap,
     stratified_resamples,
     wilson_interval,
@@ -370,3 +372,29 @@ def test_intervals_agree_with_rliable_stratified_bootstrap():
         {"xy": (x, y)}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=1000)
     ours = stratified_bootstrap(probability_of_improvement, (x, y), resamples=1000)
     assert (ours.low, ours.high) == pytest.approx(tuple(theirs["xy"][:, 0]), abs=0.04)
+
+
+# -- how many seeds: closed forms of chi-square and t with 1 and 2 degrees of freedom -------------
+def test_seed_sd_interval_by_the_chi_square_of_two_degrees():
+    # chi-square with 2 degrees of freedom: P(X <= x) = 1 - exp(-x / 2), so q(p) = -2 ln(1 - p).
+    estimate = seed_sd_interval(np.array([0.50, 0.55, 0.60]))
+    assert estimate.value == pytest.approx(0.05)
+    assert estimate.low == pytest.approx(0.05 * (2 / (-2 * math.log(0.025))) ** 0.5)
+    assert estimate.high == pytest.approx(0.05 * (2 / (-2 * math.log(0.975))) ** 0.5)
+    with pytest.raises(ValueError, match="two seeds"):
+        seed_sd_interval(np.array([0.5]))
+
+
+def test_seeds_for_half_width_by_the_t_of_one_and_two_degrees():
+    # t(0.975, 1) = tan(0.475 pi) = 12.706; t(0.975, 2) = 0.95 / sqrt(2 0.975 0.025) = 4.303.
+    t1, t2 = math.tan(0.475 * math.pi), 0.95 / math.sqrt(2 * 0.975 * 0.025)
+    assert seeds_for_half_width(0.01, 0.1) == 2  # 12.706 0.01 / sqrt(2) = 0.090
+    assert t1 * 0.02 / math.sqrt(2) > 0.1 >= t2 * 0.02 / math.sqrt(3)
+    assert seeds_for_half_width(0.02, 0.1) == 3
+    assert seeds_for_half_width(0.0, 0.02) == 2
+    # t tables: t(0.975, 25) = 2.0595, t(0.975, 26) = 2.0555: 2.0595 5 / sqrt(26) = 2.020 > 2,
+    # 2.0555 5 / sqrt(27) = 1.978 <= 2 (points).
+    assert seeds_for_half_width(5.0, 2.0) == 27
+    assert seeds_for_half_width(0.05, 0.02) == 27
+    with pytest.raises(ValueError, match="positive"):
+        seeds_for_half_width(0.05, 0.0)

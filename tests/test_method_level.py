@@ -153,6 +153,16 @@ def test_table_of_methods_has_seeds_mean_iqm_and_probability_of_improvement(runs
         assert heading in markdown
     assert f"| P(DITA > BASE) | {improvement['sr']['value']:.2f} [" in markdown
     assert f"{improvement['sr']['value']:.2f} [{improvement['sr']['low']:.2f}, " in result.stdout
+    # DITA's runs' SR 10/16, 9/16, 10/16: sd sqrt(1/3) / 16 = 3.61 points. From a t table:
+    # t(0.975, 14) 3.61 / sqrt(15) = 1.998 <= 2 < t(0.975, 13) 3.61 / sqrt(14) = 2.083; at the
+    # chi-square lower end, 0.5207 sd = 1.879 points: t(0.975, 5) 1.879 / sqrt(6) = 1.972 <= 2 <
+    # t(0.975, 4) 1.879 / sqrt(5) = 2.333.
+    count = dita["sr"]["seed_count"]
+    assert count["sd"]["value"] == pytest.approx(3 ** -0.5 / 16)
+    assert count["sd"]["low"] == pytest.approx(3 ** -0.5 / 16 * 0.52066, rel=1e-4)
+    assert (count["seeds"]["value"], count["seeds"]["low"]) == (15, 6) and count["seeds"]["high"] > 400
+    assert "## Training seeds for a +-2-point interval" in markdown
+    assert f"| DITA | 3 | 3.6 [1.9, 22.7] | 15 [6, {count['seeds']['high']}] |" in markdown
 
 
 def test_compare_of_methods_reports_p_of_b_over_a_and_the_pairs(runs, tmp_path):
@@ -176,6 +186,7 @@ def test_method_summary_of_one_run_is_a_point_for_the_seeds(runs):
 
     summary = method_summary(load_method("one", runs["DITA"][:1]), RESAMPLES, 0)
     assert json_tuple(summary["sr"]["mean"]) == pytest.approx((DITA[0].sum() / 16,) * 3)
+    assert summary["sr"]["seed_count"] is None and summary["spl"]["seed_count"] is None
 
 
 # -- the terminal: every line fits, no number is cut ------------------------------------------------

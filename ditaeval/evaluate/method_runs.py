@@ -11,7 +11,8 @@ mean (``stats.aggregate_mean``: equal to the mean of the runs' SR where every sc
 the same number of episodes, as ``--per-scene`` samples) and the IQM, each with a 95%
 stratified bootstrap interval (runs resampled within every scene). ``improvement``: P(X > Y)
 (``stats.probability_of_improvement``) with its interval, X's and Y's runs resampled
-independently within every scene.
+independently within every scene. ``seed_count``: from the spread of the runs' SR (SPL), how
+many training seeds an interval of +- ``SEED_HALF_WIDTH`` around the method's mean would take.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from ditaeval.evaluate.stats import (
     aggregate_mean,
     interquartile_mean,
     probability_of_improvement,
+    seed_sd_interval,
+    seeds_for_half_width,
     stratified_bootstrap,
 )
 
@@ -38,6 +41,8 @@ SPEC_FIELDS = ("scene", "room", "target", "index", "start", "optimal_length", "m
 METRICS = {"sr": "success", "spl": "spl"}
 """A score's name -> its column of ``metrics.outcome_frame``."""
 ESTIMATORS = {"mean": aggregate_mean, "iqm": interquartile_mean}
+SEED_HALF_WIDTH = 0.02
+"""The precision ``seed_count`` plans for: a 95% interval of +- 2 points of SR (SPL)."""
 
 
 def parse_method(text: str) -> tuple[str, list[Path]]:
@@ -125,9 +130,25 @@ def _estimate_json(estimate) -> dict:
     return {"value": estimate.value, "low": estimate.low, "high": estimate.high}
 
 
+def seed_count(per_run: list[float]) -> dict | None:
+    """The runs' scores (one per training seed; None for one run) -> ``sd``: their standard
+    deviation ``{value, low, high}`` (``stats.seed_sd_interval``) and ``seeds``: the seeds a
+    +- ``SEED_HALF_WIDTH`` t interval of the mean needs at that sd and at its interval's ends
+    (``stats.seeds_for_half_width``). The spread of one run's score over seeds holds the
+    training's variance and the part of the test episodes' noise one seed does not share with
+    another; the mean over n seeds on the same episodes averages both."""
+    if len(per_run) < 2:
+        return None
+    sd = seed_sd_interval(np.asarray(per_run))
+    return {"half_width": SEED_HALF_WIDTH, "sd": _estimate_json(sd),
+            "seeds": {name: seeds_for_half_width(getattr(sd, name), SEED_HALF_WIDTH)
+                      for name in ("value", "low", "high")}}
+
+
 def method_summary(method: Method, resamples: int, seed: int) -> dict:
     """Per run: n, SR, SPL (over its episodes); per metric (sr, spl): ``mean`` and ``iqm`` over
-    the score matrix, each ``{value, low, high}`` (95% stratified bootstrap)."""
+    the score matrix, each ``{value, low, high}`` (95% stratified bootstrap), and
+    ``seed_count`` of the runs' scores."""
     summary = {"method": method.name, "scenes": len(method.scenes), "confidence": CONFIDENCE,
                "runs": [{"run": str(run.folder), "agent": run.manifest["config"]["agent"], "n": len(run.records),
                          **{metric: float(outcome_frame(list(run.records))[column].mean())
@@ -136,6 +157,7 @@ def method_summary(method: Method, resamples: int, seed: int) -> dict:
         scores = method.scores(metric)
         summary[metric] = {name: _estimate_json(stratified_bootstrap(estimator, (scores,), resamples, seed))
                            for name, estimator in ESTIMATORS.items()}
+        summary[metric]["seed_count"] = seed_count([run[metric] for run in summary["runs"]])
     return summary
 
 
@@ -173,6 +195,39 @@ def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
         for metric in METRICS:
             cells += [" ".join(percent(run[metric]) for run in summary["runs"]),
                       *(_with_interval(summary[metric][name]) for name in ESTIMATORS)]
+        rows.append(cells)
+    return headers, rows
+
+
+SEED_COUNT_TITLE = f"Training seeds for a +-{100 * SEED_HALF_WIDTH:g}-point interval"
+SEED_COUNT_NOTE = (f"Seeds for +-{100 * SEED_HALF_WIDTH:g}: the fewest n with t(0.975, n - 1) sd / sqrt(n) <= "
+                   f"{100 * SEED_HALF_WIDTH:g} points, sd the standard deviation of the runs' SR (SPL) over "
+                   "their episodes, at the sd and at the ends of its chi-square 95% interval.")
+
+
+def seed_count_sections(summaries: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """``[(SEED_COUNT_TITLE, headers, rows)]`` of ``seed_count_table``, or [] where no method
+    has two runs."""
+    headers, rows = seed_count_table(summaries)
+    return [(SEED_COUNT_TITLE, headers, rows)] if rows else []
+
+
+def seed_count_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """Headers and one row per ``method_summary`` of two runs or more: the runs, then per metric
+    the sd over seeds (points) [95% CI] and the seeds a +- 2-point interval needs [at the CI's ends]."""
+    points = f"{100 * SEED_HALF_WIDTH:g}"
+    headers = ["method", "runs"]
+    for metric in ("SR", "SPL"):
+        headers += [f"{metric} sd over seeds [95% CI]", f"seeds for {metric} +-{points}"]
+    rows = []
+    for summary in summaries:
+        if summary["sr"]["seed_count"] is None:
+            continue
+        cells = [summary["method"], str(len(summary["runs"]))]
+        for metric in METRICS:
+            count = summary[metric]["seed_count"]
+            cells += [_with_interval(count["sd"]),
+                      f"{count['seeds']['value']} [{count['seeds']['low']}, {count['seeds']['high']}]"]
         rows.append(cells)
     return headers, rows
 

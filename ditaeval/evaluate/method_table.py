@@ -19,12 +19,14 @@ from pathlib import Path
 
 from ditaeval.evaluate.formatting import fold, p_value, percent, percent_interval, signed_interval
 from ditaeval.evaluate.method_runs import (
+    SEED_COUNT_NOTE,
     Method,
     bootstrap_settings,
     check_same_tasks,
     improvement,
     improvement_table,
     method_summary,
+    seed_count_sections,
     summary_table,
 )
 from ditaeval.evaluate.report import compare_runs
@@ -151,6 +153,8 @@ def _method_level_notes(table: dict) -> list[str]:
         notes.append(f"Rows: run k of a method paired against run k of {table['against']} (as listed) on "
                      f"their shared episodes, McNemar p Holm-adjusted over the pairs. P(X > Y): per scene "
                      f"the share of run pairs where X's score beats Y's (ties 1/2), averaged over scenes.")
+    if seed_count_sections(table["methods"]):
+        notes.append(SEED_COUNT_NOTE)
     return notes
 
 
@@ -160,7 +164,7 @@ def _method_level_sections(table: dict) -> list[tuple[str, list[str], list[list[
     if table["improvement"]:
         sections.append((f"Probability of improvement over {table['against']}",
                          *improvement_table(table["improvement"])))
-    return sections
+    return sections + seed_count_sections(table["methods"])
 
 
 def method_level_markdown(table: dict) -> str:

@@ -20,6 +20,7 @@ from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.action_mix import action_mix_table, mix_markdown
 from ditaeval.evaluate.formatting import fold, interval, p_value, percent, signed_interval
 from ditaeval.evaluate.method_runs import (
+    SEED_COUNT_NOTE,
     SPEC_FIELDS,
     Method,
     bootstrap_settings,
@@ -27,6 +28,7 @@ from ditaeval.evaluate.method_runs import (
     improvement_table,
     method_summary,
     run_pairs,
+    seed_count_sections,
     summary_table,
 )
 from ditaeval.evaluate.metrics import (
@@ -191,7 +193,8 @@ def _methods_note(comparison: dict) -> str:
             f"training seed, on {a['scenes']} test scenes. Mean and IQM over the runs x scenes matrix "
             f"of per-scene SR (SPL), P(B > A): per scene the share of run pairs where B's score beats A's "
             f"(ties 1/2), averaged over scenes; 95% stratified bootstrap intervals (runs resampled "
-            f"within each scene; {bootstrap['resamples']} resamples, seed {bootstrap['seed']}).")
+            f"within each scene; {bootstrap['resamples']} resamples, seed {bootstrap['seed']})."
+            + (f" {SEED_COUNT_NOTE}" if seed_count_sections([a, b]) else ""))
 
 
 def _method_sections(comparison: dict) -> list[tuple[str, list[str], list[list[str]]]]:
@@ -199,6 +202,7 @@ def _method_sections(comparison: dict) -> list[tuple[str, list[str], list[list[s
     summaries = [comparison["a"], comparison["b"]]
     return [("Methods over training seeds", *summary_table(summaries)),
             ("Probability of improvement", *improvement_table([comparison["improvement"]])),
+            *seed_count_sections(summaries),
             ("Per-checkpoint pairs (all episodes)", PAIR_HEADERS, _pair_cells(comparison))]
 
 

@@ -25,6 +25,13 @@ the Statistical Precipice", NeurIPS 2021, and their ``rliable``), on a score mat
   each matrix's runs with replacement within every task (tasks are kept), each matrix
   independently.
 
+How many training seeds a method needs (the power analysis of Colas, Sigaud and Oudeyer, "How
+Many Random Seeds?", 2018), from the scores of the seeds at hand, float [R]:
+
+- ``seed_sd_interval``: their sample standard deviation with its chi-square interval.
+- ``seeds_for_half_width``: the fewest seeds whose Student-t interval of the mean is at most
+  +- a given half width, for seeds of a given standard deviation.
+
 rliable itself is not used: ``pip install rliable==1.2.0`` installs cleanly (no downgrade), but
 its bootstrap (``rliable.library``) needs ``arch<8``, whose 7.2 does not import with pandas 3
 (and arch 8 and 9 refuse the ``random_state`` rliable passes), so these estimators are written
@@ -39,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy.stats import binomtest, rankdata
+from scipy.stats import binomtest, chi2, norm, rankdata, t
 
 DEFAULT_RESAMPLES = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
@@ -290,3 +297,31 @@ def stratified_bootstrap(statistic, score_matrices: tuple[np.ndarray, ...], resa
                               for start in range(0, resamples, BOOTSTRAP_CHUNK)])
     low, high = percentile_interval(samples, confidence)
     return IntervalEstimate(value=float(statistic(*matrices)), low=low, high=high)
+
+
+# -- how many training seeds --------------------------------------------------------------------
+def seed_sd_interval(per_seed: np.ndarray, confidence: float = CONFIDENCE) -> IntervalEstimate:
+    """float [R] (R >= 2 seeds' scores) -> their sample standard deviation s (ddof 1) with its
+    interval for normally distributed seeds: s sqrt((R - 1) / q) for q the (1 + c) / 2 and the
+    (1 - c) / 2 quantiles of chi-square with R - 1 degrees of freedom. With 3 seeds it spans
+    0.52 s to 6.3 s at 95%: three seeds cannot pin a seed variance down."""
+    scores = np.asarray(per_seed, dtype=np.float64).reshape(-1)
+    if len(scores) < 2:
+        raise ValueError("a standard deviation over seeds needs two seeds or more")
+    degrees = len(scores) - 1
+    sd = float(scores.std(ddof=1))
+    return IntervalEstimate(value=sd, low=sd * float(np.sqrt(degrees / chi2.ppf((1 + confidence) / 2, degrees))),
+                            high=sd * float(np.sqrt(degrees / chi2.ppf((1 - confidence) / 2, degrees))))
+
+
+def seeds_for_half_width(sd: float, half_width: float, confidence: float = CONFIDENCE) -> int:
+    """The fewest seeds n >= 2 whose Student-t interval of the mean over seeds,
+    mean +- t_{(1 + c) / 2, n - 1} sd / sqrt(n), is at most +- ``half_width``, for seeds of
+    standard deviation ``sd`` (in the units of ``half_width``)."""
+    if half_width <= 0:
+        raise ValueError("the half width must be positive")
+    # The normal interval is narrower than the t interval at every n: start where it fits.
+    seeds = max(2, int(np.ceil((norm.ppf((1 + confidence) / 2) * sd / half_width) ** 2)))
+    while t.ppf((1 + confidence) / 2, seeds - 1) * sd / np.sqrt(seeds) > half_width:
+        seeds += 1
+    return seeds

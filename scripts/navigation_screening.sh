@@ -9,7 +9,8 @@
 # training of issue 29) at its 40k validation, copied to runs/nav/control-sK/: the checkpoint
 # `ditaeval train --preset reduced-40k --seed K` keeps (the run cut at 40k episodes is the
 # longer run's first 40k; tests/test_navigation_levers.py). Trainings write runs/nav/LEVER-sK/,
-# test runs runs/nav-test/LEVER-sK/{own,oracle}/; the tables go to reports/navigation/.
+# test runs runs/nav-test/{own,oracle}/LEVER-sK/ (the tables name a run by its folder); the
+# tables go to reports/navigation/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -34,42 +35,52 @@ train_lever() {
 
 # The agent's own stop and the oracle stop on the 1000 test episodes, and their failures.
 test_runs() {
-  local name=$1 policy="runs/nav/$1/policy.safetensors" out="runs/nav-test/$1"
-  ditaeval run --split test --agent mjolnir-o --policy "$policy" --out "$out/own" --resume
-  ditaeval run --split test --agent mjolnir-o+oracle-stop --policy "$policy" --out "$out/oracle" --resume
-  ditaeval failures "$out/oracle"
+  local policy="runs/nav/$1/policy.safetensors"
+  ditaeval run --split test --agent mjolnir-o --policy "$policy" --out "runs/nav-test/own/$1" --resume
+  ditaeval run --split test --agent mjolnir-o+oracle-stop --policy "$policy" --out "runs/nav-test/oracle/$1" --resume
+  ditaeval failures "runs/nav-test/oracle/$1"
 }
 
-finished() {  # the arms whose every seed has a checkpoint, control first
-  local arm seed ok
-  for arm in control $LEVERS; do
-    ok=1
-    for seed in $SEEDS; do
-      if [ "$arm" = control ]; then [ -f "runs/nav/control-s$seed/policy.safetensors" ] || ok=0
-      else [ -f "runs/nav/$arm-s$seed/training.json" ] || ok=0; fi
-    done
-    [ "$ok" = 1 ] && echo "$arm"
+trained() {  # ARM SEED: whether its checkpoint is final
+  if [ "$1" = control ]; then [ -f "runs/nav/control-s$2/policy.safetensors" ]
+  else [ -f "runs/nav/$1-s$2/training.json" ]; fi
+}
+
+arm_seeds() {  # ARM: its trained seeds, in order, as long as they run with the control's
+  local seed out=""
+  for seed in $SEEDS; do
+    trained control "$seed" && trained "$1" "$seed" || break
+    out="$out $seed"
   done
+  echo $out
 }
 
+# Every arm with a trained seed; an arm's seed k is paired with the control's seed k, so an arm
+# enters with the seeds it shares with the control from seed 1 on (one seed: per seed only).
 readout() {
-  local arms arm seed methods_own=() methods_oracle=() runs
-  arms=$(finished)
-  case " $(echo $arms) " in *" control "*) ;; *) echo "no control yet: runs/nav/control-s{1,2}/" >&2; exit 2;; esac
+  local arm seed seeds methods_own=() methods_oracle=() runs rows=()
+  [ -n "$(arm_seeds control)" ] || { echo "no control yet: runs/nav/control-s1/" >&2; exit 2; }
   mkdir -p reports/navigation
-  for arm in $arms; do
-    for seed in $SEEDS; do test_runs "$arm-s$seed"; done
-    runs=$(for seed in $SEEDS; do printf 'runs/nav-test/%s-s%s/own,' "$arm" "$seed"; done)
+  # The shipped MJOLNIR-o (seed 0, the full `reduced` budget) as the reference row.
+  ditaeval run --split test --agent mjolnir-o --out runs/mjolnir-o-test-s0 --resume
+  ditaeval run --split test --agent mjolnir-o+oracle-stop --out runs/mjolnir-o+oracle-stop-test-s0 --resume
+  ditaeval failures runs/mjolnir-o+oracle-stop-test-s0
+  rows+=("shipped (seed 0, 120k)=runs/mjolnir-o-test-s0,runs/mjolnir-o+oracle-stop-test-s0")
+  for arm in control $LEVERS; do
+    seeds=$(arm_seeds "$arm")
+    [ -n "$seeds" ] || continue
+    for seed in $seeds; do
+      test_runs "$arm-s$seed"
+      rows+=("$arm-s$seed=runs/nav-test/own/$arm-s$seed,runs/nav-test/oracle/$arm-s$seed")
+    done
+    runs=$(for seed in $seeds; do printf 'runs/nav-test/own/%s-s%s,' "$arm" "$seed"; done)
     runs=${runs%,}
     methods_own+=(--method "$arm=$runs")
-    methods_oracle+=(--method "$arm=${runs//\/own/\/oracle}")
+    methods_oracle+=(--method "$arm=${runs//\/own\//\/oracle\/}")
   done
   ditaeval table "${methods_own[@]}" --against control --out reports/navigation/screening-own.md
   ditaeval table "${methods_oracle[@]}" --against control --out reports/navigation/screening-oracle.md
-  # shellcheck disable=SC2046  # one folder per arm and seed
-  python scripts/navigation_table.py $(for arm in $arms; do for seed in $SEEDS; do
-    printf '%s-s%s=runs/nav-test/%s-s%s ' "$arm" "$seed" "$arm" "$seed"; done; done) \
-    > reports/navigation/screening.md
+  python scripts/navigation_table.py "${rows[@]}" > reports/navigation/screening.md
 }
 
 case "${1:-}" in

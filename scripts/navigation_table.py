@@ -1,9 +1,10 @@
 """The navigation screening's table (reports/navigation): one row per training, as markdown.
 
-    python scripts/navigation_table.py NAME=FOLDER [NAME=FOLDER ...]
+    python scripts/navigation_table.py NAME=FOLDER|NAME=OWN,ORACLE [...]
 
 Each FOLDER holds ``own/`` (``ditaeval run --agent mjolnir-o --policy ...``) and ``oracle/``
-(the same policy as ``mjolnir-o+oracle-stop``, after ``ditaeval failures``). Columns: the
+(the same policy as ``mjolnir-o+oracle-stop``, after ``ditaeval failures``); OWN,ORACLE name
+those two run folders (e.g. the shipped agent's runs of scripts/make_reports.sh). Columns: the
 agent's own SR and SPL; its oracle-stop SR; of the oracle-stop failures, the share stuck on
 an obstacle; and over every oracle-stop episode's steps, the blocked MoveAhead share, the
 RotateLeft share of the turns and the distinct states per step (``evaluate/action_mix.py``).
@@ -25,13 +26,19 @@ HEADER = ["training", "SR %", "SPL %", "oracle-stop SR %", "stuck of its failure
           "RotateLeft of turns %", "distinct states / step"]
 
 
-def row(name: str, folder: Path) -> list[str]:
-    own = read_summary(load_run(folder / "own"))["all"]
-    oracle = read_summary(load_run(folder / "oracle"))["all"]
-    counts = pd.read_csv(folder / "oracle" / "failure_counts.csv")
+def run_folders(text: str) -> tuple[Path, Path]:
+    """FOLDER -> (FOLDER/own, FOLDER/oracle); OWN,ORACLE -> (OWN, ORACLE)."""
+    own, comma, oracle = text.partition(",")
+    return (Path(own), Path(oracle)) if comma else (Path(text) / "own", Path(text) / "oracle")
+
+
+def row(name: str, own_folder: Path, oracle_folder: Path) -> list[str]:
+    own = read_summary(load_run(own_folder))["all"]
+    oracle = read_summary(load_run(oracle_folder))["all"]
+    counts = pd.read_csv(oracle_folder / "failure_counts.csv")
     overall = counts[counts["room"] == "all"].set_index("category")["count"]
     failures, stuck = int(overall.sum()), int(overall.get("stuck_on_obstacle", 0))
-    mix = pd.read_csv(folder / "oracle" / "action_mix.csv")
+    mix = pd.read_csv(oracle_folder / "action_mix.csv")
     every_step = mix[(mix["group"] == "all") & (mix["scope"] == "all_steps")].iloc[0]
     return [name, percent(own["sr"]), percent(own["spl"]), percent(oracle["sr"]),
             f"{percent(stuck / failures if failures else None)} ({stuck} of {failures})",
@@ -45,8 +52,8 @@ def main() -> None:
         sys.exit(__doc__)
     print("| " + " | ".join(HEADER) + " |")
     print("|---|" + "---:|" * (len(HEADER) - 1))
-    for name, folder in pairs:
-        print("| " + " | ".join(row(name, Path(folder))) + " |")
+    for name, folders in pairs:
+        print("| " + " | ".join(row(name, *run_folders(folders))) + " |")
 
 
 if __name__ == "__main__":

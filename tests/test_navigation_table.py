@@ -1,0 +1,67 @@
+"""scripts/navigation_table.py: one row per training of the navigation screening, read from
+the agent's own run, its oracle-stop run and the latter's `ditaeval failures` files.
+
+The runs are synthetic (tests/test_method_level.py's writers); the failure counts and the
+action mix are written as `ditaeval failures` lays them out, with designed values.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from test_method_level import scene_records, write_run
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "navigation_table.py"
+
+
+@pytest.fixture(scope="module")
+def navigation_table():
+    spec = importlib.util.spec_from_file_location("navigation_table", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_training(folder: Path, own_wins: list[int], oracle_wins: list[int]) -> Path:
+    """own/ and oracle/ runs of 16 episodes, and oracle/'s failure counts and action mix."""
+    write_run(folder / "own", scene_records(own_wins, "mjolnir-o"), "own")
+    oracle = write_run(folder / "oracle", scene_records(oracle_wins, "mjolnir-o+oracle-stop"), "oracle")
+    counts = [("all", "stuck_on_obstacle", 3), ("all", "wandering", 1), ("all", "missed_stop", 0),
+              ("Kitchen", "stuck_on_obstacle", 9)]  # a room's row is not the overall count
+    pd.DataFrame([{"agent": "mjolnir-o+oracle-stop", "room": room, "category": category, "count": count,
+                   "share": 0.0} for room, category, count in counts]).to_csv(oracle / "failure_counts.csv",
+                                                                              index=False)
+    mix = [("all", "all_steps", 0.125, 0.8125, 0.625), ("all", "after_first_sight", 0.5, 0.5, 0.5),
+           ("failed", "all_steps", 0.5, 0.5, 0.5)]
+    pd.DataFrame([{"agent": "mjolnir-o+oracle-stop", "group": group, "scope": scope,
+                   "rotate_left_of_turns": left, "blocked_move_share": blocked,
+                   "distinct_states_per_step": distinct} for group, scope, left, blocked, distinct in mix]
+                 ).to_csv(oracle / "action_mix.csv", index=False)
+    return folder
+
+
+def test_a_row_reads_both_runs_and_the_oracle_runs_failures(navigation_table, tmp_path):
+    folder = write_training(tmp_path / "arm-s1", [4, 2, 0, 2], [4, 4, 2, 2])
+    # own: 8 of 16 succeed (SR 50.0), SPL (1 + .5 + 1 + .5 + 1 + .5 + 1 + .5) / 16 = 37.5;
+    # oracle: 12 of 16 (75.0); failures 4, 3 of them stuck; every oracle step's mix as written.
+    expected = ["arm-s1", "50.0", "37.5", "75.0", "75.0 (3 of 4)", "81.2", "12.5", "0.62"]
+    assert navigation_table.row("arm-s1", *navigation_table.run_folders(str(folder))) == expected
+    named = navigation_table.run_folders(f"{folder / 'own'},{folder / 'oracle'}")
+    assert named == (folder / "own", folder / "oracle")
+
+
+def test_the_script_prints_one_markdown_row_per_training(tmp_path):
+    first = write_training(tmp_path / "a", [4, 4, 4, 4], [4, 4, 4, 4])
+    second = write_training(tmp_path / "b", [0, 0, 0, 0], [1, 0, 0, 0])
+    result = subprocess.run([sys.executable, str(SCRIPT), f"a={first}", f"b={second / 'own'},{second / 'oracle'}"],
+                            capture_output=True, text=True, check=True)
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("| training | SR % | SPL % | oracle-stop SR %") and len(lines) == 4
+    assert lines[2].startswith("| a | 100.0 | 75.0 | 100.0 |") and lines[3].startswith("| b | 0.0 | 0.0 | 6.2 |")
+    usage = subprocess.run([sys.executable, str(SCRIPT), "no-equals-sign"], capture_output=True, text=True)
+    assert usage.returncode != 0 and "NAME=FOLDER" in usage.stderr

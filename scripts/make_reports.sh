@@ -59,3 +59,5 @@ for name in threshold box box-dita gamma judge judge-1000; do
   find "runs/ablate-$name" -maxdepth 1 -type f \( -name '*.md' -o -name '*.csv' -o -name '*.png' \) \
     -exec cp {} "reports/ablations/$name/" \;
 done
+# Over training seeds: the shipped checkpoint is seed 0, checkpoints/seeds/ holds the others.
+scripts/seed_reports.sh

@@ -55,6 +55,7 @@ def test_a_row_reads_both_runs_and_the_oracle_runs_failures(navigation_table, tm
     assert named == (folder / "own", folder / "oracle")
 
 
+@pytest.mark.slow
 def test_the_script_prints_one_markdown_row_per_training(tmp_path):
     first = write_training(tmp_path / "a", [4, 4, 4, 4], [4, 4, 4, 4])
     second = write_training(tmp_path / "b", [0, 0, 0, 0], [1, 0, 0, 0])

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The reports over training seeds (reports/seeds/): every seed's test run, DITA's termination
 # decomposition per seed and over seeds, Table 1's method rows, DITA against MJOLNIR-o over
-# seeds, and every seed's validation curve.
+# seeds, every seed's validation curve, and how each seed was trained (trainings.md).
 #
 #   scripts/seed_reports.sh            (scripts/make_reports.sh runs it)
 #
@@ -72,6 +72,8 @@ ditaeval table "${methods[@]}" --against DITA --out "$reports/table1-methods.md"
 ditaeval compare --method "MJOLNIR-o=$mjolnir_runs" --method "DITA=$dita_runs" \
   --out "$reports/compare-dita-vs-mjolnir-o.md" > /dev/null
 python scripts/plot_seeds.py "$reports/val_sr_seeds.png" "${curves[@]}"
+# shellcheck disable=SC2046  # one folder per line
+python scripts/seed_trainings.py $(training_folders dita) $(training_folders mjolnir-o) > "$reports/trainings.md"
 for run in ${dita_runs//,/ } ${mjolnir_runs//,/ }; do  # seed 0's are reports/<agent>-test/
   case "$run" in *-s0) ;; *) ditaeval report "$run" --out "$reports/$(basename "$run")" > /dev/null ;; esac
 done

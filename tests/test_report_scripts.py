@@ -1,13 +1,17 @@
-"""scripts/navigation_table.py: one row per training of the navigation screening, read from
-the agent's own run, its oracle-stop run and the latter's `ditaeval failures` files.
+"""The report scripts' tables: scripts/navigation_table.py (one row per training of the
+navigation screening, from the agent's own run, its oracle-stop run and the latter's
+`ditaeval failures` files) and scripts/seed_trainings.py (how each training seed was made,
+from training.json).
 
 The runs are synthetic (tests/test_method_level.py's writers); the failure counts and the
-action mix are written as `ditaeval failures` lays them out, with designed values.
+action mix are written as `ditaeval failures` lays them out, with designed values. The
+trainings are the shipped checkpoints' folders.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +20,8 @@ import pandas as pd
 import pytest
 from test_method_level import scene_records, write_run
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "navigation_table.py"
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "navigation_table.py"
 
 
 @pytest.fixture(scope="module")
@@ -66,3 +71,22 @@ def test_the_script_prints_one_markdown_row_per_training(tmp_path):
     assert lines[2].startswith("| a | 100.0 | 75.0 | 100.0 |") and lines[3].startswith("| b | 0.0 | 0.0 | 6.2 |")
     usage = subprocess.run([sys.executable, str(SCRIPT), "no-equals-sign"], capture_output=True, text=True)
     assert usage.returncode != 0 and "NAME=FOLDER" in usage.stderr
+
+
+@pytest.mark.slow
+def test_seed_trainings_reads_each_training_json(tmp_path):
+    script = ROOT / "scripts" / "seed_trainings.py"
+    folders = [ROOT / "checkpoints" / "dita", ROOT / "checkpoints" / "mjolnir-o"]
+    result = subprocess.run([sys.executable, str(script), *map(str, folders)], capture_output=True, text=True,
+                            check=True)
+    lines = result.stdout.splitlines()
+    assert len(lines) == 4 and lines[0].startswith("| training | agent | seed | preset | episodes |")
+    for line, folder in zip(lines[2:], folders, strict=True):
+        record = json.loads((folder / "training.json").read_text())
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        assert cells[1:5] == [record["training"]["agent"], "0", "reduced", str(record["steps"]["episodes"])]
+        assert cells[5] == f"{100 * record['best_val_sr']:.1f} ({record['best_episodes']})"
+        assert cells[6] == record["gcn_dtype"] == "bfloat16"
+        assert float(cells[7]) == pytest.approx(record["cpu_seconds"] / 3600, abs=0.005)
+    missing = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True)
+    assert missing.returncode != 0 and f"no training.json in {tmp_path}" in missing.stderr

@@ -21,6 +21,7 @@ import pandas as pd
 
 from ditaeval.evaluate.formatting import percent
 from ditaeval.evaluate.run_folder import load_run, read_summary
+from ditaeval.evaluate.terminal import markdown_table
 
 HEADER = ["training", "SR %", "SPL %", "oracle-stop SR %", "stuck of its failures %", "blocked MoveAhead %",
           "RotateLeft of turns %", "distinct states / step"]
@@ -50,10 +51,7 @@ def main() -> None:
     pairs = [argument.split("=", 1) for argument in sys.argv[1:]]
     if not pairs or any(len(pair) != 2 for pair in pairs):
         sys.exit(__doc__)
-    print("| " + " | ".join(HEADER) + " |")
-    print("|---|" + "---:|" * (len(HEADER) - 1))
-    for name, folders in pairs:
-        print("| " + " | ".join(row(name, *run_folders(folders))) + " |")
+    print(markdown_table(HEADER, [row(name, *run_folders(folders)) for name, folders in pairs]), end="")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from ditaeval.evaluate.formatting import percent
+from ditaeval.evaluate.terminal import markdown_table
 
 HEADER = ["training", "agent", "seed", "preset", "episodes", "best val SR % (at episodes)", "GCN GEMMs",
           "CPU h", "wall h"]
@@ -37,10 +38,7 @@ def main() -> None:
     missing = [str(folder) for folder in folders if not (folder / "training.json").is_file()]
     if missing:
         sys.exit(f"no training.json in {', '.join(missing)}: give finished `ditaeval train --out` folders")
-    print("| " + " | ".join(HEADER) + " |")
-    print("|---|" + "---|" * 3 + "---:|" * 2 + "---|" + "---:|" * 2)
-    for folder in folders:
-        print("| " + " | ".join(row(folder)) + " |")
+    print(markdown_table(HEADER, [row(folder) for folder in folders]), end="")
 
 
 if __name__ == "__main__":

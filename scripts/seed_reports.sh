@@ -22,7 +22,7 @@ declare -A LABEL=([dita]=DITA [mjolnir-o]=MJOLNIR-o [tdvn]=TD-VN [scene-prior]="
 
 training_folders() {  # AGENT: its training folders, seed 0 first, one per line
   echo "checkpoints/$1"
-  find "$seeds_dir/$1" -mindepth 1 -maxdepth 1 -name 'seed-*' -type d 2>/dev/null | sort -t- -k2 -n
+  find "$seeds_dir/$1" -mindepth 1 -maxdepth 1 -name 'seed-*' -type d 2>/dev/null | sort -V  # seed-2 before seed-10
 }
 
 seed_of() {  # FOLDER: 0 for checkpoints/<agent>, k for .../seed-<k>

@@ -43,6 +43,7 @@ METRICS = {"sr": "success", "spl": "spl"}
 ESTIMATORS = {"mean": aggregate_mean, "iqm": interquartile_mean}
 SEED_HALF_WIDTH = 0.02
 """The precision ``seed_count`` plans for: a 95% interval of +- 2 points of SR (SPL)."""
+SEED_HALF_WIDTH_POINTS = f"{100 * SEED_HALF_WIDTH:g}"  # as the tables print it
 
 
 def parse_method(text: str) -> tuple[str, list[Path]]:
@@ -199,9 +200,9 @@ def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
     return headers, rows
 
 
-SEED_COUNT_TITLE = f"Training seeds for a +-{100 * SEED_HALF_WIDTH:g}-point interval"
-SEED_COUNT_NOTE = (f"Seeds for +-{100 * SEED_HALF_WIDTH:g}: the fewest n with t(0.975, n - 1) sd / sqrt(n) <= "
-                   f"{100 * SEED_HALF_WIDTH:g} points, sd the standard deviation of the runs' SR (SPL) over "
+SEED_COUNT_TITLE = f"Training seeds for a +-{SEED_HALF_WIDTH_POINTS}-point interval"
+SEED_COUNT_NOTE = (f"Seeds for +-{SEED_HALF_WIDTH_POINTS}: the fewest n with t(0.975, n - 1) sd / sqrt(n) <= "
+                   f"{SEED_HALF_WIDTH_POINTS} points, sd the standard deviation of the runs' SR (SPL) over "
                    "their episodes, at the sd and at the ends of its chi-square 95% interval.")
 
 
@@ -215,10 +216,9 @@ def seed_count_sections(summaries: list[dict]) -> list[tuple[str, list[str], lis
 def seed_count_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Headers and one row per ``method_summary`` of two runs or more: the runs, then per metric
     the sd over seeds (points) [95% CI] and the seeds a +- 2-point interval needs [at the CI's ends]."""
-    points = f"{100 * SEED_HALF_WIDTH:g}"
     headers = ["method", "runs"]
     for metric in ("SR", "SPL"):
-        headers += [f"{metric} sd over seeds [95% CI]", f"seeds for {metric} +-{points}"]
+        headers += [f"{metric} sd over seeds [95% CI]", f"seeds for {metric} +-{SEED_HALF_WIDTH_POINTS}"]
     rows = []
     for summary in summaries:
         if summary["sr"]["seed_count"] is None:

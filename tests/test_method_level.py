@@ -189,6 +189,33 @@ def test_method_summary_of_one_run_is_a_point_for_the_seeds(runs):
     assert summary["sr"]["seed_count"] is None and summary["spl"]["seed_count"] is None
 
 
+def test_a_method_of_one_run_shows_no_interval_over_seeds(runs, tmp_path):
+    """Resampling one run within each scene gives it back: its interval is a point, printed as
+    "(1 seed)" instead; P(X > Y) keeps the interval of the side with several seeds."""
+    out = tmp_path / "table.md"
+    ok("table", "--method", method("DITA", runs["DITA"]), "--method", method("ONE", runs["BASE"][:1]),
+       "--against", "DITA", "--out", out)
+    markdown = out.read_text()
+    table = json.loads((tmp_path / "table.json").read_text())
+    dita, one = table["methods"]
+    sr = 100 * BASE[0].sum() / 16
+    assert one["sr"]["mean"]["low"] == one["sr"]["mean"]["high"] == pytest.approx(sr / 100)
+    (row,) = [line for line in markdown.splitlines() if line.startswith("| ONE | 1 |")]
+    assert f"| {sr:.1f} | {sr:.1f} (1 seed) | " in row and "[" not in row
+    assert f"| {100 * dita['sr']['mean']['value']:.1f} [" in markdown  # three seeds: an interval
+    (improvement,) = table["improvement"]
+    assert improvement["runs"] == [1, 3]
+    assert f"| P(ONE > DITA) | {improvement['sr']['value']:.2f} [" in markdown
+    assert "(1 seed): a method of one run (one training seed) has no interval over seeds" in markdown
+    compared = ok("compare", "--method", method("A", runs["BASE"][:1]), "--method", method("B", runs["DITA"][:1]),
+                  "--out", tmp_path / "compare.md")
+    p_sr = stratified_bootstrap(probability_of_improvement, (sr_matrix(DITA[:1]), sr_matrix(BASE[:1])),
+                                RESAMPLES, 0)
+    assert p_sr.low == p_sr.high == p_sr.value
+    assert f"| P(B > A) | {p_sr.value:.2f} (1 seed) |" in (tmp_path / "compare.md").read_text()
+    assert "has no interval over seeds" in " ".join(compared.stdout.split())
+
+
 # -- the terminal: every line fits, no number is cut ------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("width", [80, 120])

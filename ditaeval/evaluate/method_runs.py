@@ -163,9 +163,10 @@ def method_summary(method: Method, resamples: int, seed: int) -> dict:
 
 
 def improvement(x: Method, y: Method, resamples: int, seed: int) -> dict:
-    """P(X > Y) per metric (sr, spl) as ``{value, low, high}``, on their shared test scenes."""
+    """P(X > Y) per metric (sr, spl) as ``{value, low, high}``, on their shared test scenes;
+    ``runs``: X's and Y's run counts."""
     check_same_tasks([x, y])
-    return {"x": x.name, "y": y.name,
+    return {"x": x.name, "y": y.name, "runs": [len(x.runs), len(y.runs)],
             **{metric: _estimate_json(stratified_bootstrap(probability_of_improvement,
                                                            (x.scores(metric), y.scores(metric)), resamples, seed))
                for metric in METRICS}}
@@ -177,8 +178,26 @@ def run_pairs(a: Method, b: Method) -> list[tuple[Run, Run]]:
 
 
 # -- tables (cells as strings; ``terminal.text_table`` / ``markdown_table`` lay them out) --------
-def _with_interval(estimate: dict, scale: float = 100.0) -> str:
-    """``{value, low, high}`` of a fraction: percent (scale 100) or a probability (scale 1)."""
+ONE_SEED = "(1 seed)"
+"""In place of an interval over seeds where one run has none: resampling one run within each
+scene gives that run back, so its interval would be a point, which reads as certainty."""
+
+
+ONE_SEED_NOTE = (f"{ONE_SEED}: a method of one run (one training seed) has no interval over seeds; "
+                 "P(X > Y) of two such methods has none either.")
+
+
+def one_seed_notes(summaries: list[dict]) -> list[str]:
+    """``[ONE_SEED_NOTE]`` where a method has one run, else []."""
+    return [ONE_SEED_NOTE] if any(len(summary["runs"]) == 1 for summary in summaries) else []
+
+
+def _with_interval(estimate: dict, scale: float = 100.0, seeds: bool = True) -> str:
+    """``{value, low, high}`` of a fraction: percent (scale 100) or a probability (scale 1);
+    ``seeds`` False: the value and ``ONE_SEED``, no interval."""
+    if not seeds:
+        value = f"{estimate['value']:.2f}" if scale == 1.0 else percent(estimate["value"])
+        return f"{value} {ONE_SEED}"
     if scale == 1.0:
         return f"{estimate['value']:.2f} [{estimate['low']:.2f}, {estimate['high']:.2f}]"
     return f"{percent(estimate['value'])} {interval((estimate['low'], estimate['high']))}"
@@ -186,7 +205,7 @@ def _with_interval(estimate: dict, scale: float = 100.0) -> str:
 
 def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Headers and one row per ``method_summary``: runs, per-run SR, SR mean and IQM with their
-    intervals, the same for SPL (percent)."""
+    intervals (a method of one run: ``ONE_SEED``), the same for SPL (percent)."""
     headers = ["method", "runs"]
     for metric in ("SR", "SPL"):
         headers += [f"{metric} per run", f"{metric} mean [95% CI]", f"{metric} IQM [95% CI]"]
@@ -195,7 +214,8 @@ def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:
         cells = [summary["method"], str(len(summary["runs"]))]
         for metric in METRICS:
             cells += [" ".join(percent(run[metric]) for run in summary["runs"]),
-                      *(_with_interval(summary[metric][name]) for name in ESTIMATORS)]
+                      *(_with_interval(summary[metric][name], seeds=len(summary["runs"]) > 1)
+                        for name in ESTIMATORS)]
         rows.append(cells)
     return headers, rows
 
@@ -233,7 +253,9 @@ def seed_count_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]
 
 
 def improvement_table(improvements: list[dict]) -> tuple[list[str], list[list[str]]]:
-    """Headers and one row per ``improvement``: P(X > Y) of SR and of SPL with intervals."""
+    """Headers and one row per ``improvement``: P(X > Y) of SR and of SPL with intervals (one
+    run each: ``ONE_SEED``; one run on one side: the interval holds the other side's seeds)."""
     return (["probability of improvement", "SR [95% CI]", "SPL [95% CI]"],
-            [[f"P({item['x']} > {item['y']})", *(_with_interval(item[metric], 1.0) for metric in METRICS)]
+            [[f"P({item['x']} > {item['y']})",
+              *(_with_interval(item[metric], 1.0, seeds=max(item["runs"]) > 1) for metric in METRICS)]
              for item in improvements])

@@ -26,6 +26,7 @@ from ditaeval.evaluate.method_runs import (
     improvement,
     improvement_table,
     method_summary,
+    one_seed_notes,
     seed_count_sections,
     summary_table,
 )
@@ -155,7 +156,7 @@ def _method_level_notes(table: dict) -> list[str]:
                      f"the share of run pairs where X's score beats Y's (ties 1/2), averaged over scenes.")
     if seed_count_sections(table["methods"]):
         notes.append(SEED_COUNT_NOTE)
-    return notes
+    return notes + one_seed_notes(table["methods"])
 
 
 def _method_level_sections(table: dict) -> list[tuple[str, list[str], list[list[str]]]]:

@@ -27,6 +27,7 @@ from ditaeval.evaluate.method_runs import (
     improvement,
     improvement_table,
     method_summary,
+    one_seed_notes,
     run_pairs,
     seed_count_sections,
     summary_table,
@@ -194,7 +195,8 @@ def _methods_note(comparison: dict) -> str:
             f"of per-scene SR (SPL), P(B > A): per scene the share of run pairs where B's score beats A's "
             f"(ties 1/2), averaged over scenes; 95% stratified bootstrap intervals (runs resampled "
             f"within each scene; {bootstrap['resamples']} resamples, seed {bootstrap['seed']})."
-            + (f" {SEED_COUNT_NOTE}" if seed_count_sections([a, b]) else ""))
+            + (f" {SEED_COUNT_NOTE}" if seed_count_sections([a, b]) else "")
+            + "".join(f" {note}" for note in one_seed_notes([a, b])))
 
 
 def _method_sections(comparison: dict) -> list[tuple[str, list[str], list[list[str]]]]:

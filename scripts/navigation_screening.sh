@@ -10,7 +10,9 @@
 # `ditaeval train --preset reduced-40k --seed K` keeps (the run cut at 40k episodes is the
 # longer run's first 40k; tests/test_navigation_levers.py). Trainings write runs/nav/LEVER-sK/,
 # test runs runs/nav-test/{own,oracle}/LEVER-sK/ (the tables name a run by its folder); the
-# tables go to reports/navigation/.
+# tables go to reports/navigation/, with trainings.md: how each finished training was made (its
+# GCN GEMMs' dtype follows the machine under `gcn_precision auto`, so arms trained on different
+# machines show it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -81,6 +83,17 @@ readout() {
   ditaeval table "${methods_own[@]}" --against control --out reports/navigation/screening-own.md
   ditaeval table "${methods_oracle[@]}" --against control --out reports/navigation/screening-oracle.md
   python scripts/navigation_table.py "${rows[@]}" > reports/navigation/screening.md
+  trainings
+}
+
+# The finished trainings behind the arms: the levers' runs and the control's `reduced` run.
+trainings() {
+  local folders=() folder
+  for folder in runs/seeds/mjolnir-o/seed-* runs/nav/*-s*; do
+    [ -f "$folder/training.json" ] && folders+=("$folder")
+  done
+  [ ${#folders[@]} -gt 0 ] || return 0
+  python scripts/seed_trainings.py "${folders[@]}" > reports/navigation/trainings.md
 }
 
 case "${1:-}" in

@@ -1,4 +1,5 @@
-"""How each training seed was made (reports/seeds/trainings.md): one markdown row per training.
+"""How each training was made (reports/seeds/ and reports/navigation/ trainings.md): one markdown row
+per training.
 
     python scripts/seed_trainings.py FOLDER [FOLDER ...]
 

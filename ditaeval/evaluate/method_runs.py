@@ -195,12 +195,13 @@ def one_seed_notes(summaries: list[dict]) -> list[str]:
 def _with_interval(estimate: dict, scale: float = 100.0, seeds: bool = True) -> str:
     """``{value, low, high}`` of a fraction: percent (scale 100) or a probability (scale 1);
     ``seeds`` False: the value and ``ONE_SEED``, no interval."""
+    probability = scale == 1.0
+    value = f"{estimate['value']:.2f}" if probability else percent(estimate["value"])
     if not seeds:
-        value = f"{estimate['value']:.2f}" if scale == 1.0 else percent(estimate["value"])
         return f"{value} {ONE_SEED}"
-    if scale == 1.0:
-        return f"{estimate['value']:.2f} [{estimate['low']:.2f}, {estimate['high']:.2f}]"
-    return f"{percent(estimate['value'])} {interval((estimate['low'], estimate['high']))}"
+    if probability:
+        return f"{value} [{estimate['low']:.2f}, {estimate['high']:.2f}]"
+    return f"{value} {interval((estimate['low'], estimate['high']))}"
 
 
 def summary_table(summaries: list[dict]) -> tuple[list[str], list[list[str]]]:

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import mannwhitneyu
+from scipy.stats import mannwhitneyu, ttest_ind
 
 from ditaeval.evaluate.metrics import group_metrics, spl_values, summarize
 from ditaeval.evaluate.stats import (
@@ -24,6 +24,8 @@ from ditaeval.evaluate.stats import (
     precision_recall,
     probability_of_improvement,
     reliability_bins,
+    seed_difference_interval,
+    seed_mean_interval,
     seed_sd_interval,
     seeds_for_half_width,
     stratified_bootstrap,
@@ -398,3 +400,34 @@ def test_seeds_for_half_width_by_the_t_of_one_and_two_degrees():
     assert seeds_for_half_width(0.05, 0.02) == 27
     with pytest.raises(ValueError, match="positive"):
         seeds_for_half_width(0.05, 0.0)
+
+
+def test_seed_difference_interval_is_welch_t_with_two_degrees_where_one_side_agrees():
+    # y without spread: Welch's df = (s_x^2 / 3)^2 / ((s_x^2 / 3)^2 / 2) = 2, and
+    # t(0.975, 2) = 0.95 / sqrt(2 0.975 0.025) = 4.303, so 0.15 +- 4.303 0.05 / sqrt(3).
+    half = 0.95 / math.sqrt(2 * 0.975 * 0.025) * 0.05 / math.sqrt(3)
+    estimate = seed_difference_interval(np.array([0.50, 0.55, 0.60]), np.array([0.40, 0.40, 0.40]))
+    assert (estimate.value, estimate.low, estimate.high) == pytest.approx((0.15, 0.15 - half, 0.15 + half))
+    swapped = seed_difference_interval(np.array([0.40, 0.40, 0.40]), np.array([0.50, 0.55, 0.60]))
+    assert (swapped.low, swapped.high) == pytest.approx((-0.15 - half, -0.15 + half))
+    point = seed_difference_interval(np.array([0.5, 0.5]), np.array([0.3, 0.3, 0.3]))
+    assert (point.value, point.low, point.high) == pytest.approx((0.2, 0.2, 0.2))
+    with pytest.raises(ValueError, match="two seeds"):
+        seed_difference_interval(np.array([0.5]), np.array([0.4, 0.5]))
+
+
+def test_seed_difference_interval_agrees_with_scipys_welch_test():
+    x, y = np.array([0.575, 0.543, 0.55]), np.array([0.558, 0.454, 0.50, 0.47])
+    theirs = ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    ours = seed_difference_interval(x, y)
+    assert (ours.low, ours.high) == pytest.approx((theirs.low, theirs.high))
+
+
+def test_seed_mean_interval_by_the_t_of_two_degrees():
+    # t(0.975, 2) = 4.303: 0.55 +- 4.303 0.05 / sqrt(3)
+    half = 0.95 / math.sqrt(2 * 0.975 * 0.025) * 0.05 / math.sqrt(3)
+    estimate = seed_mean_interval(np.array([0.50, 0.55, 0.60]))
+    assert (estimate.value, estimate.low, estimate.high) == pytest.approx((0.55, 0.55 - half, 0.55 + half))
+    assert (seed_mean_interval(np.array([0.3, 0.3])).low, seed_mean_interval(np.array([0.3, 0.3])).high) == (0.3, 0.3)
+    with pytest.raises(ValueError, match="two seeds"):
+        seed_mean_interval(np.array([0.5]))

@@ -17,10 +17,13 @@ import numpy as np
 import pandas as pd
 import pytest
 from cli_checks import one_line_error
+from scipy.stats import ttest_1samp, ttest_ind
 from typer.testing import CliRunner
 
 from ditaeval.cli import app
-from ditaeval.evaluate.ablate_judge import ARMS, DECOMPOSITION, seed_decomposition
+from ditaeval.evaluate.ablate_judge import ARMS, DECOMPOSITION
+from ditaeval.evaluate.formatting import signed_interval
+from ditaeval.evaluate.judge_seeds import seed_decomposition
 from ditaeval.evaluate.metrics import summarize
 from ditaeval.evaluate.rollout import record_line
 from ditaeval.evaluate.stats import (
@@ -138,7 +141,13 @@ def test_table_of_methods_has_seeds_mean_iqm_and_probability_of_improvement(runs
     assert (improvement["x"], improvement["y"]) == ("DITA", "BASE")
     for metric, matrix in (("sr", sr_matrix), ("spl", spl_matrix)):
         expected = stratified_bootstrap(probability_of_improvement, (matrix(DITA), matrix(BASE)), RESAMPLES, 0)
-        assert json_tuple(improvement[metric]) == pytest.approx(as_tuple(expected))
+        assert json_tuple(improvement[metric]["probability"]) == pytest.approx(as_tuple(expected))
+        difference = stratified_bootstrap(lambda x, y: x.mean(axis=(-2, -1)) - y.mean(axis=(-2, -1)),
+                                          (matrix(DITA), matrix(BASE)), RESAMPLES, 0)
+        assert json_tuple(improvement[metric]["difference"]) == pytest.approx(as_tuple(difference))
+        welch = ttest_ind(matrix(DITA).mean(axis=1), matrix(BASE).mean(axis=1), equal_var=False)
+        assert json_tuple(improvement[metric]["difference_seeds"]) == pytest.approx(
+            (matrix(DITA).mean() - matrix(BASE).mean(), *welch.confidence_interval(0.95)))
     # the runs' rows: DITA's k-th run paired with BASE's k-th, Holm over the three pairs
     rows = table["rows"]
     assert [row["label"] for row in rows] == [f"{m} {m.lower()}-s{k}" for m in ("DITA", "BASE") for k in range(3)]
@@ -151,8 +160,14 @@ def test_table_of_methods_has_seeds_mean_iqm_and_probability_of_improvement(runs
     for heading in ("## Runs (one per training seed)", "## Methods over training seeds",
                     "## Probability of improvement over BASE"):
         assert heading in markdown
-    assert f"| P(DITA > BASE) | {improvement['sr']['value']:.2f} [" in markdown
-    assert f"{improvement['sr']['value']:.2f} [{improvement['sr']['low']:.2f}, " in result.stdout
+    probability = improvement["sr"]["probability"]
+    assert f"| P(DITA > BASE) | {probability['value']:.2f} [" in markdown
+    assert f"{probability['value']:.2f} [{probability['low']:.2f}, " in result.stdout
+    # SR per run 10, 9, 10 and 5, 7, 5 of 16: DITA - BASE = 12 / 48 = +25.0 points
+    welch = improvement["sr"]["difference_seeds"]
+    assert (f"| DITA - BASE | {signed_interval(*json_tuple(improvement['sr']['difference']))} | "
+            f"{signed_interval(*json_tuple(welch))} |") in markdown
+    assert markdown.count("## Difference of the means over training seeds") == 1 and "+25.0 [" in markdown
     # DITA's runs' SR 10/16, 9/16, 10/16: sd sqrt(1/3) / 16 = 3.61 points. From a t table:
     # t(0.975, 14) 3.61 / sqrt(15) = 1.998 <= 2 < t(0.975, 13) 3.61 / sqrt(14) = 2.083; at the
     # chi-square lower end, 0.5207 sd = 1.879 points: t(0.975, 5) 1.879 / sqrt(6) = 1.972 <= 2 <
@@ -177,6 +192,12 @@ def test_compare_of_methods_reports_p_of_b_over_a_and_the_pairs(runs, tmp_path):
     pairs = [line for line in markdown.splitlines() if line.startswith("| base-s")]
     assert len(pairs) == 2 and pairs[0].startswith("| base-s0 / dita-s0 | 16 |")
     assert "1 run(s) without a partner" in markdown
+    # B - A of the means: the bootstrap interval, then Welch's over the 2 and 3 runs' SR
+    bootstrap = stratified_bootstrap(lambda b, a: b.mean(axis=(-2, -1)) - a.mean(axis=(-2, -1)),
+                                     (sr_matrix(DITA[:2]), sr_matrix(BASE)), RESAMPLES, 0)
+    welch = ttest_ind(sr_matrix(DITA[:2]).mean(axis=1), sr_matrix(BASE).mean(axis=1), equal_var=False)
+    assert (f"| DITA - BASE | {signed_interval(*as_tuple(bootstrap))} | "
+            f"{signed_interval(bootstrap.value, *welch.confidence_interval(0.95))} |") in markdown
     iqm = stratified_bootstrap(interquartile_mean, (sr_matrix(DITA[:2]),), RESAMPLES, 0)
     assert f"{100 * iqm.value:.1f} [{100 * iqm.low:.1f}, {100 * iqm.high:.1f}]" in markdown
 
@@ -205,7 +226,8 @@ def test_a_method_of_one_run_shows_no_interval_over_seeds(runs, tmp_path):
     assert f"| {100 * dita['sr']['mean']['value']:.1f} [" in markdown  # three seeds: an interval
     (improvement,) = table["improvement"]
     assert improvement["runs"] == [1, 3]
-    assert f"| P(ONE > DITA) | {improvement['sr']['value']:.2f} [" in markdown
+    assert f"| P(ONE > DITA) | {improvement['sr']['probability']['value']:.2f} [" in markdown
+    assert improvement["sr"]["difference_seeds"] is None and "Difference of the means" not in markdown
     assert "(1 seed): a method of one run (one training seed) has no interval over seeds" in markdown
     compared = ok("compare", "--method", method("A", runs["BASE"][:1]), "--method", method("B", runs["DITA"][:1]),
                   "--out", tmp_path / "compare.md")
@@ -232,13 +254,14 @@ def test_table_and_compare_fit_the_terminal(runs, width):
     widest = max(len(line) for result in outputs for line in result.stdout.splitlines())
     assert (widest > 80) == (width == 120)  # the wider terminal is used
     # every cell whole on one line: the runs' compare and the methods' summaries and P(X > Y)
-    from ditaeval.evaluate.method_runs import improvement_table, load_method, summary_table
+    from ditaeval.evaluate.method_runs import difference_sections, improvement_table, load_method, summary_table
     from ditaeval.evaluate.method_table import method_level_table
     from ditaeval.evaluate.report import compare_cells, compare_runs
 
     table = method_level_table([load_method("DITA", runs["DITA"]), load_method("BASE", runs["BASE"])], "BASE")
     expected = [(outputs[2], compare_cells(compare_runs(runs["BASE"][0], runs["DITA"][0]))),
-                (outputs[1], summary_table(table["methods"])[1] + improvement_table(table["improvement"])[1])]
+                (outputs[1], summary_table(table["methods"])[1] + improvement_table(table["improvement"])[1]
+                 + difference_sections(table["improvement"])[0][2])]
     for result, rows in expected:
         lines = result.stdout.splitlines()
         for cell in (cell for row in rows for cell in row):
@@ -333,6 +356,10 @@ def test_seed_decomposition_is_the_mean_of_each_term_over_seeds_and_scenes(ablat
         assert row["sr_seeds"] == pytest.approx(matrix.mean(axis=1))
         expected = stratified_bootstrap(aggregate_mean, (matrix,), RESAMPLES, 0)
         assert (row["sr"], row["sr_low"], row["sr_high"]) == pytest.approx(as_tuple(expected))
+        if matrix.mean(axis=1).std() > 0:  # the seeds as the sample: scipy's one-sample t interval
+            over_seeds = ttest_1samp(matrix.mean(axis=1), 0.0).confidence_interval(0.95)
+            assert (row["sr_t_low"], row["sr_t_high"]) == pytest.approx((over_seeds.low, over_seeds.high))
+    assert any(row["sr_t_low"] < row["sr_low"] for row in rows)  # three seeds: wider than the bootstrap
     assert sum(row["sr"] for row in rows) == pytest.approx(1.0)
     assert sum(row["spl"] for row in rows) == pytest.approx(1.0)
     assert rows[0]["sr"] == pytest.approx(sr_matrix(ARM_COUNTS["policy"]).mean())

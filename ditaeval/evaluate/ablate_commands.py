@@ -224,13 +224,13 @@ def summary_command(
 
     The termination decomposition of `ablate judge` (one folder per DITA checkpoint): each
     term per seed, its mean over seeds and scenes and a 95% stratified bootstrap interval."""
-    from ditaeval.evaluate.ablate_judge import (
+    from ditaeval.evaluate.formatting import fold, terminal_width
+    from ditaeval.evaluate.judge_seeds import (
         seed_decomposition,
         seed_decomposition_note,
         seed_decomposition_text,
         write_seed_decomposition,
     )
-    from ditaeval.evaluate.formatting import fold, terminal_width
     from ditaeval.evaluate.stats import DEFAULT_BOOTSTRAP_SEED, DEFAULT_RESAMPLES
     from ditaeval.io import check_output_file
 

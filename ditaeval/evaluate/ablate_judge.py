@@ -20,11 +20,7 @@ in the judge's place (``NAME over the gate``, ``remaining termination gap after 
 with the policy, gate, eq. 2 and navigation terms they sum to 100 too). Its spec is kept
 in ``plugin_arms.json``; ``--resume`` adds a new arm to a finished ablation.
 
-Over training seeds (``ditaeval ablate summary DIR...``, one finished ablation folder per
-DITA checkpoint on the same episodes): ``decomposition_scores`` gives each term on every test
-scene, so a term is a score matrix seeds x scenes (``method_runs``' runs x tasks), and
-``seed_decomposition`` its per-seed values and the mean over seeds and scenes with a 95%
-stratified bootstrap interval (seeds resampled within each scene, as rliable).
+Over training seeds (``ditaeval ablate summary``): ``judge_seeds``.
 """
 
 from __future__ import annotations
@@ -58,15 +54,11 @@ from ditaeval.evaluate.cells import (
     Cell,
     CellStore,
     cell_path,
-    check_planned,
-    episode_identity,
-    read_cell,
     run_cells,
     spec_identities,
 )
 from ditaeval.evaluate.failures import save_figure
-from ditaeval.evaluate.formatting import fold, interval, per_thousand, percent
-from ditaeval.evaluate.method_runs import METRICS, scene_scores
+from ditaeval.evaluate.formatting import interval, per_thousand, percent
 from ditaeval.evaluate.metrics import TABLE2_ROOMS, outcome_frame
 from ditaeval.evaluate.paired_tables import (
     add_decision_rates,
@@ -76,18 +68,13 @@ from ditaeval.evaluate.paired_tables import (
     write_table_csv,
 )
 from ditaeval.evaluate.stats import (
-    DEFAULT_BOOTSTRAP_SEED,
-    DEFAULT_RESAMPLES,
-    aggregate_mean,
     paired_bootstrap,
-    stratified_bootstrap,
     wilson_interval,
 )
 from ditaeval.evaluate.sweep import SweepEpisodes, SweepSetup, checkpoint_hashes
 from ditaeval.evaluate.sweep_figures import bars_figure
-from ditaeval.evaluate.terminal import markdown_table, text_table
 from ditaeval.io import atomic_write_json, atomic_write_text
-from ditaeval.schema import INT, OBJECT, POSITIVE, TEXT, one_of, read_json
+from ditaeval.schema import read_json
 from ditaeval.world.classes import CLASS_INDEX, ROOM_LABELS
 
 ARMS = {
@@ -405,120 +392,3 @@ def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> st
               f"{sources}). Thresholds in `{CALIBRATION_FILE}`.", "",
               "![SR and SPL per arm](judge.png)", ""]
     return "\n".join(lines)
-
-
-# -- over training seeds: several ablation folders -------------------------------------------------
-SAME_EPISODES = ("split", "world", "episode_specs_sha256", "per_scene", "seed")
-"""What the ablations summarised together must share (their ``sweep.json``)."""
-JUDGE_SWEEP_FIELDS = {"ablation": one_of("judge"), "split": TEXT, "world": OBJECT,
-                      "episode_specs_sha256": OBJECT, "per_scene": POSITIVE, "seed": INT}
-
-
-def finished_ablation(folder: Path) -> tuple[dict, dict[str, list[dict]]]:
-    """A finished judge ablation folder: its ``sweep.json`` and every arm's records."""
-    folder = Path(folder)
-    marker = folder / "sweep.json"
-    if not marker.is_file():
-        raise DitaevalError(f"{folder}: not an ablation folder (no sweep.json); make one with "
-                            "`ditaeval ablate judge --out FOLDER`")
-    sweep = read_json(marker, "a judge ablation's sweep record", "make the ablation again",
-                      JUDGE_SWEEP_FIELDS)
-    records: dict[str, list[dict]] = {}
-    planned = None  # every arm must hold the episodes of the first
-    for arm in ARMS:
-        path = cell_path(folder, arm_cell(sweep["split"], arm))
-        if not path.is_file():
-            raise DitaevalError(f"{folder}: arm {arm} is not finished; finish it with `ditaeval ablate judge "
-                                f"--resume --out {folder}` (and its other options)")
-        records[arm] = read_cell(path)
-        if planned is None:
-            planned = [episode_identity(record) for record in records[arm]]
-        check_planned(path, records[arm], planned)
-    return sweep, records
-
-
-def decomposition_scores(by_arm: dict[str, list[dict]], metric: str) -> dict[str, np.ndarray]:
-    """term of ``DECOMPOSITION`` -> float [T]: the term on each test scene (sorted by name),
-    from the arms' per-scene SR (or SPL: ``metric``); per scene the terms sum to 1."""
-    per_arm = {arm: scene_scores(records, metric) for arm, records in by_arm.items()}
-    scenes = per_arm[REFERENCE][0]
-    if any(arm_scenes != scenes for arm_scenes, _ in per_arm.values()):
-        raise DitaevalError("the arms of an ablation ran other scenes; make the ablation again")
-    scores = {arm: values for arm, (_, values) in per_arm.items()}
-    return {term: (scores[plus] if plus else 1.0) - (scores[minus] if minus else 0.0)
-            for term, minus, plus in DECOMPOSITION}
-
-
-def _check_same_episodes(sweeps: list[dict], folders: list[Path]) -> None:
-    for sweep, folder in zip(sweeps[1:], folders[1:], strict=True):
-        differing = [key for key in SAME_EPISODES if sweep.get(key) != sweeps[0].get(key)]
-        if differing:
-            raise DitaevalError(f"{folder} ran other episodes than {folders[0]} ({', '.join(differing)} "
-                                "differ); summarise ablations of the same --split, --seed, --per-scene and scenes")
-    for index, sweep in enumerate(sweeps):
-        for earlier in range(index):
-            if sweep.get("checkpoint_sha256") == sweeps[earlier].get("checkpoint_sha256"):
-                raise DitaevalError(f"{folders[earlier]} and {folders[index]} hold the same checkpoints; give "
-                                    "one ablation per training seed")
-
-
-def seed_decomposition(folders: list[Path], resamples: int = DEFAULT_RESAMPLES,
-                       seed: int = DEFAULT_BOOTSTRAP_SEED) -> list[dict]:
-    """One row per term of ``DECOMPOSITION``: term, formula, and per metric (sr, spl) the
-    per-seed values (``<metric>_seeds``: each folder's mean over scenes), the mean over seeds
-    and scenes and its 95% stratified bootstrap interval (``<metric>``, ``_low``, ``_high``)."""
-    folders = [Path(folder) for folder in folders]
-    loaded = [finished_ablation(folder) for folder in folders]
-    _check_same_episodes([sweep for sweep, _ in loaded], folders)
-    rows = [{"term": term, "formula": f"{plus or '100'} - {minus or '0'}"} for term, minus, plus in DECOMPOSITION]
-    for metric in METRICS:
-        per_seed = [decomposition_scores(by_arm, metric) for _, by_arm in loaded]
-        for row in rows:
-            matrix = np.stack([scores[row["term"]] for scores in per_seed])  # [seeds, scenes]
-            estimate = stratified_bootstrap(aggregate_mean, (matrix,), resamples, seed)
-            row.update({f"{metric}_seeds": [float(v) for v in matrix.mean(axis=1)],
-                        metric: estimate.value, f"{metric}_low": estimate.low, f"{metric}_high": estimate.high})
-    return rows
-
-
-SEED_HEADERS = ["term", "arms", "SR per seed", "SR mean [95% CI]", "SPL per seed", "SPL mean [95% CI]"]
-
-
-def seed_decomposition_cells(rows: list[dict]) -> list[list[str]]:
-    """``seed_decomposition``'s rows as cells under ``SEED_HEADERS`` (points)."""
-    return [[row["term"], row["formula"], *(cell for metric in METRICS for cell in (
-        " ".join(percent(value) for value in row[f"{metric}_seeds"]), _points(row, metric)))] for row in rows]
-
-
-def seed_decomposition_note(seeds: int, resamples: int, seed: int) -> str:
-    return (f"How DITA terminates over {seeds} training seed(s), one ablation folder each (seeds in the "
-            f"order given), in SR / SPL points; the rows sum to 100. Per seed: the term's mean over the "
-            f"test scenes; the mean over seeds and scenes with a 95% stratified bootstrap interval (seeds "
-            f"resampled within each scene; {resamples} resamples, seed {seed}).")
-
-
-def seed_decomposition_markdown(rows: list[dict], folders: list[Path], note: str) -> str:
-    return "\n".join(["# How DITA terminates, over training seeds", "", note, "",
-                      *(f"- seed {index}: `{folder}`" for index, folder in enumerate(folders)), "",
-                      markdown_table(SEED_HEADERS, seed_decomposition_cells(rows))])
-
-
-def seed_decomposition_text(rows: list[dict], note: str, width: int) -> str:
-    return text_table(SEED_HEADERS, seed_decomposition_cells(rows), width) + "\n\n" + fold(note, width) + "\n"
-
-
-def seed_decomposition_frame(rows: list[dict]) -> pd.DataFrame:
-    """``seed_decomposition``'s rows with the per-seed values as columns ``sr_seed_0``, ..."""
-    flat = []
-    for row in rows:
-        item = {key: value for key, value in row.items() if not key.endswith("_seeds")}
-        for metric in METRICS:
-            item.update({f"{metric}_seed_{index}": value for index, value in enumerate(row[f"{metric}_seeds"])})
-        flat.append(item)
-    return pd.DataFrame(flat)
-
-
-def write_seed_decomposition(out: Path, rows: list[dict], folders: list[Path], note: str) -> None:
-    """``out/judge_seeds.md`` and ``out/judge_seeds.csv``."""
-    atomic_write_text(Path(out) / "judge_seeds.md", seed_decomposition_markdown(rows, folders, note))
-    write_table_csv(Path(out) / "judge_seeds.csv", seed_decomposition_frame(rows))

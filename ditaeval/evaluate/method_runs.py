@@ -10,9 +10,11 @@ episodes. ``method_summary``: per run SR and SPL over its episodes, then over th
 mean (``stats.aggregate_mean``: equal to the mean of the runs' SR where every scene has
 the same number of episodes, as ``--per-scene`` samples) and the IQM, each with a 95%
 stratified bootstrap interval (runs resampled within every scene). ``improvement``: P(X > Y)
-(``stats.probability_of_improvement``) with its interval, X's and Y's runs resampled
-independently within every scene. ``seed_count``: from the spread of the runs' SR (SPL), how
-many training seeds an interval of +- ``SEED_HALF_WIDTH`` around the method's mean would take.
+(``stats.probability_of_improvement``) and the difference of the means, each with its
+interval, X's and Y's runs resampled independently within every scene, and the difference
+with Welch's t interval over the runs (``stats.seed_difference_interval``). ``seed_count``:
+from the spread of the runs' SR (SPL), how many training seeds an interval of
++- ``SEED_HALF_WIDTH`` around the method's mean would take.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.formatting import interval, percent
+from ditaeval.evaluate.formatting import interval, percent, signed_interval
 from ditaeval.evaluate.metrics import outcome_frame
 from ditaeval.evaluate.run_folder import Run, load_run, world_difference
 from ditaeval.evaluate.stats import (
@@ -31,6 +33,7 @@ from ditaeval.evaluate.stats import (
     aggregate_mean,
     interquartile_mean,
     probability_of_improvement,
+    seed_difference_interval,
     seed_sd_interval,
     seeds_for_half_width,
     stratified_bootstrap,
@@ -162,14 +165,26 @@ def method_summary(method: Method, resamples: int, seed: int) -> dict:
     return summary
 
 
+def mean_difference(scores_x: np.ndarray, scores_y: np.ndarray) -> np.ndarray:
+    """float [..., Rx, T] and [..., Ry, T] -> [...]: ``aggregate_mean`` of X minus that of Y."""
+    return aggregate_mean(scores_x) - aggregate_mean(scores_y)
+
+
 def improvement(x: Method, y: Method, resamples: int, seed: int) -> dict:
-    """P(X > Y) per metric (sr, spl) as ``{value, low, high}``, on their shared test scenes;
-    ``runs``: X's and Y's run counts."""
+    """X against Y on their shared test scenes, per metric (sr, spl): ``probability`` P(X > Y),
+    ``difference`` mean(X) - mean(Y) (each ``{value, low, high}``, 95% stratified bootstrap),
+    ``difference_seeds`` the same difference with Welch's t interval over the runs' scores
+    (None unless both have two runs or more); ``runs``: X's and Y's run counts."""
     check_same_tasks([x, y])
-    return {"x": x.name, "y": y.name, "runs": [len(x.runs), len(y.runs)],
-            **{metric: _estimate_json(stratified_bootstrap(probability_of_improvement,
-                                                           (x.scores(metric), y.scores(metric)), resamples, seed))
-               for metric in METRICS}}
+    result = {"x": x.name, "y": y.name, "runs": [len(x.runs), len(y.runs)]}
+    for metric in METRICS:
+        scores = (x.scores(metric), y.scores(metric))
+        result[metric] = {
+            "probability": _estimate_json(stratified_bootstrap(probability_of_improvement, scores, resamples, seed)),
+            "difference": _estimate_json(stratified_bootstrap(mean_difference, scores, resamples, seed)),
+            "difference_seeds": (_estimate_json(seed_difference_interval(*(m.mean(axis=-1) for m in scores)))
+                                 if min(len(x.runs), len(y.runs)) > 1 else None)}
+    return result
 
 
 def run_pairs(a: Method, b: Method) -> list[tuple[Run, Run]]:
@@ -258,5 +273,25 @@ def improvement_table(improvements: list[dict]) -> tuple[list[str], list[list[st
     run each: ``ONE_SEED``; one run on one side: the interval holds the other side's seeds)."""
     return (["probability of improvement", "SR [95% CI]", "SPL [95% CI]"],
             [[f"P({item['x']} > {item['y']})",
-              *(_with_interval(item[metric], 1.0, seeds=max(item["runs"]) > 1) for metric in METRICS)]
+              *(_with_interval(item[metric]["probability"], 1.0, seeds=max(item["runs"]) > 1)
+                for metric in METRICS)]
              for item in improvements])
+
+
+DIFFERENCE_TITLE = "Difference of the means over training seeds"
+DIFFERENCE_NOTE = ("X - Y: the difference of the methods' means in points, with the stratified bootstrap "
+                   "interval (the runs at hand redrawn within each scene) and with Welch's t interval over "
+                   "the runs' scores (the training seeds as the sample; wider with few seeds).")
+
+
+def difference_sections(improvements: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """``[(DIFFERENCE_TITLE, headers, rows)]``: per ``improvement`` of two methods with two runs
+    or more each, X - Y of SR and SPL with the bootstrap and the Welch interval; [] where none."""
+    headers = ["difference"]
+    for metric in ("SR", "SPL"):
+        headers += [f"{metric} [bootstrap 95% CI]", f"{metric} [Welch t over seeds]"]
+    rows = [[f"{item['x']} - {item['y']}",
+             *(signed_interval(*(item[metric][kind][end] for end in ("value", "low", "high")))
+               for metric in METRICS for kind in ("difference", "difference_seeds"))]
+            for item in improvements if item["sr"]["difference_seeds"] is not None]
+    return [(DIFFERENCE_TITLE, headers, rows)] if rows else []

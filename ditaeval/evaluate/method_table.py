@@ -19,10 +19,12 @@ from pathlib import Path
 
 from ditaeval.evaluate.formatting import fold, p_value, percent, percent_interval, signed_interval
 from ditaeval.evaluate.method_runs import (
+    DIFFERENCE_NOTE,
     SEED_COUNT_NOTE,
     Method,
     bootstrap_settings,
     check_same_tasks,
+    difference_sections,
     improvement,
     improvement_table,
     method_summary,
@@ -154,6 +156,8 @@ def _method_level_notes(table: dict) -> list[str]:
         notes.append(f"Rows: run k of a method paired against run k of {table['against']} (as listed) on "
                      f"their shared episodes, McNemar p Holm-adjusted over the pairs. P(X > Y): per scene "
                      f"the share of run pairs where X's score beats Y's (ties 1/2), averaged over scenes.")
+    if difference_sections(table["improvement"]):
+        notes.append(DIFFERENCE_NOTE)
     if seed_count_sections(table["methods"]):
         notes.append(SEED_COUNT_NOTE)
     return notes + one_seed_notes(table["methods"])
@@ -165,7 +169,7 @@ def _method_level_sections(table: dict) -> list[tuple[str, list[str], list[list[
     if table["improvement"]:
         sections.append((f"Probability of improvement over {table['against']}",
                          *improvement_table(table["improvement"])))
-    return sections + seed_count_sections(table["methods"])
+    return sections + difference_sections(table["improvement"]) + seed_count_sections(table["methods"])
 
 
 def method_level_markdown(table: dict) -> str:

@@ -20,10 +20,12 @@ from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.action_mix import action_mix_table, mix_markdown
 from ditaeval.evaluate.formatting import fold, interval, p_value, percent, signed_interval
 from ditaeval.evaluate.method_runs import (
+    DIFFERENCE_NOTE,
     SEED_COUNT_NOTE,
     SPEC_FIELDS,
     Method,
     bootstrap_settings,
+    difference_sections,
     improvement,
     improvement_table,
     method_summary,
@@ -195,6 +197,7 @@ def _methods_note(comparison: dict) -> str:
             f"of per-scene SR (SPL), P(B > A): per scene the share of run pairs where B's score beats A's "
             f"(ties 1/2), averaged over scenes; 95% stratified bootstrap intervals (runs resampled "
             f"within each scene; {bootstrap['resamples']} resamples, seed {bootstrap['seed']})."
+            + (f" {DIFFERENCE_NOTE}" if difference_sections([comparison["improvement"]]) else "")
             + (f" {SEED_COUNT_NOTE}" if seed_count_sections([a, b]) else "")
             + "".join(f" {note}" for note in one_seed_notes([a, b])))
 
@@ -204,6 +207,7 @@ def _method_sections(comparison: dict) -> list[tuple[str, list[str], list[list[s
     summaries = [comparison["a"], comparison["b"]]
     return [("Methods over training seeds", *summary_table(summaries)),
             ("Probability of improvement", *improvement_table([comparison["improvement"]])),
+            *difference_sections([comparison["improvement"]]),
             *seed_count_sections(summaries),
             ("Per-checkpoint pairs (all episodes)", PAIR_HEADERS, _pair_cells(comparison))]
 

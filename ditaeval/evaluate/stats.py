@@ -31,6 +31,9 @@ Many Random Seeds?", 2018), from the scores of the seeds at hand, float [R]:
 - ``seed_sd_interval``: their sample standard deviation with its chi-square interval.
 - ``seeds_for_half_width``: the fewest seeds whose Student-t interval of the mean is at most
   +- a given half width, for seeds of a given standard deviation.
+- ``seed_mean_interval``: the mean over seeds with its Student-t interval, the seeds the sample.
+- ``seed_difference_interval``: the difference of two methods' means over seeds with Welch's
+  t interval, the seeds alone the sample (the test episodes held fixed).
 
 rliable itself is not used: ``pip install rliable==1.2.0`` installs cleanly (no downgrade), but
 its bootstrap (``rliable.library``) needs ``arch<8``, whose 7.2 does not import with pandas 3
@@ -325,3 +328,39 @@ def seeds_for_half_width(sd: float, half_width: float, confidence: float = CONFI
     while t.ppf((1 + confidence) / 2, seeds - 1) * sd / np.sqrt(seeds) > half_width:
         seeds += 1
     return seeds
+
+
+def seed_mean_interval(per_seed: np.ndarray, confidence: float = CONFIDENCE) -> IntervalEstimate:
+    """float [R] (R >= 2 seeds' scores) -> their mean with its Student-t interval,
+    mean +- t_{(1 + c) / 2, R - 1} s / sqrt(R) (scipy's ``t.interval``): with 3 seeds
+    t = 4.30, so an interval over seeds is wide unless the seeds agree."""
+    scores = np.asarray(per_seed, dtype=np.float64).reshape(-1)
+    if len(scores) < 2:
+        raise ValueError("an interval over seeds needs two seeds or more")
+    mean, sem = float(scores.mean()), float(scores.std(ddof=1) / np.sqrt(len(scores)))
+    if sem == 0:
+        return IntervalEstimate(value=mean, low=mean, high=mean)
+    low, high = t.interval(confidence, len(scores) - 1, loc=mean, scale=sem)
+    return IntervalEstimate(value=mean, low=float(low), high=float(high))
+
+
+def seed_difference_interval(per_seed_x: np.ndarray, per_seed_y: np.ndarray,
+                             confidence: float = CONFIDENCE) -> IntervalEstimate:
+    """float [Rx] and [Ry] (each >= 2 seeds' scores) -> mean(x) - mean(y) with Welch's t
+    interval: the difference +- t_{(1 + c) / 2, df} sqrt(v_x + v_y), v = s^2 / R, df by
+    Welch-Satterthwaite, (v_x + v_y)^2 / (v_x^2 / (Rx - 1) + v_y^2 / (Ry - 1)) (scipy's
+    ``ttest_ind(equal_var=False).confidence_interval``, which warns where one side's seeds
+    agree). Unlike the stratified bootstrap, which redraws only the seeds at hand, it widens
+    with few seeds (df 2 to 4 for three seeds each). Seeds that agree on both sides give the
+    point itself."""
+    x = np.asarray(per_seed_x, dtype=np.float64).reshape(-1)
+    y = np.asarray(per_seed_y, dtype=np.float64).reshape(-1)
+    if min(len(x), len(y)) < 2:
+        raise ValueError("a difference over seeds needs two seeds or more on each side")
+    difference = float(x.mean() - y.mean())
+    variance_x, variance_y = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    if variance_x + variance_y == 0:
+        return IntervalEstimate(value=difference, low=difference, high=difference)
+    degrees = (variance_x + variance_y) ** 2 / (variance_x ** 2 / (len(x) - 1) + variance_y ** 2 / (len(y) - 1))
+    half = float(t.ppf((1 + confidence) / 2, degrees) * np.sqrt(variance_x + variance_y))
+    return IntervalEstimate(value=difference, low=difference - half, high=difference + half)

@@ -35,12 +35,16 @@ train_lever() {
     --out "$out" "${resume[@]}"
 }
 
+failures_of() {  # RUN: its `ditaeval failures` files, made again only where the run is newer
+  [ "$1/failures.png" -nt "$1/episodes.jsonl" ] || ditaeval failures "$1"  # failures.png: written last
+}
+
 # The agent's own stop and the oracle stop on the 1000 test episodes, and their failures.
 test_runs() {
   local policy="runs/nav/$1/policy.safetensors"
   ditaeval run --split test --agent mjolnir-o --policy "$policy" --out "runs/nav-test/own/$1" --resume
   ditaeval run --split test --agent mjolnir-o+oracle-stop --policy "$policy" --out "runs/nav-test/oracle/$1" --resume
-  ditaeval failures "runs/nav-test/oracle/$1"
+  failures_of "runs/nav-test/oracle/$1"
 }
 
 trained() {  # ARM SEED: whether its checkpoint is final
@@ -66,7 +70,7 @@ readout() {
   # The shipped MJOLNIR-o (seed 0, the full `reduced` budget) as the reference row.
   ditaeval run --split test --agent mjolnir-o --out runs/mjolnir-o-test-s0 --resume
   ditaeval run --split test --agent mjolnir-o+oracle-stop --out runs/mjolnir-o+oracle-stop-test-s0 --resume
-  ditaeval failures runs/mjolnir-o+oracle-stop-test-s0
+  failures_of runs/mjolnir-o+oracle-stop-test-s0
   rows+=("shipped (seed 0, 120k)=runs/mjolnir-o-test-s0,runs/mjolnir-o+oracle-stop-test-s0")
   for arm in control $LEVERS; do
     seeds=$(arm_seeds "$arm")

@@ -1,7 +1,7 @@
 """The report scripts' tables: scripts/navigation_table.py (one row per training of the
 navigation screening, from the agent's own run, its oracle-stop run and the latter's
 `ditaeval failures` files) and scripts/seed_trainings.py (how each training seed was made,
-from training.json).
+from training.json); and that README's tables over training seeds are reports/seeds/'s.
 
 The runs are synthetic (tests/test_method_level.py's writers); the failure counts and the
 action mix are written as `ditaeval failures` lays them out, with designed values. The
@@ -90,3 +90,19 @@ def test_seed_trainings_reads_each_training_json(tmp_path):
         assert float(cells[7]) == pytest.approx(record["cpu_seconds"] / 3600, abs=0.005)
     missing = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True)
     assert missing.returncode != 0 and f"no training.json in {tmp_path}" in missing.stderr
+
+
+def report_section(markdown: str, title: str) -> str:
+    """The table under ``## title`` of a report's markdown (up to the next blank line)."""
+    after = markdown.split(f"## {title}\n\n", 1)[1]
+    return after.split("\n\n", 1)[0].rstrip("\n")
+
+
+def test_the_readme_shows_the_seed_reports_method_tables():
+    """README's tables over training seeds are those of reports/seeds/ (the methods' rows and
+    DITA - MJOLNIR-o), not copies typed by hand that go stale when the reports are made again."""
+    readme = (ROOT / "README.md").read_text()
+    for report, title in (("table1-methods.md", "Methods over training seeds"),
+                          ("compare-dita-vs-mjolnir-o.md", "Difference of the means over training seeds")):
+        table = report_section((ROOT / "reports" / "seeds" / report).read_text(), title)
+        assert table.count("\n") >= 2 and table in readme, title

@@ -146,7 +146,7 @@ def test_table_of_methods_has_seeds_mean_iqm_and_probability_of_improvement(runs
                                           (matrix(DITA), matrix(BASE)), RESAMPLES, 0)
         assert json_tuple(improvement[metric]["difference"]) == pytest.approx(as_tuple(difference))
         welch = ttest_ind(matrix(DITA).mean(axis=1), matrix(BASE).mean(axis=1), equal_var=False)
-        assert json_tuple(improvement[metric]["difference_seeds"]) == pytest.approx(
+        assert json_tuple(improvement[metric]["difference_welch"]) == pytest.approx(
             (matrix(DITA).mean() - matrix(BASE).mean(), *welch.confidence_interval(0.95)))
     # the runs' rows: DITA's k-th run paired with BASE's k-th, Holm over the three pairs
     rows = table["rows"]
@@ -164,7 +164,7 @@ def test_table_of_methods_has_seeds_mean_iqm_and_probability_of_improvement(runs
     assert f"| P(DITA > BASE) | {probability['value']:.2f} [" in markdown
     assert f"{probability['value']:.2f} [{probability['low']:.2f}, " in result.stdout
     # SR per run 10, 9, 10 and 5, 7, 5 of 16: DITA - BASE = 12 / 48 = +25.0 points
-    welch = improvement["sr"]["difference_seeds"]
+    welch = improvement["sr"]["difference_welch"]
     assert (f"| DITA - BASE | {signed_interval(*json_tuple(improvement['sr']['difference']))} | "
             f"{signed_interval(*json_tuple(welch))} |") in markdown
     assert markdown.count("## Difference of the means over training seeds") == 1 and "+25.0 [" in markdown
@@ -227,7 +227,10 @@ def test_a_method_of_one_run_shows_no_interval_over_seeds(runs, tmp_path):
     (improvement,) = table["improvement"]
     assert improvement["runs"] == [1, 3]
     assert f"| P(ONE > DITA) | {improvement['sr']['probability']['value']:.2f} [" in markdown
-    assert improvement["sr"]["difference_seeds"] is None and "Difference of the means" not in markdown
+    # one run on one side: the bootstrap difference holds DITA's seeds, Welch's t has no spread of ONE's
+    assert improvement["sr"]["difference_welch"] is None
+    difference = improvement["sr"]["difference"]
+    assert f"| ONE - DITA | {signed_interval(*json_tuple(difference))} | - |" in markdown
     assert "(1 seed): a method of one run (one training seed) has no interval over seeds" in markdown
     compared = ok("compare", "--method", method("A", runs["BASE"][:1]), "--method", method("B", runs["DITA"][:1]),
                   "--out", tmp_path / "compare.md")
@@ -235,6 +238,8 @@ def test_a_method_of_one_run_shows_no_interval_over_seeds(runs, tmp_path):
                                 RESAMPLES, 0)
     assert p_sr.low == p_sr.high == p_sr.value
     assert f"| P(B > A) | {p_sr.value:.2f} (1 seed) |" in (tmp_path / "compare.md").read_text()
+    one_each = f"| B - A | {100 * (DITA[0].sum() - BASE[0].sum()) / 16:+.1f} (1 seed) | - |"
+    assert one_each in (tmp_path / "compare.md").read_text()
     assert "has no interval over seeds" in " ".join(compared.stdout.split())
 
 
@@ -356,9 +361,13 @@ def test_seed_decomposition_is_the_mean_of_each_term_over_seeds_and_scenes(ablat
         assert row["sr_seeds"] == pytest.approx(matrix.mean(axis=1))
         expected = stratified_bootstrap(aggregate_mean, (matrix,), RESAMPLES, 0)
         assert (row["sr"], row["sr_low"], row["sr_high"]) == pytest.approx(as_tuple(expected))
-        if matrix.mean(axis=1).std() > 0:  # the seeds as the sample: scipy's one-sample t interval
-            over_seeds = ttest_1samp(matrix.mean(axis=1), 0.0).confidence_interval(0.95)
-            assert (row["sr_t_low"], row["sr_t_high"]) == pytest.approx((over_seeds.low, over_seeds.high))
+        for metric, per_seed in (("sr", matrix.mean(axis=1)), ("spl", np.array(row["spl_seeds"]))):
+            if np.ptp(per_seed) > 0:  # the seeds as the sample: scipy's one-sample t interval
+                over_seeds = ttest_1samp(per_seed, 0.0).confidence_interval(0.95)
+                expected_t = (over_seeds.low, over_seeds.high)
+            else:  # seeds that agree: the point
+                expected_t = (per_seed[0], per_seed[0])
+            assert (row[f"{metric}_t_low"], row[f"{metric}_t_high"]) == pytest.approx(expected_t)
     assert any(row["sr_t_low"] < row["sr_low"] for row in rows)  # three seeds: wider than the bootstrap
     assert sum(row["sr"] for row in rows) == pytest.approx(1.0)
     assert sum(row["spl"] for row in rows) == pytest.approx(1.0)

@@ -94,8 +94,9 @@ def test_seed_trainings_reads_each_training_json(tmp_path):
 
 def report_section(markdown: str, title: str) -> str:
     """The table under ``## title`` of a report's markdown (up to the next blank line)."""
-    after = markdown.split(f"## {title}\n\n", 1)[1]
-    return after.split("\n\n", 1)[0].rstrip("\n")
+    heading = f"## {title}\n\n"
+    assert heading in markdown, f"no section {title!r}"
+    return markdown.split(heading, 1)[1].split("\n\n", 1)[0].rstrip("\n")
 
 
 def test_the_readme_shows_the_seed_reports_method_tables():

@@ -223,7 +223,8 @@ def summary_command(
     """Sum up judge ablations over training seeds.
 
     The termination decomposition of `ablate judge` (one folder per DITA checkpoint): each
-    term per seed, its mean over seeds and scenes and a 95% stratified bootstrap interval."""
+    term per seed, its mean over seeds and scenes with a 95% stratified bootstrap interval,
+    and the Student-t interval over the per-seed values."""
     from ditaeval.evaluate.formatting import fold, terminal_width
     from ditaeval.evaluate.judge_seeds import (
         seed_decomposition,

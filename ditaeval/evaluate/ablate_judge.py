@@ -341,7 +341,7 @@ def judge_report(table: pd.DataFrame, parts: pd.DataFrame, calibration: BoxCalib
 
 def _term_line(row: dict) -> str:
     """A decomposition term as a row of judge.md's table."""
-    return (f"| {row['term']} | {row['formula']} | {_points(row, 'sr')} | {_points(row, 'spl')} | "
+    return (f"| {row['term']} | {row['formula']} | {term_cell(row, 'sr')} | {term_cell(row, 'spl')} | "
             f"{row['sr_interval']} / {row['spl_interval']} |")
 
 
@@ -351,7 +351,8 @@ def _count(number: int) -> str:
     return words[number] if number < len(words) else str(number)
 
 
-def _points(row: dict, metric: str) -> str:
+def term_cell(row: dict, metric: str) -> str:
+    """A value of ``row`` in points with its interval (``<metric>_low``, ``_high``)."""
     return f"{percent(row[metric])} {interval((row[f'{metric}_low'], row[f'{metric}_high']))}"
 
 
@@ -372,7 +373,7 @@ def judge_markdown(table: pd.DataFrame, parts: pd.DataFrame, report: dict) -> st
         "|---|" + "---:|" * len(rooms)]
     for row in table.to_dict("records"):
         lines.append(f"| {row['setting']} | " + " | ".join(
-            f"{_points(row, f'sr_{room}')} (n={row[f'n_{room}']})" for room in rooms) + " |")
+            f"{term_cell(row, f'sr_{room}')} (n={row[f'n_{room}']})" for room in rooms) + " |")
     header = ["| term | arms | SR points | SPL points | interval |", "|---|---|---:|---:|---|"]
     records = parts.to_dict("records")
     lines += ["", "## What the arms imply (points; the rows sum to 100)", "", *header,

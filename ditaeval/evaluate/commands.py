@@ -118,7 +118,8 @@ def compare_command(
 
     Two runs: paired on their shared episodes (B minus A; McNemar, paired bootstrap). Two
     methods (--method A=... --method B=..., a run per training seed each): each one's SR / SPL
-    per seed, mean and IQM over seeds and scenes, P(B > A), and the per-seed pairs."""
+    per seed, mean and IQM over seeds and scenes, P(B > A), B - A of the means (bootstrap and
+    Welch t over seeds), and the per-seed pairs."""
     from ditaeval.evaluate.formatting import fold, terminal_width
     from ditaeval.evaluate.report import (
         compare_markdown,
@@ -188,8 +189,8 @@ def table_command(
     """Table 1 over runs, or over methods of several seeds.
 
     Runs: SR / SPL with intervals, L >= 5, paired tests against --against. Methods (--method
-    NAME=RUN,RUN,...): every seed's row, then each method's mean and IQM over seeds and scenes
-    and P(method > --against)."""
+    NAME=RUN,RUN,...): every seed's row, then each method's mean and IQM over seeds and scenes,
+    P(method > --against) and the difference of the means (bootstrap and Welch t over seeds)."""
     from ditaeval.evaluate.formatting import fold, terminal_width
     from ditaeval.io import atomic_write_json, atomic_write_text, check_output_file
 

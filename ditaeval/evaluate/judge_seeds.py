@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from ditaeval.errors import DitaevalError
-from ditaeval.evaluate.ablate_judge import ARMS, DECOMPOSITION, REFERENCE, arm_cell
+from ditaeval.evaluate.ablate_judge import ARMS, DECOMPOSITION, REFERENCE, arm_cell, term_cell
 from ditaeval.evaluate.cells import cell_path, check_planned, episode_identity, read_cell
 from ditaeval.evaluate.formatting import fold, interval, percent
 from ditaeval.evaluate.method_runs import METRICS, scene_scores
@@ -116,10 +116,6 @@ SEED_HEADERS = ["term", "arms", "SR per seed", "SR mean [95% CI]", "SR [t over s
                 "SPL per seed", "SPL mean [95% CI]", "SPL [t over seeds]"]
 
 
-def _mean_cell(row: dict, metric: str) -> str:
-    return f"{percent(row[metric])} {interval((row[f'{metric}_low'], row[f'{metric}_high']))}"
-
-
 def _t_cell(row: dict, metric: str) -> str:
     return interval((row[f"{metric}_t_low"], row[f"{metric}_t_high"]))  # "-" for one seed
 
@@ -127,7 +123,7 @@ def _t_cell(row: dict, metric: str) -> str:
 def seed_decomposition_cells(rows: list[dict]) -> list[list[str]]:
     """``seed_decomposition``'s rows as cells under ``SEED_HEADERS`` (points)."""
     return [[row["term"], row["formula"], *(cell for metric in METRICS for cell in (
-        " ".join(percent(value) for value in row[f"{metric}_seeds"]), _mean_cell(row, metric), _t_cell(row, metric)))]
+        " ".join(percent(value) for value in row[f"{metric}_seeds"]), term_cell(row, metric), _t_cell(row, metric)))]
             for row in rows]
 
 
@@ -137,7 +133,8 @@ def seed_decomposition_note(seeds: int, resamples: int, seed: int) -> str:
             f"test scenes; the mean over seeds and scenes with a 95% stratified bootstrap interval (seeds "
             f"resampled within each scene; {resamples} resamples, seed {seed}); t over seeds: the 95% "
             f"Student-t interval of the mean of the per-seed values (n - 1 degrees of freedom), which "
-            f"takes the seeds as the sample and so widens with few of them.")
+            f"takes the seeds as the sample and so widens with few of them (- for one seed); neither "
+            f"is clipped to the range a term can take.")
 
 
 def seed_decomposition_markdown(rows: list[dict], folders: list[Path], note: str) -> str:

@@ -173,8 +173,9 @@ def mean_difference(scores_x: np.ndarray, scores_y: np.ndarray) -> np.ndarray:
 def improvement(x: Method, y: Method, resamples: int, seed: int) -> dict:
     """X against Y on their shared test scenes, per metric (sr, spl): ``probability`` P(X > Y),
     ``difference`` mean(X) - mean(Y) (each ``{value, low, high}``, 95% stratified bootstrap),
-    ``difference_seeds`` the same difference with Welch's t interval over the runs' scores
-    (None unless both have two runs or more); ``runs``: X's and Y's run counts."""
+    ``difference_welch`` the same difference with Welch's t interval over the runs' scores,
+    a run's score its mean over the scenes (None unless both have two runs or more); ``runs``:
+    X's and Y's run counts."""
     check_same_tasks([x, y])
     result = {"x": x.name, "y": y.name, "runs": [len(x.runs), len(y.runs)]}
     for metric in METRICS:
@@ -182,7 +183,7 @@ def improvement(x: Method, y: Method, resamples: int, seed: int) -> dict:
         result[metric] = {
             "probability": _estimate_json(stratified_bootstrap(probability_of_improvement, scores, resamples, seed)),
             "difference": _estimate_json(stratified_bootstrap(mean_difference, scores, resamples, seed)),
-            "difference_seeds": (_estimate_json(seed_difference_interval(*(m.mean(axis=-1) for m in scores)))
+            "difference_welch": (_estimate_json(seed_difference_interval(*(m.mean(axis=-1) for m in scores)))
                                  if min(len(x.runs), len(y.runs)) > 1 else None)}
     return result
 
@@ -279,19 +280,32 @@ def improvement_table(improvements: list[dict]) -> tuple[list[str], list[list[st
 
 
 DIFFERENCE_TITLE = "Difference of the means over training seeds"
-DIFFERENCE_NOTE = ("X - Y: the difference of the methods' means in points, with the stratified bootstrap "
-                   "interval (the runs at hand redrawn within each scene) and with Welch's t interval over "
-                   "the runs' scores (the training seeds as the sample; wider with few seeds).")
+DIFFERENCE_NOTE = ("X - Y: the first named method's mean minus the second's, in points, with the stratified "
+                   "bootstrap interval (the runs at hand redrawn within each scene) and Welch's t interval "
+                   "over the runs' scores, a run's score its mean over the scenes (the training seeds as the "
+                   "sample: wider with few seeds; - where a side has one run).")
+
+
+def _welch_cell(estimate: dict | None) -> str:
+    return "-" if estimate is None else signed_interval(estimate["value"], estimate["low"], estimate["high"])
+
+
+def _difference_cell(estimate: dict, seeds: bool) -> str:
+    """The bootstrap difference in points; two one-run methods: the value and ``ONE_SEED``."""
+    if not seeds:
+        return f"{100 * estimate['value']:+.1f} {ONE_SEED}"
+    return signed_interval(estimate["value"], estimate["low"], estimate["high"])
 
 
 def difference_sections(improvements: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
-    """``[(DIFFERENCE_TITLE, headers, rows)]``: per ``improvement`` of two methods with two runs
-    or more each, X - Y of SR and SPL with the bootstrap and the Welch interval; [] where none."""
+    """``[(DIFFERENCE_TITLE, headers, rows)]``, a row per ``improvement``: X - Y of SR and SPL
+    with the bootstrap and the Welch interval; [] where there is no improvement."""
     headers = ["difference"]
     for metric in ("SR", "SPL"):
-        headers += [f"{metric} [bootstrap 95% CI]", f"{metric} [Welch t over seeds]"]
+        headers += [f"{metric} [bootstrap 95% CI]", f"{metric} [Welch t 95% CI]"]
     rows = [[f"{item['x']} - {item['y']}",
-             *(signed_interval(*(item[metric][kind][end] for end in ("value", "low", "high")))
-               for metric in METRICS for kind in ("difference", "difference_seeds"))]
-            for item in improvements if item["sr"]["difference_seeds"] is not None]
+             *(cell for metric in METRICS for cell in (
+                 _difference_cell(item[metric]["difference"], seeds=max(item["runs"]) > 1),
+                 _welch_cell(item[metric]["difference_welch"])))]
+            for item in improvements]
     return [(DIFFERENCE_TITLE, headers, rows)] if rows else []

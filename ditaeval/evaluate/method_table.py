@@ -10,7 +10,8 @@ comparisons (Holm 1979). Small pure functions over the loaded runs.
 With methods of several runs each (one per training seed, ``method_runs``):
 ``method_level_table`` gives every run's row (paired with the reference method's run of the
 same position), each method's mean and IQM over seeds and scenes with stratified bootstrap
-intervals, and P(method > reference). ``*_text``: the terminal's plain-text versions.
+intervals, P(method > reference) and the difference of the means (``method_runs.improvement``).
+``*_text``: the terminal's plain-text versions.
 """
 
 from __future__ import annotations
@@ -123,8 +124,9 @@ def method_table_text(rows: list[dict], reference_agent: str | None, width: int)
 def method_level_table(methods: list[Method], reference: str | None = None) -> dict:
     """Table 1 over methods: every run's row (``paired_rows``: run k of a method against run k
     of the ``reference`` method, as listed; none past the reference's last run), each method's
-    ``method_summary`` and P(method > reference) (``improvement``). The methods must share the
-    test scenes; the bootstrap settings are those of the first method's first run."""
+    ``method_summary`` and ``improvement`` over the reference (P(method > reference), the
+    difference of the means). The methods must share the test scenes; the bootstrap settings
+    are those of the first method's first run."""
     check_same_tasks(methods)
     by_name = {method.name: method for method in methods}
     against = by_name[reference] if reference is not None else None
@@ -156,7 +158,7 @@ def _method_level_notes(table: dict) -> list[str]:
         notes.append(f"Rows: run k of a method paired against run k of {table['against']} (as listed) on "
                      f"their shared episodes, McNemar p Holm-adjusted over the pairs. P(X > Y): per scene "
                      f"the share of run pairs where X's score beats Y's (ties 1/2), averaged over scenes.")
-    if difference_sections(table["improvement"]):
+    if table["improvement"]:
         notes.append(DIFFERENCE_NOTE)
     if seed_count_sections(table["methods"]):
         notes.append(SEED_COUNT_NOTE)

@@ -4,8 +4,9 @@
 are identical, then tests success with McNemar's exact test and estimates SR and SPL
 differences (B - A) with a paired scene-then-episode bootstrap. ``compare_methods`` compares
 two methods of several runs each (one per training seed, ``method_runs``): each method's
-per-run SR / SPL, mean and IQM with intervals, P(B > A), and the per-checkpoint pairs (A's
-k-th run against B's k-th) through ``compare_runs``, Holm-adjusted over the pairs.
+per-run SR / SPL, mean and IQM with intervals, P(B > A) and B - A of the means, and the
+per-checkpoint pairs (A's k-th run against B's k-th) through ``compare_runs``,
+Holm-adjusted over the pairs.
 ``compare_text`` / ``compare_methods_text``: the terminal's versions (``terminal.text_table``).
 """
 
@@ -164,7 +165,7 @@ PAIR_HEADERS = ["pair (A / B)", "n", "SR A", "SR B", "SR B-A [95% CI]", "only A 
 
 
 def compare_methods(a: Method, b: Method) -> dict:
-    """Method B against method A: ``method_summary`` of each, P(B > A) (``improvement``) and
+    """Method B against method A: ``method_summary`` of each, P(B > A) and B - A (``improvement``) and
     the per-checkpoint pairs (``run_pairs``: ``compare_runs`` over all episodes, Holm-adjusted
     over the pairs). The bootstrap settings are those of A's first run."""
     resamples, seed = bootstrap_settings(a.runs[0])
@@ -197,7 +198,7 @@ def _methods_note(comparison: dict) -> str:
             f"of per-scene SR (SPL), P(B > A): per scene the share of run pairs where B's score beats A's "
             f"(ties 1/2), averaged over scenes; 95% stratified bootstrap intervals (runs resampled "
             f"within each scene; {bootstrap['resamples']} resamples, seed {bootstrap['seed']})."
-            + (f" {DIFFERENCE_NOTE}" if difference_sections([comparison["improvement"]]) else "")
+            + f" {DIFFERENCE_NOTE}"
             + (f" {SEED_COUNT_NOTE}" if seed_count_sections([a, b]) else "")
             + "".join(f" {note}" for note in one_seed_notes([a, b])))
 

@@ -274,7 +274,7 @@ def stratified_resamples(scores: np.ndarray, resamples: int, rng: np.random.Gene
 
 @dataclass(frozen=True)
 class IntervalEstimate:
-    """A point estimate and its percentile bootstrap interval."""
+    """A point estimate and its interval (a percentile bootstrap or a Student-t interval)."""
 
     value: float
     low: float
@@ -338,7 +338,7 @@ def seed_mean_interval(per_seed: np.ndarray, confidence: float = CONFIDENCE) -> 
     if len(scores) < 2:
         raise ValueError("an interval over seeds needs two seeds or more")
     mean, sem = float(scores.mean()), float(scores.std(ddof=1) / np.sqrt(len(scores)))
-    if sem == 0:
+    if np.ptp(scores) == 0:  # exact: equal floats can leave a variance of 1e-33
         return IntervalEstimate(value=mean, low=mean, high=mean)
     low, high = t.interval(confidence, len(scores) - 1, loc=mean, scale=sem)
     return IntervalEstimate(value=mean, low=float(low), high=float(high))
@@ -359,7 +359,7 @@ def seed_difference_interval(per_seed_x: np.ndarray, per_seed_y: np.ndarray,
         raise ValueError("a difference over seeds needs two seeds or more on each side")
     difference = float(x.mean() - y.mean())
     variance_x, variance_y = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
-    if variance_x + variance_y == 0:
+    if np.ptp(x) == 0 and np.ptp(y) == 0:  # exact: equal floats can leave a variance of 1e-33
         return IntervalEstimate(value=difference, low=difference, high=difference)
     degrees = (variance_x + variance_y) ** 2 / (variance_x ** 2 / (len(x) - 1) + variance_y ** 2 / (len(y) - 1))
     half = float(t.ppf((1 + confidence) / 2, degrees) * np.sqrt(variance_x + variance_y))

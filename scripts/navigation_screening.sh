@@ -10,7 +10,8 @@
 # `ditaeval train --preset reduced-40k --seed K` keeps (the run cut at 40k episodes is the
 # longer run's first 40k; tests/test_navigation_levers.py). Trainings write runs/nav/LEVER-sK/,
 # test runs runs/nav-test/{own,oracle}/LEVER-sK/ (the tables name a run by its folder); the
-# tables go to reports/navigation/, with trainings.md: how each finished training was made (its
+# tables go to reports/navigation/, with verdict.md (scripts/navigation_verdict.py: the rule
+# applied) and trainings.md: how each finished training was made (its
 # GCN GEMMs' dtype follows the machine under `gcn_precision auto`, so arms trained on different
 # machines show it).
 set -euo pipefail
@@ -87,6 +88,7 @@ readout() {
   ditaeval table "${methods_own[@]}" --against control --out reports/navigation/screening-own.md
   ditaeval table "${methods_oracle[@]}" --against control --out reports/navigation/screening-oracle.md
   python scripts/navigation_table.py "${rows[@]}" > reports/navigation/screening.md
+  python scripts/navigation_verdict.py reports/navigation/screening-oracle.json > reports/navigation/verdict.md
   trainings
 }
 

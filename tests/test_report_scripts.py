@@ -1,7 +1,8 @@
 """The report scripts' tables: scripts/navigation_table.py (one row per training of the
 navigation screening, from the agent's own run, its oracle-stop run and the latter's
-`ditaeval failures` files) and scripts/seed_trainings.py (how each training seed was made,
-from training.json); and that README's tables over training seeds are reports/seeds/'s.
+`ditaeval failures` files), scripts/navigation_verdict.py (the screening's rule over
+`ditaeval table --method`'s JSON) and scripts/seed_trainings.py (how each training seed was
+made, from training.json); and that README's tables over training seeds are reports/seeds/'s.
 
 The runs are synthetic (tests/test_method_level.py's writers); the failure counts and the
 action mix are written as `ditaeval failures` lays them out, with designed values. The
@@ -107,3 +108,34 @@ def test_the_readme_shows_the_seed_reports_method_tables():
                           ("compare-dita-vs-mjolnir-o.md", "Difference of the means over training seeds")):
         table = report_section((ROOT / "reports" / "seeds" / report).read_text(), title)
         assert table.count("\n") >= 2 and table in readme, title
+
+
+def test_the_navigation_verdict_applies_the_screening_rule(tmp_path):
+    """Both seeds above the control with Holm p < 0.05: yes; one seed below: no; one seed
+    paired of two: not yet. The table is `ditaeval table --method`'s JSON of synthetic runs."""
+    from typer.testing import CliRunner
+
+    from ditaeval.cli import app
+
+    designs = {"control": [[0, 0, 0, 0], [1, 0, 0, 0]], "better": [[4, 4, 4, 4], [4, 4, 3, 4]],
+               "mixed": [[4, 4, 4, 4], [0, 0, 0, 0]], "single": [[4, 4, 4, 4]]}
+    methods = []
+    for arm, seeds in designs.items():
+        folders = [write_run(tmp_path / f"{arm}-s{k + 1}", scene_records(wins, "mjolnir-o"), f"{arm}-{k}")
+                   for k, wins in enumerate(seeds)]
+        methods += ["--method", f"{arm}={','.join(map(str, folders))}"]
+    result = CliRunner().invoke(app, ["table", *methods, "--against", "control", "--out", str(tmp_path / "oracle.md")])
+    assert result.exit_code == 0, result.output
+    script = ROOT / "scripts" / "navigation_verdict.py"
+    printed = subprocess.run([sys.executable, str(script), str(tmp_path / "oracle.json")], capture_output=True,
+                             text=True, check=True).stdout
+    rows = {cells[0]: cells for cells in ([c.strip() for c in line.strip("|").split("|")]
+                                          for line in printed.splitlines()[2:])}
+    assert list(rows) == ["better", "mixed", "single"]
+    # better: 16 of 16 and 15 of 16 against 0 and 1 of 16 (McNemar 2 / 2^16 and 2 / 2^14 before Holm)
+    assert rows["better"][1] == "2" and rows["better"][2].startswith("+100.0 [") and rows["better"][4] == "yes"
+    assert "; +87.5 [" in rows["better"][2]
+    assert rows["mixed"][4] == "no" and "; -6.2 [" in rows["mixed"][2]
+    assert rows["single"][1] == "1" and rows["single"][2].startswith("+100.0 [") and rows["single"][4] == "not yet"
+    usage = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
+    assert usage.returncode != 0 and "navigation_verdict.py" in usage.stderr

@@ -107,8 +107,8 @@ def seed_decomposition(folders: list[Path], resamples: int = DEFAULT_RESAMPLES,
             over_seeds = seed_mean_interval(per_seed_values) if len(per_seed_values) > 1 else None
             row.update({f"{metric}_seeds": [float(v) for v in per_seed_values],
                         metric: estimate.value, f"{metric}_low": estimate.low, f"{metric}_high": estimate.high,
-                        f"{metric}_t_low": over_seeds and over_seeds.low,
-                        f"{metric}_t_high": over_seeds and over_seeds.high})
+                        f"{metric}_t_low": None if over_seeds is None else over_seeds.low,
+                        f"{metric}_t_high": None if over_seeds is None else over_seeds.high})
     return rows
 
 

@@ -286,15 +286,14 @@ DIFFERENCE_NOTE = ("X - Y: the first named method's mean minus the second's, in 
                    "sample: wider with few seeds; - where a side has one run).")
 
 
-def _welch_cell(estimate: dict | None) -> str:
+def _signed_cell(estimate: dict | None) -> str:
+    """``{value, low, high}`` of a difference in points with its interval; None: ``-``."""
     return "-" if estimate is None else signed_interval(estimate["value"], estimate["low"], estimate["high"])
 
 
 def _difference_cell(estimate: dict, seeds: bool) -> str:
     """The bootstrap difference in points; two one-run methods: the value and ``ONE_SEED``."""
-    if not seeds:
-        return f"{100 * estimate['value']:+.1f} {ONE_SEED}"
-    return signed_interval(estimate["value"], estimate["low"], estimate["high"])
+    return _signed_cell(estimate) if seeds else f"{100 * estimate['value']:+.1f} {ONE_SEED}"
 
 
 def difference_sections(improvements: list[dict]) -> list[tuple[str, list[str], list[list[str]]]]:
@@ -306,6 +305,6 @@ def difference_sections(improvements: list[dict]) -> list[tuple[str, list[str], 
     rows = [[f"{item['x']} - {item['y']}",
              *(cell for metric in METRICS for cell in (
                  _difference_cell(item[metric]["difference"], seeds=max(item["runs"]) > 1),
-                 _welch_cell(item[metric]["difference_welch"])))]
+                 _signed_cell(item[metric]["difference_welch"])))]
             for item in improvements]
     return [(DIFFERENCE_TITLE, headers, rows)] if rows else []

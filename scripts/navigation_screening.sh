@@ -11,9 +11,9 @@
 # longer run's first 40k; tests/test_navigation_levers.py). Trainings write runs/nav/LEVER-sK/,
 # test runs runs/nav-test/{own,oracle}/LEVER-sK/ (the tables name a run by its folder); the
 # tables go to reports/navigation/, with verdict.md (scripts/navigation_verdict.py: the rule
-# applied) and trainings.md: how each finished training was made (its
-# GCN GEMMs' dtype follows the machine under `gcn_precision auto`, so arms trained on different
-# machines show it).
+# applied), val_sr.png (each lever's validation curves against the control's) and trainings.md:
+# how each finished training was made (its GCN GEMMs' dtype follows the machine under
+# `gcn_precision auto`, so arms trained on different machines show it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -65,7 +65,7 @@ arm_seeds() {  # ARM: its trained seeds, in order, as long as they run with the 
 # Every arm with a trained seed; an arm's seed k is paired with the control's seed k, so an arm
 # enters with the seeds it shares with the control from seed 1 on (one seed: per seed only).
 readout() {
-  local arm seed seeds methods_own=() methods_oracle=() runs rows=()
+  local arm seed seeds methods_own=() methods_oracle=() runs rows=() curves=()
   [ -n "$(arm_seeds control)" ] || { echo "no control yet: runs/nav/control-s1/" >&2; exit 2; }
   mkdir -p reports/navigation
   # The shipped MJOLNIR-o (seed 0, the full `reduced` budget) as the reference row.
@@ -84,11 +84,14 @@ readout() {
     runs=${runs%,}
     methods_own+=(--method "$arm=$runs")
     methods_oracle+=(--method "$arm=${runs//\/own\//\/oracle\/}")
+    curves+=("$arm=$(for seed in $seeds; do printf 'runs/nav/%s-s%s,' "$arm" "$seed"; done)")
   done
   ditaeval table "${methods_own[@]}" --against control --out reports/navigation/screening-own.md
   ditaeval table "${methods_oracle[@]}" --against control --out reports/navigation/screening-oracle.md
   python scripts/navigation_table.py "${rows[@]}" > reports/navigation/screening.md
   python scripts/navigation_verdict.py reports/navigation/screening-oracle.json > reports/navigation/verdict.md
+  # Validation SR over training, a panel per lever with the control's seeds (one arm: no panel).
+  [ ${#curves[@]} -lt 2 ] || python scripts/plot_seeds.py --against control reports/navigation/val_sr.png "${curves[@]}"
   trainings
 }
 

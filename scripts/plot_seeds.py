@@ -3,13 +3,15 @@ their mean and the band from the lowest to the highest seed.
 
     python scripts/plot_seeds.py OUT.png runs/seeds/dita runs/seeds/mjolnir-o
     python scripts/plot_seeds.py OUT.png dita=checkpoints/dita,runs/seeds/dita/seed-1,runs/seeds/dita/seed-2
+    python scripts/plot_seeds.py --against control OUT.png control=A,B feedback=C,D cost=E,F
 
 Each argument after OUT.png is one agent: NAME=TRAINING_DIR[,TRAINING_DIR...] (each a
 `ditaeval train --out` folder with logs/val.jsonl), or a folder whose seed-<k>/ subfolders are
 its seeds (the agent named after the folder, seeds in the order of k), or one training folder
 (an agent of one seed, as this script took before). The mean and the band
 are drawn where every seed has validated: each seed's curve is interpolated linearly onto the
-first seed's validation points in that range.
+first seed's validation points in that range. With `--against NAME`, one panel per other agent,
+each drawn with NAME's seeds (a study of arms against one control).
 """
 
 from __future__ import annotations
@@ -58,33 +60,76 @@ def seed_band(curves: list[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return grid, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
 
+def draw_agent(axis, name: str, folders: list[Path], colour: str) -> None:
+    """One agent on AXIS: every seed's validation SR thin, the mean bold, the min-max band."""
+    curves = validation_curves(folders)
+    for episodes, sr in curves:
+        axis.plot(episodes, sr, color=colour, alpha=0.35, linewidth=0.8)
+    x, mean, low, high = seed_band(curves)
+    seeds = sum(1 for episodes, _ in curves if episodes)
+    axis.fill_between(x, low, high, color=colour, alpha=0.18, linewidth=0)
+    axis.plot(x, mean, color=colour, linewidth=2, label=f"{name}: mean of {seeds} seed(s), band min-max")
+
+
+def label_axis(axis, title: str, top: float = 1.0) -> None:
+    """Axis labels, the title and the legend; SR from 0 to TOP."""
+    axis.set_xlabel("training episodes")
+    axis.set_ylabel("validation SR")
+    axis.set_ylim(0, top)
+    axis.set_title(title, fontsize=10)
+    axis.legend(frameon=False, fontsize=8)
+
+
 def seeds_figure(agents: list[tuple[str, list[Path]]]):
-    """Per agent (a colour each): every seed's validation SR thin, the mean bold, the min-max band."""
+    """Every agent on one axis, a colour each."""
     plt = pyplot()
     figure, axis = plt.subplots(figsize=(7, 4))
     for index, (name, folders) in enumerate(agents):
-        colour = f"C{index}"
-        curves = validation_curves(folders)
-        for episodes, sr in curves:
-            axis.plot(episodes, sr, color=colour, alpha=0.35, linewidth=0.8)
-        x, mean, low, high = seed_band(curves)
-        seeds = sum(1 for episodes, _ in curves if episodes)
-        axis.fill_between(x, low, high, color=colour, alpha=0.18, linewidth=0)
-        axis.plot(x, mean, color=colour, linewidth=2, label=f"{name}: mean of {seeds} seed(s), band min-max")
-    axis.set_xlabel("training episodes")
-    axis.set_ylabel("validation SR")
-    axis.set_ylim(0, 1)
-    axis.set_title("Validation success rate over training seeds")
-    axis.legend(frameon=False, fontsize=8)
+        draw_agent(axis, name, folders, f"C{index}")
+    label_axis(axis, "Validation success rate over training seeds")
+    figure.tight_layout()
+    return figure
+
+
+def against_figure(agents: list[tuple[str, list[Path]]], reference: str):
+    """One panel per agent other than REFERENCE, each with REFERENCE's seeds drawn in grey."""
+    named = dict(agents)
+    if reference not in named:
+        sys.exit(f"--against {reference}: no agent of that name; name one of {', '.join(named)}")
+    arms = [(name, folders) for name, folders in agents if name != reference]
+    if not arms:
+        sys.exit(f"--against {reference}: give at least one other agent")
+    plt = pyplot()
+    columns = min(2, len(arms))
+    rows = -(-len(arms) // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(5.5 * columns, 3.6 * rows), squeeze=False)
+    panels, unused = list(axes.flat)[:len(arms)], list(axes.flat)[len(arms):]
+    for index, (axis, (name, folders)) in enumerate(zip(panels, arms, strict=True)):
+        draw_agent(axis, reference, named[reference], "0.45")
+        draw_agent(axis, name, folders, f"C{index}")
+    # One SR scale for every panel, up to the highest curve (a short budget stays far below 1).
+    top = min(1.0, 1.05 * max(axis.dataLim.ymax for axis in panels))
+    for axis, (name, _) in zip(panels, arms, strict=True):
+        label_axis(axis, f"{name} against {reference}", top=top)
+    for axis in unused:
+        axis.set_visible(False)
     figure.tight_layout()
     return figure
 
 
 def main() -> None:
-    if len(sys.argv) < 3:
+    arguments = sys.argv[1:]
+    reference = None
+    if arguments[:1] == ["--against"]:
+        if len(arguments) < 2:
+            sys.exit(__doc__)
+        reference, arguments = arguments[1], arguments[2:]
+    if len(arguments) < 2:
         sys.exit(__doc__)
-    out = Path(sys.argv[1])
-    save_figure(seeds_figure([agent_seeds(argument) for argument in sys.argv[2:]]), out)
+    out = Path(arguments[0])
+    agents = [agent_seeds(argument) for argument in arguments[1:]]
+    figure = seeds_figure(agents) if reference is None else against_figure(agents, reference)
+    save_figure(figure, out)
     print(f"wrote {out}")
 
 

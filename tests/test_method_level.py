@@ -438,6 +438,32 @@ def test_plot_seeds_reads_seed_folders_and_draws(plot_seeds, tmp_path, monkeypat
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_plot_seeds_against_a_control_draws_a_panel_per_arm(plot_seeds, tmp_path, monkeypatch):
+    folders = {}
+    for arm, level in (("control", 0.2), ("feedback", 0.3), ("cost", 0.1)):
+        for seed in (1, 2):
+            logs = tmp_path / f"{arm}-s{seed}" / "logs"
+            logs.mkdir(parents=True)
+            lines = [json.dumps({"episodes": 4000 * (i + 1), "sr": level + 0.01 * i}) for i in range(3)]
+            logs.joinpath("val.jsonl").write_text("\n".join(lines) + "\n")
+        folders[arm] = f"{arm}={tmp_path / f'{arm}-s1'},{tmp_path / f'{arm}-s2'}"
+    agents = [plot_seeds.agent_seeds(folders[arm]) for arm in ("control", "feedback", "cost")]
+    figure = plot_seeds.against_figure(agents, "control")
+    panels = [axis for axis in figure.axes if axis.get_visible()]
+    assert [axis.get_title() for axis in panels] == ["feedback against control", "cost against control"]
+    # each panel: the control's 2 seeds and mean, then the arm's; one scale up to the highest curve
+    assert all(len(axis.get_lines()) == 6 for axis in panels)
+    assert all(axis.get_ylim() == pytest.approx((0, 1.05 * 0.32)) for axis in panels)
+    out = tmp_path / "levers.png"
+    monkeypatch.setattr("sys.argv", ["plot_seeds.py", "--against", "control", str(out), *folders.values()])
+    plot_seeds.main()
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit, match="no agent of that name"):
+        plot_seeds.against_figure(agents, "baseline")
+    with pytest.raises(SystemExit, match="at least one other agent"):
+        plot_seeds.against_figure(agents[:1], "control")
+
+
 def test_the_overall_row_alone_is_the_first_row_of_the_whole_comparison(runs):
     from ditaeval.evaluate.report import compare_runs
 

@@ -73,6 +73,7 @@ def test_baseline_agents_refuse_what_they_cannot_read(cache_dir, tmp_path):
 
 # -- the trainer's replay equals the collection ------------------------------------------------
 def _collected(agent: str, cache_dir: Path, inner_lr: float | None = None):
+    from ditaeval.train import rollout as rollouts_module
     from ditaeval.train import trainer
 
     config = SMOKE.with_overrides(num_envs=6, rollout_steps=20, parent_shaping=False)
@@ -84,7 +85,7 @@ def _collected(agent: str, cache_dir: Path, inner_lr: float | None = None):
     if inner_lr is not None:  # large inner steps: the adaptation visibly changes the policy
         learner.policy.config = replace(learner.policy.config, inner_lr=inner_lr)
     learner.episodes.start(learner.episodes.rows, learner.rng)
-    rollouts = [trainer.collect_rollout(setup, learner, Counters(), config, False) for _ in range(2)]
+    rollouts = [rollouts_module.collect_rollout(setup, learner, Counters(), config, False) for _ in range(2)]
     return trainer, learner, rollouts[-1]  # the second: its episodes began in the first
 
 

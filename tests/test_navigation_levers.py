@@ -31,8 +31,9 @@ from ditaeval.train.losses import entropy_coefficient
 from ditaeval.train.mirror import MIRRORED_ACTION, mirror_context, scene_actions
 from ditaeval.train.resume import load_resume
 from ditaeval.train.rewards import RewardConfig, step_rewards
+from ditaeval.train.rollout import collect_rollout
 from ditaeval.train.state import Counters, TrainOptions, build_learner, build_setup, same_config
-from ditaeval.train.trainer import collect_rollout, train
+from ditaeval.train.trainer import train
 from ditaeval.train.training_episodes import EpisodeRules, TrainingEpisodes
 from ditaeval.world.classes import CLASS_INDEX, NUM_CLASSES, max_steps_for
 from ditaeval.world.episodes import sample_episodes, valid_starts

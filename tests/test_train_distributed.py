@@ -101,8 +101,8 @@ def test_savn_trains_on_two_processes_as_on_one(cache_dir, tmp_path):
 def test_savn_columns_split_into_blocks_and_join_back(cache_dir):
     import torch
 
+    from ditaeval.train.rollout import collect_rollout
     from ditaeval.train.state import Counters, build_learner, build_setup
-    from ditaeval.train.trainer import collect_rollout
 
     options = _savn_options(cache_dir, Path("unused"))
     torch.manual_seed(0)

@@ -220,8 +220,9 @@ def test_replay_reproduces_the_collected_rollout(reference_data, cache_dir, tmp_
     distributions as recorded), so PPO's first ratio is 1 and A2C's gradient is the one
     of the collected steps."""
     from ditaeval.train.config import SMOKE
+    from ditaeval.train.rollout import collect_rollout
     from ditaeval.train.state import Counters, TrainOptions, build_learner, build_setup
-    from ditaeval.train.trainer import collect_rollout, replay
+    from ditaeval.train.trainer import replay
 
     config = SMOKE.with_overrides(train_gcn=train_gcn, rollout_steps=12)
     options = TrainOptions(agent="mjolnir-o", config=config, out=tmp_path, data_dir=reference_data,
@@ -245,8 +246,8 @@ def test_replay_reproduces_the_collected_rollout(reference_data, cache_dir, tmp_
 def test_truncation_bootstrap_adds_the_discounted_value_where_the_step_limit_cut(
         reference_data, cache_dir, tmp_path):
     from ditaeval.train.config import SMOKE
+    from ditaeval.train.rollout import collect_rollout
     from ditaeval.train.state import Counters, TrainOptions, build_learner, build_setup
-    from ditaeval.train.trainer import collect_rollout
 
     def rollout_of(bootstrap: bool):
         config = SMOKE.with_overrides(max_episode_steps=4, rollout_steps=9, bootstrap_truncated=bootstrap)

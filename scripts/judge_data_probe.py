@@ -41,10 +41,10 @@ import torch  # noqa: E402
 from judge_probe import fit_logistic  # noqa: E402  (scripts/: the same reference fit)
 
 from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.judge.network import ONE_PIXEL_AREA, ONE_PIXEL_SIDE  # noqa: E402
 from ditaeval.agents.judge.training import GO_ON, STOP  # noqa: E402
 from ditaeval.agents.mjolnir.checkpoint import load_policy  # noqa: E402
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder  # noqa: E402
-from ditaeval.agents.mjolnir.networks import ONE_PIXEL_AREA, ONE_PIXEL_SIDE  # noqa: E402
 from ditaeval.evaluate.ablate_gamma import (  # noqa: E402
     JudgeTraining,
     frozen_policy_episodes,

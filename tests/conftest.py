@@ -88,8 +88,9 @@ def tiny_checkpoints(tmp_path_factory):
     import torch
 
     from ditaeval.agents.judge.checkpoint import save_judge
+    from ditaeval.agents.judge.network import Judge, JudgeConfig
     from ditaeval.agents.mjolnir.checkpoint import save_policy
-    from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+    from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
     from ditaeval.agents.mjolnir.relations import RelationPrior
     from ditaeval.world.classes import NUM_CLASSES
 

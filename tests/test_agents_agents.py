@@ -11,9 +11,10 @@ import torch
 
 from ditaeval.agents.base import DECISION_INDEX, DECISIONS
 from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.mjolnir.checkpoint import load_policy, save_policy
 from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
 from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.agents.registry import build_agent
 from ditaeval.errors import DitaevalError

@@ -14,8 +14,9 @@ from typer.testing import CliRunner
 from ditaeval.agents.checkpoints import inspect_checkpoint, read_original_state_dict
 from ditaeval.agents.importing import import_original
 from ditaeval.agents.judge.checkpoint import load_judge, save_judge
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.mjolnir.checkpoint import load_policy, save_policy
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
 from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError

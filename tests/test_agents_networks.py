@@ -8,13 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from ditaeval.agents.judge.network import Judge, JudgeConfig, focal_loss
 from ditaeval.agents.mjolnir.detection_table import DetectionPartTable
 from ditaeval.agents.mjolnir.networks import (
-    Judge,
-    JudgeConfig,
     MjolnirConfig,
     MjolnirO,
-    focal_loss,
     invariant_linear,
     linear,
     normalize_adjacency,

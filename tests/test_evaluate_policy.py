@@ -10,9 +10,10 @@ import torch
 from typer.testing import CliRunner
 
 from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.mjolnir.checkpoint import save_policy
 from ditaeval.agents.mjolnir.embeddings import builtin_embeddings
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
 from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.agents.registry import make_agent
 from ditaeval.cli import app

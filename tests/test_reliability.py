@@ -21,8 +21,8 @@ from typer.testing import CliRunner
 
 from ditaeval.agents.checkpoints import HEADER_KEY, _metadata_sha256, read_checkpoint, tensors_sha256
 from ditaeval.agents.judge.checkpoint import save_judge
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.judge.training import judge_update
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig
 from ditaeval.cli import app
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate import runner as runner_module

@@ -154,7 +154,7 @@ def gamma_command(
     """Retrain the judge for each focal gamma.
 
     Only the judge, on cached effective states of the frozen policy; each is evaluated."""
-    from ditaeval.agents.mjolnir.networks import AREA_SCALES
+    from ditaeval.agents.judge.network import AREA_SCALES
     from ditaeval.evaluate.ablate_gamma import JudgeTraining, gamma_ablation
     from ditaeval.evaluate.cells import ablation_folder
     from ditaeval.evaluate.sweep_values import parse_values

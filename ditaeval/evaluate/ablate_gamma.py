@@ -18,10 +18,10 @@ import pandas as pd
 import torch
 
 from ditaeval.agents.judge.checkpoint import load_judge, save_judge
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.judge.training import GO_ON, STOP, JudgeBuffer, judge_update
 from ditaeval.agents.mjolnir.checkpoint import PolicyCheckpoint, load_policy
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig
 from ditaeval.agents.registry import build_agent, resolve_checkpoints
 from ditaeval.errors import DitaevalError
 from ditaeval.evaluate.cells import Cell, CellStore, progress, run_cells, spec_identities

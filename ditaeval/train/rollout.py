@@ -18,8 +18,9 @@ import torch
 import torch.nn.functional as F
 
 from ditaeval.agents.base import sample_categorical
+from ditaeval.agents.judge.network import JudgeConfig
 from ditaeval.agents.judge.training import effective_done, judge_labels
-from ditaeval.agents.mjolnir.networks import JudgeConfig, previous_action_input
+from ditaeval.agents.mjolnir.networks import previous_action_input
 from ditaeval.train.config import TrainConfig
 from ditaeval.train.forward import Groups, encode
 from ditaeval.train.mirror import mirror_context, scene_actions

@@ -15,10 +15,11 @@ import torch
 from ditaeval.agents.baselines import BASELINE_AGENTS
 from ditaeval.agents.baselines.agent import BaselineInputs, training_network
 from ditaeval.agents.baselines.networks import TargetDrivenVN
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.judge.training import JudgeBuffer
 from ditaeval.agents.mjolnir.embeddings import world_embeddings
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig, MjolnirConfig, MjolnirO
+from ditaeval.agents.mjolnir.networks import MjolnirConfig, MjolnirO
 from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.errors import DitaevalError
 from ditaeval.io import dumps_json, portable_path

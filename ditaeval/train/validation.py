@@ -17,7 +17,8 @@ import torch
 from ditaeval.agents.baselines import BASELINE_AGENTS
 from ditaeval.agents.baselines.checkpoint import BaselineCheckpoint, save_baseline
 from ditaeval.agents.baselines.networks import MjolnirR, ScenePrior, TargetDrivenVN
-from ditaeval.agents.mjolnir.networks import Judge, MjolnirO
+from ditaeval.agents.judge.network import Judge
+from ditaeval.agents.mjolnir.networks import MjolnirO
 from ditaeval.agents.mjolnir.relations import RelationPrior
 from ditaeval.agents.registry import build_agent
 from ditaeval.evaluate.rollout import evaluate_episodes

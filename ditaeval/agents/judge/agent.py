@@ -17,9 +17,10 @@ from ditaeval.agents.base import (
     StepResult,
 )
 from ditaeval.agents.judge.control import DEFAULT_THRESHOLD, JUDGE_DRAWS, fused_control
+from ditaeval.agents.judge.network import Judge
 from ditaeval.agents.mjolnir.agent import PolicyAgent, one_thread
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder
-from ditaeval.agents.mjolnir.networks import Judge, MjolnirO, weights_version
+from ditaeval.agents.mjolnir.networks import MjolnirO, weights_version
 from ditaeval.errors import DitaevalError
 from ditaeval.world.scene import DONE, Scene
 

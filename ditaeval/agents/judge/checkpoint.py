@@ -22,9 +22,9 @@ from ditaeval.agents.checkpoints import (
     require_tensors,
     write_checkpoint,
 )
+from ditaeval.agents.judge.network import Judge, JudgeConfig
 from ditaeval.agents.mjolnir.embeddings import class_list_hash, embedding_hash
 from ditaeval.agents.mjolnir.encoding import BOX_RULES
-from ditaeval.agents.mjolnir.networks import Judge, JudgeConfig
 from ditaeval.errors import DitaevalError
 from ditaeval.world.classes import NUM_CLASSES
 

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ditaeval.agents.checkpoints import non_finite_tensor
-from ditaeval.agents.mjolnir.networks import focal_loss
+from ditaeval.agents.judge.network import focal_loss
 from ditaeval.errors import DitaevalError
 
 STOP, GO_ON = 0, 1

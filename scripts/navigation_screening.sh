@@ -17,7 +17,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-declare -A SETTING=(
+declare -A SETTING=(  # each arm's `ditaeval train --set` settings, space-separated
   [feedback]="action_feedback=true"
   [horizon]="long_horizon_share=0.5"
   [symmetry]="mirror_share=0.5"
@@ -30,9 +30,10 @@ train_lever() {
   local lever=$1 seed=$2 out="runs/nav/$1-s$2"
   [ -n "${SETTING[$lever]:-}" ] || { echo "unknown lever $lever: use one of $LEVERS" >&2; exit 2; }
   if [ -f "$out/training.json" ]; then echo "$out: finished"; return; fi
-  local resume=()
+  local resume=() sets=() setting
   [ -f "$out/resume.pt" ] && resume=(--resume)
-  ditaeval train --agent mjolnir-o --preset reduced-40k --seed "$seed" --set "${SETTING[$lever]}" \
+  for setting in ${SETTING[$lever]}; do sets+=(--set "$setting"); done  # an arm of several settings
+  ditaeval train --agent mjolnir-o --preset reduced-40k --seed "$seed" "${sets[@]}" \
     --out "$out" "${resume[@]}"
 }
 

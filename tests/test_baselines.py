@@ -20,17 +20,15 @@ from ditaeval.agents.baselines.checkpoint import (
     load_baseline,
     save_baseline,
 )
-from ditaeval.agents.baselines.networks import (
+from ditaeval.agents.baselines.configs import (
     BUILTIN_FRAME_MAP,
     FrameMapSpec,
-    MjolnirR,
     MjolnirRConfig,
-    ScenePrior,
     ScenePriorConfig,
     TargetDrivenConfig,
-    TargetDrivenVN,
     frame_map_spec,
 )
+from ditaeval.agents.baselines.networks import MjolnirR, ScenePrior, TargetDrivenVN
 from ditaeval.agents.baselines.savn import Savn, SavnConfig
 from ditaeval.agents.checkpoints import inspect_checkpoint, read_checkpoint, write_checkpoint
 from ditaeval.agents.importing import import_original

@@ -28,16 +28,8 @@ import numpy as np
 import torch
 
 from ditaeval.agents.base import DECISION_INDEX, StepResult, sample_categorical
-from ditaeval.agents.baselines.networks import (
-    MjolnirR,
-    MjolnirRConfig,
-    ScenePrior,
-    ScenePriorConfig,
-    TargetDrivenConfig,
-    TargetDrivenVN,
-    frame_map_spec,
-    reads_detection,
-)
+from ditaeval.agents.baselines.configs import MjolnirRConfig, ScenePriorConfig, TargetDrivenConfig, frame_map_spec
+from ditaeval.agents.baselines.networks import MjolnirR, ScenePrior, TargetDrivenVN, reads_detection
 from ditaeval.agents.baselines.savn import Savn, SavnConfig, SavnEpisodes, SavnRows
 from ditaeval.agents.mjolnir.encoding import ObservationEncoder
 from ditaeval.agents.mjolnir.networks import pad_rows

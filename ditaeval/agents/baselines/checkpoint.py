@@ -27,16 +27,8 @@ import numpy as np
 import torch
 
 from ditaeval.agents.baselines import BASELINE_AGENTS
-from ditaeval.agents.baselines.networks import (
-    FrameMapSpec,
-    MjolnirR,
-    MjolnirRConfig,
-    ScenePrior,
-    ScenePriorConfig,
-    TargetDrivenConfig,
-    TargetDrivenVN,
-    reads_detection,
-)
+from ditaeval.agents.baselines.configs import FrameMapSpec, MjolnirRConfig, ScenePriorConfig, TargetDrivenConfig
+from ditaeval.agents.baselines.networks import MjolnirR, ScenePrior, TargetDrivenVN, reads_detection
 from ditaeval.agents.baselines.savn import Savn, SavnConfig
 from ditaeval.agents.checkpoints import (
     caller_sections,

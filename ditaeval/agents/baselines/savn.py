@@ -31,7 +31,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.func import functional_call, vmap
 
-from ditaeval.agents.baselines.networks import DictConfig, Hidden, StepOutput, TargetDrivenConfig, TargetDrivenVN
+from ditaeval.agents.baselines.configs import DictConfig, TargetDrivenConfig
+from ditaeval.agents.baselines.networks import Hidden, StepOutput, TargetDrivenVN
 
 EpisodeWeights = dict[str, torch.Tensor]  # parameter name -> [B, *parameter shape]
 

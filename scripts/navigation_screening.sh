@@ -30,9 +30,10 @@ train_lever() {
   local lever=$1 seed=$2 out="runs/nav/$1-s$2"
   [ -n "${SETTING[$lever]:-}" ] || { echo "unknown lever $lever: use one of $LEVERS" >&2; exit 2; }
   if [ -f "$out/training.json" ]; then echo "$out: finished"; return; fi
-  local resume=() sets=() setting
+  local resume=() sets=() setting settings
   [ -f "$out/resume.pt" ] && resume=(--resume)
-  for setting in ${SETTING[$lever]}; do sets+=(--set "$setting"); done  # an arm of several settings
+  read -ra settings <<< "${SETTING[$lever]}"  # an arm of several settings
+  for setting in "${settings[@]}"; do sets+=(--set "$setting"); done
   ditaeval train --agent mjolnir-o --preset reduced-40k --seed "$seed" "${sets[@]}" \
     --out "$out" "${resume[@]}"
 }

@@ -50,18 +50,25 @@ def agent_seeds(argument: str) -> tuple[str, list[Path]]:
 def seed_band(curves: list[Curve]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """x, mean, low, high (float [P] each): the seeds' SR at the first curve's episodes within
     the range every curve covers (linear interpolation), their mean, minimum and maximum.
+
+    Seeds validate a few episodes apart (a validation follows the update that passes its
+    episode count), so the range reaches half a validation interval past where the curves
+    overlap, each curve held at its end value there: the first and last validations stay in.
     Curves without a validation are left out; empty arrays when nothing overlaps."""
     drawn = [(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)) for x, y in curves if x]
     if not drawn:
         return (np.empty(0),) * 4
-    start, end = max(x[0] for x, _ in drawn), min(x[-1] for x, _ in drawn)
-    grid = drawn[0][0][(drawn[0][0] >= start) & (drawn[0][0] <= end)]
+    first = drawn[0][0]
+    slack = float(np.median(np.diff(first))) / 2 if len(first) > 1 else 0.0
+    start, end = max(x[0] for x, _ in drawn) - slack, min(x[-1] for x, _ in drawn) + slack
+    grid = first[(first >= start) & (first <= end)]
     values = np.stack([np.interp(grid, x, y) for x, y in drawn])  # [seeds, P]
     return grid, values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
 
-def draw_agent(axis, name: str, folders: list[Path], colour: str) -> None:
-    """One agent on AXIS: every seed's validation SR thin, the mean bold, the min-max band."""
+def draw_agent(axis, name: str, folders: list[Path], colour: str) -> float:
+    """One agent on AXIS: every seed's validation SR thin, the mean bold, the min-max band.
+    Returns the highest SR drawn (0 without a validation)."""
     curves = validation_curves(folders)
     for episodes, sr in curves:
         axis.plot(episodes, sr, color=colour, alpha=0.35, linewidth=0.8)
@@ -69,6 +76,7 @@ def draw_agent(axis, name: str, folders: list[Path], colour: str) -> None:
     seeds = sum(1 for episodes, _ in curves if episodes)
     axis.fill_between(x, low, high, color=colour, alpha=0.18, linewidth=0)
     axis.plot(x, mean, color=colour, linewidth=2, label=f"{name}: mean of {seeds} seed(s), band min-max")
+    return max((max(sr) for _, sr in curves if sr), default=0.0)
 
 
 def label_axis(axis, title: str, top: float = 1.0) -> None:
@@ -94,6 +102,8 @@ def seeds_figure(agents: list[tuple[str, list[Path]]]):
 def against_figure(agents: list[tuple[str, list[Path]]], reference: str):
     """One panel per agent other than REFERENCE, each with REFERENCE's seeds drawn in grey."""
     named = dict(agents)
+    if len(named) < len(agents):
+        sys.exit("--against: two agents of the same name; give each NAME= once")
     if reference not in named:
         sys.exit(f"--against {reference}: no agent of that name; name one of {', '.join(named)}")
     arms = [(name, folders) for name, folders in agents if name != reference]
@@ -104,11 +114,12 @@ def against_figure(agents: list[tuple[str, list[Path]]], reference: str):
     rows = -(-len(arms) // columns)
     figure, axes = plt.subplots(rows, columns, figsize=(5.5 * columns, 3.6 * rows), squeeze=False)
     panels, unused = list(axes.flat)[:len(arms)], list(axes.flat)[len(arms):]
+    highest = 0.0
     for index, (axis, (name, folders)) in enumerate(zip(panels, arms, strict=True)):
-        draw_agent(axis, reference, named[reference], "0.45")
-        draw_agent(axis, name, folders, f"C{index}")
+        highest = max(highest, draw_agent(axis, reference, named[reference], "0.45"),
+                      draw_agent(axis, name, folders, f"C{index}"))
     # One SR scale for every panel, up to the highest curve (a short budget stays far below 1).
-    top = min(1.0, 1.05 * max(axis.dataLim.ymax for axis in panels))
+    top = min(1.0, max(0.05, 1.05 * highest))
     for axis, (name, _) in zip(panels, arms, strict=True):
         label_axis(axis, f"{name} against {reference}", top=top)
     for axis in unused:

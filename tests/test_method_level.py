@@ -412,12 +412,20 @@ def plot_seeds():
 
 
 def test_seed_band_interpolates_onto_the_shared_range(plot_seeds):
-    curves = [([100, 200, 300, 400], [0.1, 0.2, 0.3, 0.4]), ([150, 350], [0.3, 0.5]), ([], [])]
+    curves = [([100, 200, 300, 400, 500], [0.1, 0.2, 0.3, 0.4, 0.5]), ([160, 340], [0.3, 0.5]), ([], [])]
     x, mean, low, high = plot_seeds.seed_band(curves)
-    assert x.tolist() == [200, 300]  # where both curves with validations are defined
-    # the second curve at 200 and 300: 0.3 + 0.2 * 50 / 200 = 0.35 and 0.3 + 0.2 * 150 / 200 = 0.45
-    assert mean.tolist() == pytest.approx([(0.2 + 0.35) / 2, (0.3 + 0.45) / 2])
-    assert low.tolist() == pytest.approx([0.2, 0.3]) and high.tolist() == pytest.approx([0.35, 0.45])
+    # where both curves with validations are defined, 160..340, and half an interval (50) beyond:
+    # 100 is 60 before the second curve's first validation, so it stays out; 200 and 300 are in
+    assert x.tolist() == [200, 300]
+    # the second curve at 200 and 300: 0.3 + 0.2 * 40 / 180 and 0.3 + 0.2 * 140 / 180
+    second = [0.3 + 0.2 * 40 / 180, 0.3 + 0.2 * 140 / 180]
+    assert mean.tolist() == pytest.approx([(0.2 + second[0]) / 2, (0.3 + second[1]) / 2])
+    assert low.tolist() == pytest.approx([0.2, 0.3]) and high.tolist() == pytest.approx(second)
+    # seeds a few episodes apart keep their first and last validations, the later seed held there
+    apart = [([4006, 8010, 12001], [0.1, 0.2, 0.3]), ([4072, 8050, 11990], [0.3, 0.4, 0.5])]
+    x, mean, _, _ = plot_seeds.seed_band(apart)
+    assert x.tolist() == [4006, 8010, 12001]
+    assert mean.tolist()[0] == pytest.approx((0.1 + 0.3) / 2) and mean.tolist()[-1] == pytest.approx((0.3 + 0.5) / 2)
     assert all(len(part) == 0 for part in plot_seeds.seed_band([([], [])]))
 
 
@@ -458,6 +466,8 @@ def test_plot_seeds_against_a_control_draws_a_panel_per_arm(plot_seeds, tmp_path
     monkeypatch.setattr("sys.argv", ["plot_seeds.py", "--against", "control", str(out), *folders.values()])
     plot_seeds.main()
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit, match="same name"):
+        plot_seeds.against_figure([*agents, agents[1]], "control")
     with pytest.raises(SystemExit, match="no agent of that name"):
         plot_seeds.against_figure(agents, "baseline")
     with pytest.raises(SystemExit, match="at least one other agent"):

@@ -83,7 +83,7 @@ class TrainConfig:
     judge_positive_reward: float = 4.0  # a Done step with reward >= this is "stop"
     judge_joint_fraction: float = PAPER_JOINT_FRACTION  # then the judge is frozen
     focal_gamma: float = 0.7
-    judge_area_scale: str = "linear"  # log: the judge sees standardised log box area (networks.py)
+    judge_area_scale: str = "linear"  # log: the judge sees standardised log box area (agents/judge/network.py)
     judge_box_geometry: bool = False  # True: and the box's width, height, bottom edge and the horizon
     # -- validation and checkpoints --------------------------------------------------------
     val_interval_episodes: int = 100_000  # validate and checkpoint this often

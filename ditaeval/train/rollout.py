@@ -58,7 +58,7 @@ class Rollout:
     finished_returns: list[float] = field(default_factory=list)
     finished_success: list[bool] = field(default_factory=list)
     finished_lengths: list[int] = field(default_factory=list)
-    judge_samples: list[tuple[np.ndarray, np.ndarray, int]] = field(default_factory=list)
+    judge_samples: list[tuple[np.ndarray, np.ndarray, int, int]] = field(default_factory=list)
 
 
 @torch.no_grad()

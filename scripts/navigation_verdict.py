@@ -46,7 +46,7 @@ def verdict_rows(items: list[dict]) -> list[list[str]]:
     return [[item["lever"], str(len(item["paired"])),
              "; ".join(signed_interval(row["d_sr"]["difference"], row["d_sr"]["low"], row["d_sr"]["high"])
                        for row in item["paired"]) or "-",
-             " ".join(p_value(row["holm_p"]) for row in item["paired"]) or "-", verdict[item["beats"]]]
+             "; ".join(p_value(row["holm_p"]) for row in item["paired"]) or "-", verdict[item["beats"]]]
             for item in items]
 
 

@@ -134,7 +134,7 @@ def test_the_navigation_verdict_applies_the_screening_rule(tmp_path):
     assert list(rows) == ["better", "mixed", "single"]
     # better: 16 of 16 and 15 of 16 against 0 and 1 of 16 (McNemar 2 / 2^16 and 2 / 2^14 before Holm)
     assert rows["better"][1] == "2" and rows["better"][2].startswith("+100.0 [") and rows["better"][4] == "yes"
-    assert "; +87.5 [" in rows["better"][2]
+    assert "; +87.5 [" in rows["better"][2] and rows["better"][3].count("; ") == 1  # one p per seed
     assert rows["mixed"][4] == "no" and "; -6.2 [" in rows["mixed"][2]
     assert rows["single"][1] == "1" and rows["single"][2].startswith("+100.0 [") and rows["single"][4] == "not yet"
     usage = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)

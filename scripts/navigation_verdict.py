@@ -7,8 +7,9 @@ oracle-stop SR is above the control's of the same seed and the paired McNemar te
 at 0.05 after Holm's adjustment. The JSON is ``ditaeval table --method ARM=... --against
 control``'s: each arm's run k paired with the control's run k (``rows``: ``d_sr``,
 ``holm_p``). Prints one markdown row per lever: the seeds paired, the SR difference per
-seed with its interval, the Holm p per seed, and the verdict ("not yet" until every seed
-is paired).
+seed with its interval, the Holm p per seed, and the verdict: "no" as soon as one paired
+seed fails (the rule asks every seed to pass, so the seeds still to come cannot change it),
+"yes" when all SEEDS pass, "not yet" while those paired pass and seeds are missing.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ ALPHA = 0.05
 def verdicts(table: dict, seeds: int = 2) -> list[dict]:
     """One item per arm other than ``table["against"]``, in the table's order: its paired rows'
     SR differences and Holm p-values, and ``beats``: True, False, or None (fewer than
-    ``seeds`` pairs)."""
+    ``seeds`` pairs, each of them passing)."""
     arms: dict[str, list[dict]] = {}
     for row in table["rows"]:
         if row["method"] != table["against"]:
@@ -37,7 +38,8 @@ def verdicts(table: dict, seeds: int = 2) -> list[dict]:
     for arm, rows in arms.items():
         paired = [row for row in rows if row.get("against_run")]
         passes = all(row["d_sr"]["difference"] > 0 and row["holm_p"] < ALPHA for row in paired)
-        items.append({"lever": arm, "paired": paired, "beats": passes if len(paired) >= seeds else None})
+        beats = passes if not passes or len(paired) >= seeds else None
+        items.append({"lever": arm, "paired": paired, "beats": beats})
     return items
 
 

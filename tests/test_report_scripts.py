@@ -112,13 +112,14 @@ def test_the_readme_shows_the_seed_reports_method_tables():
 
 def test_the_navigation_verdict_applies_the_screening_rule(tmp_path):
     """Both seeds above the control with Holm p < 0.05: yes; one seed below: no; one seed
-    paired of two: not yet. The table is `ditaeval table --method`'s JSON of synthetic runs."""
+    paired of two: not yet if it passes, no if it fails (the second cannot rescue it). The table is `ditaeval table --method`'s JSON of synthetic runs."""
     from typer.testing import CliRunner
 
     from ditaeval.cli import app
 
     designs = {"control": [[0, 0, 0, 0], [1, 0, 0, 0]], "better": [[4, 4, 4, 4], [4, 4, 3, 4]],
-               "mixed": [[4, 4, 4, 4], [0, 0, 0, 0]], "single": [[4, 4, 4, 4]]}
+               "mixed": [[4, 4, 4, 4], [0, 0, 0, 0]], "single": [[4, 4, 4, 4]],
+               "single-even": [[0, 0, 0, 0]]}
     methods = []
     for arm, seeds in designs.items():
         folders = [write_run(tmp_path / f"{arm}-s{k + 1}", scene_records(wins, "mjolnir-o"), f"{arm}-{k}")
@@ -131,11 +132,12 @@ def test_the_navigation_verdict_applies_the_screening_rule(tmp_path):
                              text=True, check=True).stdout
     rows = {cells[0]: cells for cells in ([c.strip() for c in line.strip("|").split("|")]
                                           for line in printed.splitlines()[2:])}
-    assert list(rows) == ["better", "mixed", "single"]
+    assert list(rows) == ["better", "mixed", "single", "single-even"]
     # better: 16 of 16 and 15 of 16 against 0 and 1 of 16 (McNemar 2 / 2^16 and 2 / 2^14 before Holm)
     assert rows["better"][1] == "2" and rows["better"][2].startswith("+100.0 [") and rows["better"][4] == "yes"
     assert "; +87.5 [" in rows["better"][2] and rows["better"][3].count("; ") == 1  # one p per seed
     assert rows["mixed"][4] == "no" and "; -6.2 [" in rows["mixed"][2]
     assert rows["single"][1] == "1" and rows["single"][2].startswith("+100.0 [") and rows["single"][4] == "not yet"
+    assert rows["single-even"][1] == "1" and rows["single-even"][2].startswith("+0.0 [") and rows["single-even"][4] == "no"
     usage = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
     assert usage.returncode != 0 and "navigation_verdict.py" in usage.stderr

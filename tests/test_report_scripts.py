@@ -112,7 +112,8 @@ def test_the_readme_shows_the_seed_reports_method_tables():
 
 def test_the_navigation_verdict_applies_the_screening_rule(tmp_path):
     """Both seeds above the control with Holm p < 0.05: yes; one seed below: no; one seed
-    paired of two: not yet if it passes, no if it fails (the second cannot rescue it). The table is `ditaeval table --method`'s JSON of synthetic runs."""
+    paired of two: not yet if it passes, no if it fails (the second cannot rescue it). The
+    table is `ditaeval table --method`'s JSON of synthetic runs."""
     from typer.testing import CliRunner
 
     from ditaeval.cli import app
@@ -138,6 +139,7 @@ def test_the_navigation_verdict_applies_the_screening_rule(tmp_path):
     assert "; +87.5 [" in rows["better"][2] and rows["better"][3].count("; ") == 1  # one p per seed
     assert rows["mixed"][4] == "no" and "; -6.2 [" in rows["mixed"][2]
     assert rows["single"][1] == "1" and rows["single"][2].startswith("+100.0 [") and rows["single"][4] == "not yet"
-    assert rows["single-even"][1] == "1" and rows["single-even"][2].startswith("+0.0 [") and rows["single-even"][4] == "no"
+    even = rows["single-even"]
+    assert even[1] == "1" and even[2].startswith("+0.0 [") and even[4] == "no"
     usage = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
     assert usage.returncode != 0 and "navigation_verdict.py" in usage.stderr

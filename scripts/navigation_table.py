@@ -33,18 +33,32 @@ def run_folders(text: str) -> tuple[Path, Path]:
     return (Path(own), Path(oracle)) if comma else (Path(text) / "own", Path(text) / "oracle")
 
 
+def failure_measures(folder: Path) -> dict:
+    """From a run's ``ditaeval failures`` files: ``failures`` and ``stuck`` (how many of them
+    are stuck on an obstacle), and over every step of its episodes ``blocked_move_share``,
+    ``rotate_left_of_turns`` and ``distinct_states_per_step`` (fractions; states per step)."""
+    counts = pd.read_csv(folder / "failure_counts.csv")
+    overall = counts[counts["room"] == "all"].set_index("category")["count"]
+    mix = pd.read_csv(folder / "action_mix.csv")
+    every_step = mix[(mix["group"] == "all") & (mix["scope"] == "all_steps")].iloc[0]
+    return {"failures": int(overall.sum()), "stuck": int(overall.get("stuck_on_obstacle", 0)),
+            **{name: float(every_step[name])
+               for name in ("blocked_move_share", "rotate_left_of_turns", "distinct_states_per_step")}}
+
+
+def stuck_share(measures: dict) -> str:
+    """``75.9 (221 of 291)``: the stuck share of the failures, with the counts."""
+    failures, stuck = measures["failures"], measures["stuck"]
+    return f"{percent(stuck / failures if failures else None)} ({stuck} of {failures})"
+
+
 def row(name: str, own_folder: Path, oracle_folder: Path) -> list[str]:
     own = read_summary(load_run(own_folder))["all"]
     oracle = read_summary(load_run(oracle_folder))["all"]
-    counts = pd.read_csv(oracle_folder / "failure_counts.csv")
-    overall = counts[counts["room"] == "all"].set_index("category")["count"]
-    failures, stuck = int(overall.sum()), int(overall.get("stuck_on_obstacle", 0))
-    mix = pd.read_csv(oracle_folder / "action_mix.csv")
-    every_step = mix[(mix["group"] == "all") & (mix["scope"] == "all_steps")].iloc[0]
-    return [name, percent(own["sr"]), percent(own["spl"]), percent(oracle["sr"]),
-            f"{percent(stuck / failures if failures else None)} ({stuck} of {failures})",
-            percent(every_step["blocked_move_share"]), percent(every_step["rotate_left_of_turns"]),
-            f"{every_step['distinct_states_per_step']:.2f}"]
+    measures = failure_measures(oracle_folder)
+    return [name, percent(own["sr"]), percent(own["spl"]), percent(oracle["sr"]), stuck_share(measures),
+            percent(measures["blocked_move_share"]), percent(measures["rotate_left_of_turns"]),
+            f"{measures['distinct_states_per_step']:.2f}"]
 
 
 def main() -> None:

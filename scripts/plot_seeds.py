@@ -75,7 +75,8 @@ def draw_agent(axis, name: str, folders: list[Path], colour: str) -> float:
     x, mean, low, high = seed_band(curves)
     seeds = sum(1 for episodes, _ in curves if episodes)
     axis.fill_between(x, low, high, color=colour, alpha=0.18, linewidth=0)
-    axis.plot(x, mean, color=colour, linewidth=2, label=f"{name}: mean of {seeds} seed(s), band min-max")
+    axis.plot(x, mean, color=colour, linewidth=2,
+              label=f"{name}: mean of {seeds} seeds, band min-max" if seeds > 1 else f"{name}: one seed")
     return max((max(sr) for _, sr in curves if sr), default=0.0)
 
 

@@ -1,6 +1,7 @@
 """The report scripts' tables: scripts/navigation_table.py (one row per training of the
 navigation screening, from the agent's own run, its oracle-stop run and the latter's
-`ditaeval failures` files), scripts/navigation_verdict.py (the screening's rule over
+`ditaeval failures` files), scripts/navigation_goal.py (the study's goal checked on runs),
+scripts/navigation_verdict.py (the screening's rule over
 `ditaeval table --method`'s JSON) and scripts/seed_trainings.py (how each training seed was
 made, from training.json); and that README's tables over training seeds are reports/seeds/'s.
 
@@ -72,6 +73,29 @@ def test_the_script_prints_one_markdown_row_per_training(tmp_path):
     assert lines[2].startswith("| a | 100.0 | 75.0 | 100.0 |") and lines[3].startswith("| b | 0.0 | 0.0 | 6.2 |")
     usage = subprocess.run([sys.executable, str(SCRIPT), "no-equals-sign"], capture_output=True, text=True)
     assert usage.returncode != 0 and "NAME=FOLDER" in usage.stderr
+
+
+def test_the_navigation_goal_reads_each_goal_off_the_runs(tmp_path):
+    """scripts/navigation_goal.py: SR and SPL against their targets, the stuck share against
+    half of the shipped run's, and each turn's share of the turns."""
+    lever = write_training(tmp_path / "lever", [0, 0, 0, 0], [4, 4, 4, 2]) / "oracle"  # SR 87.5
+    pd.DataFrame([{"agent": "mjolnir-o+oracle-stop", "room": "all", "category": category, "count": count,
+                   "share": 0.0} for category, count in (("stuck_on_obstacle", 1), ("wandering", 3))]
+                 ).to_csv(lever / "failure_counts.csv", index=False)  # stuck 1 of 4
+    agent = write_training(tmp_path / "agent", [0, 0, 0, 0], [4, 2, 2, 2]) / "oracle"  # SR 62.5, SPL 46.9
+    shipped = write_training(tmp_path / "shipped", [0, 0, 0, 0], [0, 0, 0, 0]) / "oracle"  # stuck 3 of 4
+    script = ROOT / "scripts" / "navigation_goal.py"
+    printed = subprocess.run([sys.executable, str(script), str(lever), str(agent), str(shipped)],
+                             capture_output=True, text=True, check=True).stdout
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in printed.splitlines()[2:]]
+    assert [row[1:] for row in rows] == [
+        ["SR >= 80.0", rows[0][2], "yes"], ["SR >= 70.0", rows[1][2], "no"], ["SPL >= 25.0", rows[2][2], "yes"],
+        ["stuck share of the failures <= 37.5 (half of the shipped 75.0 (3 of 4))", "25.0 (1 of 4)", "yes"],
+        ["each turn >= 10.0 of the turns", "RotateLeft 12.5", "yes"],
+        ["each turn >= 10.0 of the turns", "RotateLeft 12.5", "yes"]]
+    assert rows[0][2].startswith("87.5 [") and rows[1][2].startswith("62.5 [") and rows[2][2].startswith("46.9 [")
+    usage = subprocess.run([sys.executable, str(script), str(lever)], capture_output=True, text=True)
+    assert usage.returncode != 0 and "navigation_goal.py" in usage.stderr
 
 
 @pytest.mark.slow

@@ -4,7 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 baselines="tdvn scene-prior savn mjolnir-r"
-for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita servo $baselines; do
+# Not in the paper: the paper agents trained with the navigation lever that passed its
+# screening (reports/navigation/).
+levers="mjolnir-o+horizon dita+horizon mjolnir-o+horizon+oracle-stop"
+for agent in random oracle mjolnir-o mjolnir-o+oracle-stop dita servo $baselines $levers; do
   ditaeval run --split test --agent "$agent" --out "runs/$agent-test-s0" --resume
 done
 for agent in $baselines; do
@@ -13,7 +16,8 @@ done
 # Table 1: every method, the hand-coded reference and the oracle bounds, each paired against
 # DITA; and against random (each baseline must beat it).
 table_runs=""
-for agent in random tdvn scene-prior savn mjolnir-r mjolnir-o dita servo mjolnir-o+oracle-stop oracle; do
+for agent in random tdvn scene-prior savn mjolnir-r mjolnir-o dita mjolnir-o+horizon dita+horizon servo \
+    mjolnir-o+oracle-stop mjolnir-o+horizon+oracle-stop oracle; do
   table_runs="$table_runs runs/$agent-test-s0"
 done
 ditaeval table $table_runs --against runs/dita-test-s0 --out reports/table1.md
@@ -32,10 +36,13 @@ ditaeval report runs/mjolnir-o-test-s0 --out reports/mjolnir-o-test
 ditaeval report runs/mjolnir-o+oracle-stop-test-s0 --out reports/mjolnir-o+oracle-stop-test
 ditaeval report runs/random-test-s0 --out reports/random-test
 ditaeval report runs/servo-test-s0 --out reports/servo-test
+for agent in $levers; do
+  ditaeval report "runs/$agent-test-s0" --out "reports/$agent-test"
+done
 ditaeval compare runs/mjolnir-o-test-s0 runs/dita-test-s0 --out reports/compare-dita-vs-mjolnir-o.md
 ditaeval compare runs/dita-test-s0 runs/servo-test-s0 --out reports/compare-servo-vs-dita.md
 # With the oracle stop, what is left is navigation: why those episodes fail.
-for agent in dita mjolnir-o mjolnir-o+oracle-stop $baselines; do
+for agent in dita mjolnir-o mjolnir-o+oracle-stop $baselines $levers; do
   ditaeval failures "runs/$agent-test-s0"
   mkdir -p "reports/failures/$agent"
   cp runs/$agent-test-s0/failure* runs/$agent-test-s0/action_mix.csv "reports/failures/$agent/"

@@ -4,6 +4,7 @@
 #
 #   scripts/navigation_screening.sh train LEVER SEED   one training (resumes an interrupted one)
 #   scripts/navigation_screening.sh readout            every finished training's test runs and tables
+#   scripts/navigation_screening.sh goal               the full-budget lever agents against the shipped ones
 #
 # The control of seed K is the kept checkpoint of runs/seeds/mjolnir-o/seed-K (the `reduced`
 # training of issue 29) at its 40k validation, copied to runs/nav/control-sK/: the checkpoint
@@ -107,8 +108,58 @@ trainings() {
   python scripts/seed_trainings.py "${folders[@]}" > reports/navigation/trainings.md
 }
 
+# The lever that passed, trained at the full budget (the agents mjolnir-o+horizon and
+# dita+horizon, checkpoints/*+horizon/), against the shipped paper agents on the same test
+# episodes: the table's rows (a DITA policy's oracle stop: mjolnir-o+oracle-stop over its
+# policy), each pair compared (McNemar) and the goal checked (scripts/navigation_goal.py).
+goal() {
+  local agent rows=()
+  for agent in mjolnir-o mjolnir-o+oracle-stop dita mjolnir-o+horizon mjolnir-o+horizon+oracle-stop dita+horizon; do
+    ditaeval run --split test --agent "$agent" --out "runs/$agent-test-s0" --resume
+  done
+  for agent in dita dita+horizon; do
+    ditaeval run --split test --agent mjolnir-o+oracle-stop --policy "checkpoints/$agent/policy.safetensors" \
+      --out "runs/nav-test/oracle/$agent" --resume
+    failures_of "runs/nav-test/oracle/$agent"
+  done
+  for agent in mjolnir-o+oracle-stop mjolnir-o+horizon+oracle-stop dita+horizon; do failures_of "runs/$agent-test-s0"; done
+  rows=("MJOLNIR-o (shipped)=runs/mjolnir-o-test-s0,runs/mjolnir-o+oracle-stop-test-s0"
+        "MJOLNIR-o + horizon=runs/mjolnir-o+horizon-test-s0,runs/mjolnir-o+horizon+oracle-stop-test-s0"
+        "DITA (shipped)=runs/dita-test-s0,runs/nav-test/oracle/dita"
+        "DITA + horizon=runs/dita+horizon-test-s0,runs/nav-test/oracle/dita+horizon")
+  python scripts/navigation_table.py "${rows[@]}" > reports/navigation/full-budget.md
+  ditaeval compare runs/mjolnir-o-test-s0 runs/mjolnir-o+horizon-test-s0 --out reports/navigation/compare-mjolnir-o.md
+  ditaeval compare runs/mjolnir-o+oracle-stop-test-s0 runs/mjolnir-o+horizon+oracle-stop-test-s0 \
+    --out reports/navigation/compare-mjolnir-o+oracle-stop.md
+  ditaeval compare runs/dita-test-s0 runs/dita+horizon-test-s0 --out reports/navigation/compare-dita.md
+  # The lever's seed 0 beside the paper agents' three seeds (scripts/seed_reports.sh's runs).
+  local seed judge methods=()
+  for agent in mjolnir-o dita; do
+    for seed in 1 2; do
+      judge=()
+      [ "$agent" = dita ] && judge=(--judge "checkpoints/seeds/dita/seed-$seed/judge.safetensors")
+      ditaeval run --split test --agent "$agent" --policy "checkpoints/seeds/$agent/seed-$seed/policy.safetensors" \
+        "${judge[@]}" --out "runs/$agent-test-s$seed" --resume
+    done
+  done
+  for agent in mjolnir-o dita; do
+    methods+=(--method "$agent=runs/$agent-test-s0,runs/$agent-test-s1,runs/$agent-test-s2"
+              --method "$agent+horizon=runs/$agent+horizon-test-s0")
+  done
+  ditaeval table "${methods[@]}" --out reports/navigation/full-budget-seeds.md
+  python scripts/navigation_goal.py runs/mjolnir-o+horizon+oracle-stop-test-s0 runs/dita+horizon-test-s0 \
+    runs/mjolnir-o+oracle-stop-test-s0 > reports/navigation/goal.md
+  # Validation SR over training: the lever's seed 0 against the paper agent's three seeds.
+  python scripts/plot_seeds.py reports/navigation/full_budget_val_sr.png \
+    "MJOLNIR-o=checkpoints/mjolnir-o,checkpoints/seeds/mjolnir-o/seed-1,checkpoints/seeds/mjolnir-o/seed-2" \
+    "MJOLNIR-o + horizon=checkpoints/mjolnir-o+horizon" \
+    "DITA=checkpoints/dita,checkpoints/seeds/dita/seed-1,checkpoints/seeds/dita/seed-2" \
+    "DITA + horizon=checkpoints/dita+horizon"
+}
+
 case "${1:-}" in
   train) train_lever "$2" "$3" ;;
   readout) readout ;;
-  *) sed -n 2,12p "$0"; exit 2 ;;
+  goal) goal ;;
+  *) sed -n 2,13p "$0"; exit 2 ;;
 esac

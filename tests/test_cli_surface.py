@@ -12,6 +12,7 @@ import typer
 from cli_checks import one_line_error
 from typer.testing import CliRunner
 
+from ditaeval.agents import registry
 from ditaeval.agents.checkpoints import read_checkpoint
 from ditaeval.cli import app
 from ditaeval.train import commands as train_commands
@@ -19,7 +20,7 @@ from ditaeval.train import distributed
 from ditaeval.train.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = ("dita", "mjolnir-o", "tdvn", "scene-prior", "savn", "mjolnir-r")
+SHIPPED = ("dita", "mjolnir-o", "tdvn", "scene-prior", "savn", "mjolnir-r", "mjolnir-o+horizon", "dita+horizon")
 runner = CliRunner()
 
 
@@ -74,7 +75,7 @@ def test_every_shipped_checkpoint_records_a_ditaeval_train_command_that_gives_it
         recorded_command = read_checkpoint(weights)[1]["training"]["command"]
         assert not any(word.startswith("/") for word in shlex.split(recorded_command)), (weights, recorded_command)
     options = _parsed_training(monkeypatch, words[1:])
-    assert options.agent == agent and options.seed == training["seed"]
+    assert options.agent == registry.paper_agent(agent) and options.seed == training["seed"]
     recorded = dict(training["config"])
     made = options.config.to_json()
     # reduced-72k was named reduced when the baselines were trained (their command_note).

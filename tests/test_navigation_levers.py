@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from ditaeval.agents import registry
 from ditaeval.agents.checkpoints import tensors_sha256
 from ditaeval.agents.mjolnir.agent import PolicyAgent
 from ditaeval.agents.mjolnir.checkpoint import load_policy, save_policy
@@ -460,3 +461,45 @@ def test_two_processes_train_the_levers_as_one(tiny_data, cache_dir, tmp_path):
     for name in ("policy.safetensors", "judge.safetensors"):
         weights_one, weights_two = load_file(one / name), load_file(two / name)
         assert all((tensor - weights_two[key]).abs().max() <= 1e-5 for key, tensor in weights_one.items())
+
+
+@pytest.mark.parametrize("lever_agent", list(registry.LEVER_AGENTS))
+def test_a_lever_agent_runs_as_its_paper_agent_under_its_own_name(tmp_path, tiny_data, tiny_checkpoints,
+                                                                  lever_agent):
+    """`--agent dita+horizon` is `--agent dita` with another checkpoint: the same records byte for
+    byte but for the agent's name, which the records, the tables and the viewer show."""
+    from typer.testing import CliRunner
+
+    from ditaeval.cli import app
+
+    given = {"policy": tiny_checkpoints["policy-largest"], "judge": tiny_checkpoints["judge"]}
+    extra = [item for kind in registry.DEFAULT_CHECKPOINTS[lever_agent] for item in (f"--{kind}", str(given[kind]))]
+    records = {}
+    for agent in (registry.paper_agent(lever_agent), lever_agent):
+        out = tmp_path / agent
+        result = CliRunner().invoke(app, ["run", "--split", "test", "--agent", agent, "--data-dir", str(tiny_data),
+                                          "--per-scene", "6", "--out", str(out), *extra])
+        assert result.exit_code == 0, result.output
+        records[agent] = read_jsonl(out / "episodes.jsonl")
+    paper, lever = records[registry.paper_agent(lever_agent)], records[lever_agent]
+    assert len(lever) == 6 and {record["agent"] for record in lever} == {lever_agent}
+    assert [{**record, "agent": lever_agent} for record in paper] == lever
+    summary = json.loads((tmp_path / lever_agent / "summary.json").read_text())
+    assert summary["agent"] == lever_agent
+
+
+def test_a_lever_agent_without_its_checkpoint_says_how_to_train_it(tmp_path, monkeypatch):
+    from cli_checks import one_line_error
+    from typer.testing import CliRunner
+
+    from ditaeval.cli import app
+
+    monkeypatch.setattr(registry, "checkpoint_roots", lambda: [tmp_path / "checkpoints"])
+    for agent, folder, files in (("dita+horizon", "dita+horizon", "policy.safetensors"),
+                                 ("mjolnir-o+horizon+oracle-stop", "mjolnir-o+horizon", "policy.safetensors")):
+        result = CliRunner().invoke(app, ["run", "--split", "test", "--agent", agent, "--out", str(tmp_path / "x")])
+        paper = registry.paper_agent(agent).removesuffix("+oracle-stop")
+        one_line_error(result, f"checkpoints/{folder}/{files}",
+                       f"ditaeval train --agent {paper} --preset reduced --set long_horizon_share=0.5 "
+                       f"--out checkpoints/{folder}")
+    assert not (tmp_path / "x").exists()

@@ -5,7 +5,8 @@ Torch-free on purpose: commands check an agent name and resolve its checkpoint f
 before anything heavy is imported; ``make_agent`` / ``build_agent`` import the agent's
 family (``mjolnir/``, ``judge/``, ``baselines/``, ``servo/``) only when it is made. A new
 agent lives in its family's folder and takes one line here (its name, its checkpoints)
-and one branch of ``build_agent``.
+and one branch of ``build_agent``; a paper agent trained another way takes one line of
+``LEVER_AGENTS``.
 """
 
 from __future__ import annotations
@@ -18,9 +19,17 @@ from ditaeval.agents.judge.control import DEFAULT_THRESHOLD
 from ditaeval.errors import DitaevalError
 from ditaeval.world.source import World
 
-AGENT_NAMES = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", *BASELINE_AGENTS, "servo", "random", "oracle")
-# Checkpoints each agent loads by default, relative to the checkpoints folder.
-DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
+PAPER_AGENTS = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", *BASELINE_AGENTS, "servo", "random", "oracle")
+# Not in the paper: a paper agent trained with a navigation lever (reports/navigation/). Name ->
+# (the paper agent it is built as, its checkpoint folder, the lever's `ditaeval train` settings).
+LEVER_AGENTS: dict[str, tuple[str, str, str]] = {
+    "mjolnir-o+horizon": ("mjolnir-o", "mjolnir-o+horizon", "--set long_horizon_share=0.5"),
+    "mjolnir-o+horizon+oracle-stop": ("mjolnir-o+oracle-stop", "mjolnir-o+horizon", "--set long_horizon_share=0.5"),
+    "dita+horizon": ("dita", "dita+horizon", "--set long_horizon_share=0.5"),
+}
+AGENT_NAMES = (*PAPER_AGENTS, *LEVER_AGENTS)
+# Checkpoints each paper agent loads by default, relative to the checkpoints folder.
+PAPER_CHECKPOINTS: dict[str, dict[str, str]] = {
     "dita": {"policy": "dita/policy.safetensors", "judge": "dita/judge.safetensors"},
     "mjolnir-o": {"policy": "mjolnir-o/policy.safetensors"},
     "mjolnir-o+oracle-stop": {"policy": "mjolnir-o/policy.safetensors"},
@@ -29,13 +38,30 @@ DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
     "random": {},
     "oracle": {},
 }
-FRAME_FEATURE_AGENTS = ("dita", *BASELINE_AGENTS)  # the judge / the network reads the frame map
+# A lever agent loads its paper agent's files from its own folder.
+DEFAULT_CHECKPOINTS: dict[str, dict[str, str]] = {
+    **PAPER_CHECKPOINTS,
+    **{name: {kind: f"{folder}/{Path(relative).name}" for kind, relative in PAPER_CHECKPOINTS[paper].items()}
+       for name, (paper, folder, _) in LEVER_AGENTS.items()},
+}
 TRAIN_HINT = {"dita": "ditaeval train --agent dita --preset reduced --out checkpoints/dita",
               "mjolnir-o": "ditaeval train --agent mjolnir-o --preset reduced "
                            "--out checkpoints/mjolnir-o",
               **{name: f"ditaeval train --agent {name} --preset reduced --out checkpoints/{name}"
                  for name in BASELINE_AGENTS},
-              "servo": "ditaeval checkpoints calibrate-servo --out checkpoints/servo/stop.safetensors"}
+              "servo": "ditaeval checkpoints calibrate-servo --out checkpoints/servo/stop.safetensors",
+              **{folder: f"ditaeval train --agent {paper.removesuffix('+oracle-stop')} --preset reduced "
+                         f"{settings} --out checkpoints/{folder}"
+                 for paper, folder, settings in LEVER_AGENTS.values()}}
+
+
+def paper_agent(name: str) -> str:
+    """The paper agent that ``name`` is built as: itself, or a lever agent's (``LEVER_AGENTS``)."""
+    return LEVER_AGENTS[name][0] if name in LEVER_AGENTS else name
+
+
+FRAME_FEATURE_AGENTS = tuple(name for name in AGENT_NAMES  # the judge / the network reads the frame map
+                             if paper_agent(name) in ("dita", *BASELINE_AGENTS))
 
 
 def checkpoint_roots() -> list[Path]:
@@ -112,7 +138,7 @@ def check_frame_features(agent: str, world: World, scene_names: list[str]) -> No
         others = ", ".join(a for a in AGENT_NAMES if a not in FRAME_FEATURE_AGENTS)
         raise DitaevalError(
             f"agent {agent} cannot run on {world.describe_short()}: its "
-            f"{'judge' if agent == 'dita' else 'network'} needs frame features "
+            f"{'judge' if paper_agent(agent) == 'dita' else 'network'} needs frame features "
             f"(resnet18_featuremap.hdf5) and {lacking[0]}"
             f"{f' (and {len(lacking) - 1} more)' if len(lacking) > 1 else ''} has none; "
             f"agents that run there: {others}")
@@ -128,6 +154,10 @@ def build_agent(name: str, num_slots: int, policy=None, judge=None,
     """
     from ditaeval.agents.base import OracleAgent, RandomAgent
 
+    if name in LEVER_AGENTS:
+        agent = build_agent(paper_agent(name), num_slots, policy, judge, threshold, box_rule)
+        agent.name = name  # its records, tables and viewer call it by its own name
+        return agent
     if name == "random":
         return RandomAgent(num_slots)
     if name == "oracle":

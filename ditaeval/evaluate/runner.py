@@ -29,6 +29,7 @@ from ditaeval.agents.registry import (
     check_frame_features,
     check_shipped_settings,
     make_agent,
+    paper_agent,
     resolve_checkpoints,
 )
 from ditaeval.errors import DitaevalError
@@ -109,7 +110,7 @@ def command_line(config: RunConfig, out: Path, batch_size: int) -> str:
                         ("--data-dir", config.data_dir)):
         if value is not None:
             parts += [flag, str(value)]
-    if config.agent == "dita" or config.agent not in AGENT_NAMES:  # a plug-in gets the threshold too
+    if paper_agent(config.agent) == "dita" or config.agent not in AGENT_NAMES:  # a plug-in gets it too
         parts += ["--threshold", f"{config.threshold:g}"]
     for key, value in config.agent_options.items():
         parts += ["--agent-option", f"{key}={value}"]

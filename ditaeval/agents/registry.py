@@ -22,10 +22,11 @@ from ditaeval.world.source import World
 PAPER_AGENTS = ("dita", "mjolnir-o", "mjolnir-o+oracle-stop", *BASELINE_AGENTS, "servo", "random", "oracle")
 # Not in the paper: a paper agent trained with a navigation lever (reports/navigation/). Name ->
 # (the paper agent it is built as, its checkpoint folder, the lever's `ditaeval train` settings).
+HORIZON = "--set long_horizon_share=0.5"
 LEVER_AGENTS: dict[str, tuple[str, str, str]] = {
-    "mjolnir-o+horizon": ("mjolnir-o", "mjolnir-o+horizon", "--set long_horizon_share=0.5"),
-    "mjolnir-o+horizon+oracle-stop": ("mjolnir-o+oracle-stop", "mjolnir-o+horizon", "--set long_horizon_share=0.5"),
-    "dita+horizon": ("dita", "dita+horizon", "--set long_horizon_share=0.5"),
+    "mjolnir-o+horizon": ("mjolnir-o", "mjolnir-o+horizon", HORIZON),
+    "mjolnir-o+horizon+oracle-stop": ("mjolnir-o+oracle-stop", "mjolnir-o+horizon", HORIZON),
+    "dita+horizon": ("dita", "dita+horizon", HORIZON),
 }
 AGENT_NAMES = (*PAPER_AGENTS, *LEVER_AGENTS)
 # Checkpoints each paper agent loads by default, relative to the checkpoints folder.

@@ -111,9 +111,15 @@ trainings() {
 # The lever that passed, trained at the full budget (the agents mjolnir-o+horizon and
 # dita+horizon, checkpoints/*+horizon/), against the shipped paper agents on the same test
 # episodes: the table's rows (a DITA policy's oracle stop: mjolnir-o+oracle-stop over its
-# policy), each pair compared (McNemar) and the goal checked (scripts/navigation_goal.py).
+# policy), each pair compared (McNemar), the lever's seed 0 beside the paper agents' three
+# seeds, the goal checked (scripts/navigation_goal.py) and the validation curves.
 goal() {
-  local agent rows=()
+  full_budget_runs
+  full_budget_reports
+}
+
+full_budget_runs() {  # every test run the goal's reports read, with their failures
+  local agent seed judge
   for agent in mjolnir-o mjolnir-o+oracle-stop dita mjolnir-o+horizon mjolnir-o+horizon+oracle-stop dita+horizon; do
     ditaeval run --split test --agent "$agent" --out "runs/$agent-test-s0" --resume
   done
@@ -123,18 +129,7 @@ goal() {
     failures_of "runs/nav-test/oracle/$agent"
   done
   for agent in mjolnir-o+oracle-stop mjolnir-o+horizon+oracle-stop dita+horizon; do failures_of "runs/$agent-test-s0"; done
-  rows=("MJOLNIR-o (shipped)=runs/mjolnir-o-test-s0,runs/mjolnir-o+oracle-stop-test-s0"
-        "MJOLNIR-o + horizon=runs/mjolnir-o+horizon-test-s0,runs/mjolnir-o+horizon+oracle-stop-test-s0"
-        "DITA (shipped)=runs/dita-test-s0,runs/nav-test/oracle/dita"
-        "DITA + horizon=runs/dita+horizon-test-s0,runs/nav-test/oracle/dita+horizon")
-  python scripts/navigation_table.py "${rows[@]}" > reports/navigation/full-budget.md
-  ditaeval compare runs/mjolnir-o-test-s0 runs/mjolnir-o+horizon-test-s0 --out reports/navigation/compare-mjolnir-o.md
-  ditaeval compare runs/mjolnir-o+oracle-stop-test-s0 runs/mjolnir-o+horizon+oracle-stop-test-s0 \
-    --out reports/navigation/compare-mjolnir-o+oracle-stop.md
-  ditaeval compare runs/dita-test-s0 runs/dita+horizon-test-s0 --out reports/navigation/compare-dita.md
-  # The lever's seed 0 beside the paper agents' three seeds (scripts/seed_reports.sh's runs).
-  local seed judge methods=()
-  for agent in mjolnir-o dita; do
+  for agent in mjolnir-o dita; do  # the paper agents' seeds 1 and 2, as scripts/seed_reports.sh runs them
     for seed in 1 2; do
       judge=()
       [ "$agent" = dita ] && judge=(--judge "checkpoints/seeds/dita/seed-$seed/judge.safetensors")
@@ -142,6 +137,19 @@ goal() {
         "${judge[@]}" --out "runs/$agent-test-s$seed" --resume
     done
   done
+}
+
+full_budget_reports() {
+  local agent methods=()
+  python scripts/navigation_table.py \
+    "MJOLNIR-o (shipped)=runs/mjolnir-o-test-s0,runs/mjolnir-o+oracle-stop-test-s0" \
+    "MJOLNIR-o + horizon=runs/mjolnir-o+horizon-test-s0,runs/mjolnir-o+horizon+oracle-stop-test-s0" \
+    "DITA (shipped)=runs/dita-test-s0,runs/nav-test/oracle/dita" \
+    "DITA + horizon=runs/dita+horizon-test-s0,runs/nav-test/oracle/dita+horizon" > reports/navigation/full-budget.md
+  ditaeval compare runs/mjolnir-o-test-s0 runs/mjolnir-o+horizon-test-s0 --out reports/navigation/compare-mjolnir-o.md
+  ditaeval compare runs/mjolnir-o+oracle-stop-test-s0 runs/mjolnir-o+horizon+oracle-stop-test-s0 \
+    --out reports/navigation/compare-mjolnir-o+oracle-stop.md
+  ditaeval compare runs/dita-test-s0 runs/dita+horizon-test-s0 --out reports/navigation/compare-dita.md
   for agent in mjolnir-o dita; do
     methods+=(--method "$agent=runs/$agent-test-s0,runs/$agent-test-s1,runs/$agent-test-s2"
               --method "$agent+horizon=runs/$agent+horizon-test-s0")
@@ -149,7 +157,6 @@ goal() {
   ditaeval table "${methods[@]}" --out reports/navigation/full-budget-seeds.md
   python scripts/navigation_goal.py runs/mjolnir-o+horizon+oracle-stop-test-s0 runs/dita+horizon-test-s0 \
     runs/mjolnir-o+oracle-stop-test-s0 > reports/navigation/goal.md
-  # Validation SR over training: the lever's seed 0 against the paper agent's three seeds.
   python scripts/plot_seeds.py reports/navigation/full_budget_val_sr.png \
     "MJOLNIR-o=checkpoints/mjolnir-o,checkpoints/seeds/mjolnir-o/seed-1,checkpoints/seeds/mjolnir-o/seed-2" \
     "MJOLNIR-o + horizon=checkpoints/mjolnir-o+horizon" \
